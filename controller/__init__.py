@@ -1,0 +1,1 @@
+"""powerbeam controller: controllers, the in-process loop, the controller service and the CLI."""

@@ -1,0 +1,171 @@
+"""The ``powerbeam`` console command.
+
+Subcommands live next to what they drive: ``plant`` in plant/cli.py, the
+controller service and ``run`` (which orchestrates the processes) here. User
+errors print one line and exit non-zero; tracebacks are for bugs only.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+import click
+
+from controller.launcher import LaunchError, RunSpec, launch
+from controller.registry import CONTROLLERS, ControllerConfigError, build_controller
+from controller.service import ControllerService, ControllerServiceConfig
+from plant.cli import make_transport, plant_command, transport_options
+from plant.rig import RigError
+from plant.scenarios import SCENARIOS, ScenarioError, make_rig, parse_overrides
+from protocol.errors import ProtocolError
+from protocol.node import NodeError
+from protocol.session import TransportConfigError
+
+USER_ERRORS = (ScenarioError, ControllerConfigError, TransportConfigError, NodeError, LaunchError, RigError,
+               ProtocolError)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="powerbeam")
+def cli() -> None:
+    """powerbeam: hardware-in-the-loop adaptive laser power beaming over Zenoh.
+
+    Run `powerbeam run` for the default scenario (plant and SPGD controller as
+    separate processes on loopback), or start `powerbeam plant` and
+    `powerbeam controller` yourself, on one machine or several.
+    """
+
+
+cli.add_command(plant_command)
+
+
+@cli.command("controller")
+@transport_options(default_connect=("tcp/127.0.0.1:7447",))
+@click.option("--controller", "name", type=click.Choice(sorted(CONTROLLERS)), default="spgd", show_default=True)
+@click.option("--iterations", type=click.IntRange(min=0), default=1000, show_default=True,
+              help="loop iterations (command/frame exchanges); 0 = until stopped")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--budget-us", type=click.FloatRange(min=0, min_open=True), default=500.0, show_default=True,
+              help="compute budget per iteration (frame in -> command out), microseconds")
+@click.option("--wait-for", multiple=True, metavar="NODE", help="also wait for this node to be alive (repeatable)")
+@click.option("--wait-timeout", type=click.FloatRange(min=0), default=30.0, show_default=True,
+              help="seconds to wait for the plant and --wait-for nodes")
+@click.option("--node", default="controller", show_default=True, help="node name (liveliness and status keys)")
+@click.option("--set", "settings", multiple=True, metavar="KEY=VALUE", help="controller setting (repeatable)")
+@click.option("--summary", "summary_path", type=click.Path(dir_okay=False), default=None,
+              help="write the run summary as JSON to this file")
+@click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
+@click.option("--quiet", is_flag=True, help="print nothing (use with --summary)")
+def controller_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, name, iterations, seed, budget_us,
+                       wait_for, wait_timeout, node, settings, summary_path, as_json, quiet):
+    """Run a controller against a live plant until it has done --iterations."""
+    service = ControllerService(
+        ControllerServiceConfig(
+            rig=rig, node=node, controller=name, overrides=parse_overrides(settings), seed=seed,
+            iterations=iterations or None, budget_us=budget_us, wait_for=tuple(wait_for),
+            wait_timeout_s=wait_timeout, summary_path=summary_path,
+            transport=make_transport(listen, connect, zenoh_config, zenoh_mode),
+        )
+    )
+    service.parent_pid = parent_pid
+    service.install_signal_handlers()
+    summary = service.run_until_stopped(service.run)
+    if not quiet:
+        click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
+
+
+@cli.command("run")
+@click.option("--scenario", type=click.Choice(sorted(SCENARIOS)), default="tracking", show_default=True)
+@click.option("--preset", default=None, help="scenario preset (beam: fast | paper)")
+@click.option("--controller", "name", type=click.Choice(sorted(CONTROLLERS)), default="spgd", show_default=True)
+@click.option("--iterations", type=click.IntRange(min=1), default=3000, show_default=True,
+              help="loop iterations (command/frame exchanges; one SPGD update takes two)")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--mode", type=click.Choice(["lockstep", "freerun"]), default="lockstep", show_default=True)
+@click.option("--frame-rate", type=click.FloatRange(min=0, min_open=True), default=1000.0, show_default=True,
+              help="free-run frame rate, Hz")
+@click.option("--budget-us", type=click.FloatRange(min=0, min_open=True), default=500.0, show_default=True,
+              help="controller compute budget per iteration, microseconds")
+@click.option("--rig", default="sim", show_default=True, help="rig name")
+@click.option("--set", "settings", multiple=True, metavar="plant.KEY=V|controller.KEY=V",
+              help="scenario or controller setting (repeatable), e.g. plant.trajectory=gauss")
+@click.option("--zenoh-config", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Zenoh config file passed to every process")
+@click.option("--timeout", type=click.FloatRange(min=1), default=600.0, show_default=True,
+              help="give up after this many seconds")
+@click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
+def run_command(scenario, preset, name, iterations, seed, mode, frame_rate, budget_us, rig, settings, zenoh_config,
+                timeout, as_json):
+    """Run plant and controller as separate processes over Zenoh on loopback, then print a summary."""
+    plant_settings, controller_settings = [], []
+    for item in settings:
+        target, dot, rest = item.partition(".")
+        if target == "plant" and dot:
+            plant_settings.append(rest)
+        elif target == "controller" and dot:
+            controller_settings.append(rest)
+        else:
+            raise click.BadParameter(f"{item!r} must start with plant. or controller.", param_hint="--set")
+    # Validate here so a typo fails at once with one line, before any process starts
+    # (building an emulated rig is cheap; its expensive set-up happens in configure()).
+    rig_preview = make_rig(scenario, preset=preset, overrides=parse_overrides(plant_settings), rig_name=rig, seed=seed)
+    build_controller(name, rig_preview.describe(), parse_overrides(controller_settings), seed)
+    spec = RunSpec(scenario=scenario, preset=preset, controller=name, iterations=iterations, seed=seed, mode=mode,
+                   frame_rate_hz=frame_rate, budget_us=budget_us, rig=rig, plant_settings=plant_settings,
+                   controller_settings=controller_settings, zenoh_config=zenoh_config, timeout_s=timeout)
+    summary = launch(spec)
+    click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
+
+
+def _fmt(value: float, digits: int = 3) -> str:
+    return "n/a" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
+
+
+def format_summary(s: dict) -> str:
+    """The human run summary."""
+    lines = [
+        f"powerbeam run: scenario {s.get('scenario')} ({s.get('mode')}), controller {s.get('controller')}, "
+        f"seed {s.get('seed')}",
+        f"  iterations   {s['iterations']} ({s.get('updates', 0)} updates) in {s.get('wall_s', 0):.2f} s "
+        f"= {s.get('iterations_per_s', 0):.0f} it/s",
+        f"  metric J     mean {_fmt(s['mean_metric'])}, final {_fmt(s['final_metric'])}, "
+        f"second half {_fmt(s.get('mean_metric_second_half'))}",
+    ]
+    for p in s.get("phases", []):
+        lines.append(f"  phase        {p['name']}: {p['iterations']} iterations, mean J {_fmt(p['mean_metric'])}")
+    lines.append(
+        f"  loop RTT     p50 {_fmt(s.get('rtt_p50_us'), 0)} us, p99 {_fmt(s.get('rtt_p99_us'), 0)} us, "
+        f"max {_fmt(s.get('rtt_max_us'), 0)} us, jitter {_fmt(s.get('jitter_us'), 0)} us"
+    )
+    lines.append(
+        f"  compute      p50 {_fmt(s.get('compute_p50_us'), 0)} us, p99 {_fmt(s.get('compute_p99_us'), 0)} us; "
+        f"overruns {s.get('overruns', 0)} (budget {_fmt(s.get('budget_us'), 0)} us)"
+    )
+    extra = {k: s[k] for k in ("stale_frames", "protocol_errors", "resends") if s.get(k)}
+    if extra:
+        lines.append("  anomalies    " + ", ".join(f"{k} {v}" for k, v in extra.items()))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point: click parsing plus one-line reports of user errors."""
+    try:
+        cli.main(args=argv, prog_name="powerbeam", standalone_mode=False)
+    except click.exceptions.Abort:
+        click.echo("powerbeam: interrupted", err=True)
+        sys.exit(130)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(exc.exit_code)
+    except USER_ERRORS as exc:
+        click.echo(f"powerbeam: error: {exc}", err=True)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        click.echo("powerbeam: interrupted", err=True)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

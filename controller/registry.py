@@ -1,0 +1,52 @@
+"""Controllers by name, built for a rig description with user overrides."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from pydantic import BaseModel, ValidationError
+
+from controller.base import Controller, NullController
+from controller.spgd import SCENARIO_DEFAULTS, SPGD, SPGDConfig
+from protocol.messages import RigDescription
+
+
+class ControllerConfigError(ValueError):
+    """Unknown controller or invalid controller setting (one line, user-facing)."""
+
+
+def validate(model: type[BaseModel], values: dict, what: str) -> BaseModel:
+    """Validate settings into a pydantic model; the first problem as one clear line."""
+    try:
+        return model.model_validate(values)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or what
+        raise ControllerConfigError(f"{what} setting {where}: {first['msg']}") from None
+
+
+def _none(description: RigDescription, overrides: dict, seed: int) -> Controller:
+    unknown = set(overrides) - {"control"}
+    if unknown:
+        raise ControllerConfigError(f"controller none has no setting {sorted(unknown)[0]!r} (only 'control')")
+    return NullController(overrides.get("control"))
+
+
+def _spgd(description: RigDescription, overrides: dict, seed: int) -> Controller:
+    defaults = SCENARIO_DEFAULTS.get(description.scenario, {})
+    return SPGD(validate(SPGDConfig, {**defaults, "seed": seed, **overrides}, "spgd"))
+
+
+CONTROLLERS: dict[str, Callable[[RigDescription, dict, int], Controller]] = {
+    "none": _none,
+    "spgd": _spgd,
+}
+
+
+def build_controller(
+    name: str, description: RigDescription, overrides: dict | None = None, seed: int = 0
+) -> Controller:
+    """A controller ready to be reset on ``description``; raise :class:`ControllerConfigError` on bad input."""
+    if name not in CONTROLLERS:
+        raise ControllerConfigError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+    return CONTROLLERS[name](description, dict(overrides or {}), seed)

@@ -1,0 +1,206 @@
+"""The controller service: a thin Zenoh shell stepping a controller on the plant's frames.
+
+It waits for the plant (and any other required node) to be alive, queries the
+rig description, builds the controller for it, and closes the loop: each frame
+that answers its last command is decoded, handed to the controller, and the
+next command is published. Every iteration is timed against a compute budget
+(frame received -> command published); overruns are counted and reported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from controller.core import ControllerCore
+from controller.registry import build_controller
+from protocol import keys
+from protocol.codec import decode_frame, decode_rig_description, encode_command
+from protocol.errors import ProtocolError
+from protocol.messages import RigDescription, TimingMode
+from protocol.node import Node, NodeError
+from protocol.session import COMMAND_QOS, TransportConfig
+
+
+@dataclass(frozen=True)
+class ControllerServiceConfig:
+    rig: str = keys.DEFAULT_RIG
+    node: str = "controller"
+    controller: str = "spgd"
+    overrides: dict = dataclasses.field(default_factory=dict)
+    seed: int = 0
+    iterations: int | None = 1000
+    """Loop iterations (command/frame exchanges) to run; None = until stopped."""
+    budget_us: float = 500.0
+    """Compute budget per iteration: frame received -> next command published."""
+    wait_for: tuple[str, ...] = ()
+    """Nodes besides the plant that must be alive before the loop starts (e.g. the recorder)."""
+    wait_timeout_s: float = 30.0
+    frame_timeout_s: float = 2.0
+    """Lockstep: resend the last command when no answer came within this time."""
+    give_up_s: float = 30.0
+    """Fail when no frame at all arrived for this long."""
+    status_period_s: float = 1.0
+    summary_path: str | None = None
+    transport: TransportConfig = dataclasses.field(default_factory=TransportConfig)
+
+
+class ControllerService(Node):
+    """Closes the loop over Zenoh for a fixed number of iterations (or until stopped)."""
+
+    def __init__(self, config: ControllerServiceConfig) -> None:
+        super().__init__(config.rig, config.node, "controller", config.transport, config.status_period_s)
+        self.config = config
+        self.core: ControllerCore | None = None
+        self.description: RigDescription | None = None
+        self.protocol_errors = 0
+        self.resends = 0
+        self._last_activity = time.monotonic()
+        self._plant_present = threading.Event()
+
+    def status_snapshot(self) -> tuple[dict[str, int], dict[str, float]]:
+        if self.core is None:
+            return {}, {}
+        stats = self.core.stats
+        counters = {
+            "iterations": stats.iterations,
+            "overruns": stats.overruns,
+            "stale_frames": self.core.stale_frames,
+            "protocol_errors": self.protocol_errors,
+            "resends": self.resends,
+            "updates": self.core.controller.updates,
+        }
+        gauges = dict(self.core.controller.status())
+        if stats.metrics:
+            gauges["metric"] = stats.metrics[-1]
+        return counters, gauges
+
+    def query_info(self, timeout_s: float = 5.0) -> RigDescription:
+        """Ask the plant's ``info`` queryable for the rig description."""
+        deadline = time.monotonic() + timeout_s
+        last_error = "no reply"
+        while time.monotonic() < deadline:
+            for reply in self.session.get(keys.info(self.rig_name), timeout=min(2.0, timeout_s)):
+                if reply.ok is not None:
+                    return decode_rig_description(reply.ok.payload.to_bytes())
+                last_error = reply.err.payload.to_string() if reply.err is not None else last_error
+            time.sleep(0.05)
+        raise NodeError(f"rig {self.rig_name!r}: no rig description from the plant ({last_error})")
+
+    def _watch_plant(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._plant_present.set()
+        else:
+            self._plant_present.clear()
+            self.wake(keys.frame(self.rig_name))
+
+    def _watchdog(self) -> None:
+        # Wakes the blocking receive loop so it can resend or give up; it never touches the controller.
+        period = self.config.frame_timeout_s / 4
+        while not self.stop_event.wait(period):
+            if time.monotonic() - self._last_activity > self.config.frame_timeout_s:
+                self.wake(keys.frame(self.rig_name))
+
+    def run(self) -> dict:
+        """Run the loop and return the summary (also written to ``summary_path`` if set)."""
+        cfg = self.config
+        session = self.open()
+        try:
+            frames = session.declare_subscriber(keys.frame(self.rig_name), zenoh.handlers.FifoChannel(1024))
+            commands = session.declare_publisher(keys.command(self.rig_name), **COMMAND_QOS)
+            self.wake_on_stop(keys.frame(self.rig_name))
+            plant_watch = session.liveliness().declare_subscriber(
+                keys.alive(self.rig_name, "plant"), self._watch_plant, history=True
+            )
+            self.announce()
+            self.wait_for_nodes(["plant", *cfg.wait_for], cfg.wait_timeout_s)
+            desc = self.query_info()
+            self.description = desc
+            controller = build_controller(cfg.controller, desc, cfg.overrides, cfg.seed)
+            self.core = core = ControllerCore(controller, desc)
+            self.state = "running"
+            summary = self._loop(frames, commands, core, desc)
+            plant_watch.undeclare()
+        finally:
+            self.state = "stopped"
+            self.close()
+        summary.update(
+            controller=cfg.controller,
+            scenario=desc.scenario,
+            mode=desc.timing_mode.value,
+            seed=cfg.seed,
+            budget_us=cfg.budget_us,
+            stale_frames=core.stale_frames,
+            protocol_errors=self.protocol_errors,
+            resends=self.resends,
+            updates=controller.updates,
+        )
+        if cfg.summary_path:
+            Path(cfg.summary_path).write_text(json.dumps(summary, indent=2))
+        return summary
+
+    def _loop(self, frames, commands, core: ControllerCore, desc: RigDescription) -> dict:
+        cfg = self.config
+        budget_ns = int(cfg.budget_us * 1000)
+        k = desc.num_channels
+        shape = (desc.image.height, desc.image.width)
+        freerun = desc.timing_mode is TimingMode.FREERUN
+        watchdog = threading.Thread(target=self._watchdog, name="controller-watchdog", daemon=True)
+        watchdog.start()
+
+        command = core.start()
+        commands.put(encode_command(command))
+        t_sent = time.perf_counter_ns()
+        t_start = time.perf_counter()
+        self._last_activity = last_frame_time = time.monotonic()
+        while not self.stop_event.is_set() and (cfg.iterations is None or core.stats.iterations < cfg.iterations):
+            sample = frames.recv()
+            t_recv = time.perf_counter_ns()
+            payload = sample.payload.to_bytes()
+            if payload == self.wake_token:
+                if self.stop_event.is_set():
+                    break
+                now = time.monotonic()
+                if now - last_frame_time > cfg.give_up_s:
+                    raise NodeError(f"no frame from the plant of rig {self.rig_name!r} for {cfg.give_up_s:g} s")
+                if not freerun and now - self._last_activity > cfg.frame_timeout_s:
+                    # Lost command or frame: the plant answers a repeated seq with its last frame.
+                    commands.put(encode_command(core.last_command))
+                    self.resends += 1
+                    self._last_activity = now
+                continue
+            if freerun:
+                # Act on the newest frame; older queued ones are stale by definition.
+                while (newer := frames.try_recv()) is not None:
+                    data = newer.payload.to_bytes()
+                    if data != self.wake_token:
+                        payload = data
+                        core.stale_frames += 1
+            try:
+                frame = decode_frame(payload, channels=k, image_shape=shape)
+            except ProtocolError as exc:
+                self.protocol_errors += 1
+                self.errors.append(str(exc))
+                continue
+            self._last_activity = last_frame_time = time.monotonic()
+            if not core.answers_last_command(frame):
+                core.stale_frames += 1
+                continue
+            rtt = t_recv - t_sent
+            done = cfg.iterations is not None and core.stats.iterations + 1 >= cfg.iterations
+            command = core.on_frame(frame)
+            if not done:
+                commands.put(encode_command(command))
+            t_sent = time.perf_counter_ns()
+            core.stats.add_timing(rtt, t_sent - t_recv, budget_ns)
+        wall = time.perf_counter() - t_start
+        summary = core.stats.summary()
+        summary["wall_s"] = wall
+        summary["iterations_per_s"] = core.stats.iterations / wall if wall > 0 else 0.0
+        return summary

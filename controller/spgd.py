@@ -1,0 +1,120 @@
+"""Stochastic parallel gradient descent (SPGD), paper sections 1.3 and 2.1.
+
+Two-step iteration t (section 2.1, steps 1-5), mapped onto lockstep commands:
+
+1. APPLY u_t, read J_t;
+2. draw du_t, uniform zero-mean with amplitude sigma_t = a_sigma (1 - J_t)^mu + b_sigma
+   per channel (times the channel scale s_k), or Bernoulli +-sigma_t s_k;
+3. MEASURE u_t + du_t, read J_{t+1/2};
+4. dJ_t = J_{t+1/2} - J_t, gamma_t = a_gamma (1 - J_t) + b_gamma;
+5. u_{t+1} = u_t + gamma_t dJ_t du_t (the 1/sigma of equation (06) is folded into gamma,
+   as in the paper's algorithm).
+
+So one SPGD update takes two loop iterations (two command/frame exchanges).
+``sigma`` is an amplitude (the paper calls it a variance; its schedule treats it
+as the perturbation strength): uniform perturbations lie in [-sigma s_k, sigma s_k].
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from controller.base import Action, Controller
+from protocol.messages import CommandKind, Frame, RigDescription
+
+
+class SPGDConfig(BaseModel):
+    """Schedules and perturbation statistics of SPGD (section 2.1)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    a_sigma: float = Field(0.1, ge=0, description="perturbation amplitude gain a_sigma")
+    b_sigma: float = Field(0.01, ge=0, description="perturbation amplitude floor b_sigma")
+    mu: float = Field(1.0, ge=0, description="exponent of (1 - J) in the amplitude schedule")
+    a_gamma: float = Field(20.0, ge=0, description="gain a_gamma of (1 - J)")
+    b_gamma: float = Field(5.0, ge=0, description="gain floor b_gamma")
+    perturbation: Literal["uniform", "bernoulli"] = "uniform"
+    channel_scale: list[float] | None = Field(None, description="per-channel scaling du^k (length K); default 1")
+    seed: int = Field(0, ge=0)
+
+
+SCENARIO_DEFAULTS: dict[str, dict] = {
+    # Tracking (section 3.1): controls in scene units; the spot radius is 0.4.
+    "tracking": dict(a_sigma=0.1, b_sigma=0.05, mu=1.0, a_gamma=20.0, b_gamma=50.0),
+    # Fiber array (section 3.2): phases in radians, tilts in rad/m; tuned for K = 57.
+    "beam": dict(a_sigma=0.3, b_sigma=0.05, mu=1.0, a_gamma=3.0, b_gamma=1.0),
+}
+
+
+class SPGD(Controller):
+    """Two-step SPGD on the rig's K channels; all buffers preallocated at reset."""
+
+    name = "spgd"
+
+    def __init__(self, config: SPGDConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or SPGDConfig()
+        self._rng = np.random.default_rng(np.random.SeedSequence([self.config.seed, 0x5B6D]))
+
+    def reset(self, description: RigDescription) -> None:
+        super().reset(description)
+        k = description.num_channels
+        c = self.config
+        if c.channel_scale is not None and len(c.channel_scale) != k:
+            raise ValueError(f"channel_scale has {len(c.channel_scale)} values, the rig has K = {k}")
+        self.scale = np.ones(k) if c.channel_scale is None else np.asarray(c.channel_scale, dtype=np.float64)
+        self.u = description.safe_command.copy()
+        self.du = np.zeros(k)
+        self._probe = np.zeros(k)
+        self._draw = np.zeros(k)
+        self.metric = 0.0
+        self.sigma = 0.0
+        self.gamma = 0.0
+        self._awaiting_probe = False
+
+    def start(self) -> Action:
+        self._awaiting_probe = False
+        return Action(self.u.copy(), CommandKind.APPLY)
+
+    def perturbation_amplitude(self, metric: float) -> float:
+        """sigma_t = a_sigma (1 - J_t)^mu + b_sigma (1 - J clipped at 0: quadrature can give J = 1 + 1e-16)."""
+        c = self.config
+        return c.a_sigma * max(1.0 - metric, 0.0) ** c.mu + c.b_sigma
+
+    def gain(self, metric: float) -> float:
+        """gamma_t = a_gamma (1 - J_t) + b_gamma."""
+        c = self.config
+        return c.a_gamma * max(1.0 - metric, 0.0) + c.b_gamma
+
+    def draw_perturbation(self, sigma: float) -> np.ndarray:
+        """du_t: zero-mean, uncorrelated, amplitude sigma * s_k (uniform or Bernoulli)."""
+        if self.config.perturbation == "uniform":
+            self._rng.random(out=self._draw)
+            np.multiply(self._draw, 2.0, out=self._draw)
+            np.subtract(self._draw, 1.0, out=self._draw)
+        else:
+            self._rng.random(out=self._draw)
+            np.sign(self._draw - 0.5, out=self._draw)
+        np.multiply(self._draw, sigma * self.scale, out=self.du)
+        return self.du
+
+    def step(self, frame: Frame) -> Action:
+        if not self._awaiting_probe:
+            self.metric = frame.metric
+            self.sigma = self.perturbation_amplitude(self.metric)
+            self.draw_perturbation(self.sigma)
+            np.add(self.u, self.du, out=self._probe)
+            self._awaiting_probe = True
+            return Action(self._probe.copy(), CommandKind.MEASURE)
+        d_metric = frame.metric - self.metric
+        self.gamma = self.gain(self.metric)
+        self.u += self.gamma * d_metric * self.du
+        self.updates += 1
+        self._awaiting_probe = False
+        return Action(self.u.copy(), CommandKind.APPLY)
+
+    def status(self) -> dict[str, float]:
+        return {"sigma": self.sigma, "gamma": self.gamma, "updates": float(self.updates)}

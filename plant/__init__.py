@@ -1,0 +1,1 @@
+"""powerbeam plant: the Rig interface, emulated rigs and the plant service."""

@@ -1,0 +1,192 @@
+"""The ``Rig`` interface: what a plant service drives, emulated or real.
+
+A rig describes itself, accepts a control vector, and produces a measurement.
+It has a lifecycle like the hardware interfaces of robotics control frameworks:
+
+    UNCONFIGURED --configure()--> INACTIVE --activate()--> ACTIVE
+    ACTIVE --deactivate()--> INACTIVE --shutdown()--> FINALIZED
+    any --(error)--> FAULT
+
+``apply_command`` and ``read`` are only legal while ACTIVE. Errors are raised
+as :class:`RigError` (never swallowed); the service reports them and goes to
+its fault state. The service shell (plant/service.py) does not know whether it
+drives an emulator or hardware.
+"""
+
+from __future__ import annotations
+
+import abc
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol.messages import CommandKind, RigDescription
+
+
+class RigError(RuntimeError):
+    """A rig failed or was used out of its lifecycle order."""
+
+
+class RigState(enum.StrEnum):
+    UNCONFIGURED = "unconfigured"
+    INACTIVE = "inactive"
+    ACTIVE = "active"
+    FINALIZED = "finalized"
+    FAULT = "fault"
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One measurement of the rig: the content of a frame, without transport fields."""
+
+    sim_time_s: float
+    metric: float
+    image: np.ndarray
+    """Sensor image, float32, shape (height, width), row 0 at the description's origin_y."""
+    control: np.ndarray
+    """The control vector that was applied, float64, length K."""
+
+
+class Rig(abc.ABC):
+    """Base class of emulated and hardware rigs; subclasses implement the ``_on_*`` hooks."""
+
+    def __init__(self) -> None:
+        self._state = RigState.UNCONFIGURED
+
+    # --- lifecycle -----------------------------------------------------------------
+
+    @property
+    def state(self) -> RigState:
+        return self._state
+
+    def configure(self) -> None:
+        """Do the expensive set-up once (plans, transfer functions, calibration, opening devices)."""
+        self._require(RigState.UNCONFIGURED, "configure")
+        self._guarded(self._on_configure)
+        self._state = RigState.INACTIVE
+
+    def activate(self) -> None:
+        """Start measuring and accept commands (for hardware: enable the output)."""
+        self._require(RigState.INACTIVE, "activate")
+        self._guarded(self._on_activate)
+        self._state = RigState.ACTIVE
+
+    def deactivate(self) -> None:
+        """Stop accepting commands and go to the safe state (for hardware: disable the laser)."""
+        if self._state is not RigState.ACTIVE:
+            return
+        self._guarded(self._on_deactivate)
+        self._state = RigState.INACTIVE
+
+    def shutdown(self) -> None:
+        """Release everything; the rig cannot be used afterwards."""
+        if self._state is RigState.ACTIVE:
+            self.deactivate()
+        if self._state is not RigState.FINALIZED:
+            self._on_shutdown()
+            self._state = RigState.FINALIZED
+
+    def __enter__(self) -> Rig:
+        if self._state is RigState.UNCONFIGURED:
+            self.configure()
+        if self._state is RigState.INACTIVE:
+            self.activate()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.shutdown()
+
+    # --- the control interface ---------------------------------------------------
+
+    @abc.abstractmethod
+    def describe(self) -> RigDescription:
+        """The rig description (channels, limits, image, geometry, time step)."""
+
+    def apply_command(self, control: np.ndarray, kind: CommandKind = CommandKind.APPLY) -> None:
+        """Apply a validated, clamped control vector of length K."""
+        self._require(RigState.ACTIVE, "apply_command")
+        self._guarded(self._on_apply, control, kind)
+
+    def read(self) -> Measurement:
+        """Measure with the control last applied."""
+        self._require(RigState.ACTIVE, "read")
+        return self._guarded(self._on_read)
+
+    # --- hooks ---------------------------------------------------------------------
+
+    def _on_configure(self) -> None:  # noqa: B027 - optional hook
+        pass
+
+    def _on_activate(self) -> None:  # noqa: B027
+        pass
+
+    def _on_deactivate(self) -> None:  # noqa: B027
+        pass
+
+    def _on_shutdown(self) -> None:  # noqa: B027
+        pass
+
+    @abc.abstractmethod
+    def _on_apply(self, control: np.ndarray, kind: CommandKind) -> None: ...
+
+    @abc.abstractmethod
+    def _on_read(self) -> Measurement: ...
+
+    # --- helpers ---------------------------------------------------------------------
+
+    def _require(self, state: RigState, action: str) -> None:
+        if self._state is not state:
+            raise RigError(f"{type(self).__name__}.{action}() needs state {state.value}, rig is {self._state.value}")
+
+    def _guarded(self, fn, *args):
+        try:
+            return fn(*args)
+        except RigError:
+            self._state = RigState.FAULT
+            raise
+        except Exception as exc:
+            self._state = RigState.FAULT
+            raise RigError(f"{type(self).__name__}: {type(exc).__name__}: {exc}") from exc
+
+
+class EmulatedRig(Rig):
+    """A rig whose physics is computed: simulated time follows the lockstep rule.
+
+    Simulated time (docs/protocol.md, "Timing modes"): the n-th APPLY (n = 0, 1, ...)
+    is measured at t = n * time_step; a MEASURE command is measured half a step
+    after the last APPLY, t = (n - 1/2) * time_step, without advancing. This is the
+    paper's J_t / J_{t+1/2} pair of the two-step SPGD iteration (section 2.1).
+    """
+
+    def __init__(self, time_step_s: float) -> None:
+        super().__init__()
+        if not time_step_s > 0:
+            raise ValueError(f"time step must be > 0, got {time_step_s}")
+        self.time_step_s = float(time_step_s)
+        self._applies = 0
+        self._time = 0.0
+        self._control: np.ndarray | None = None
+
+    @property
+    def sim_time_s(self) -> float:
+        """Simulated time of the next measurement."""
+        return self._time
+
+    def _on_apply(self, control: np.ndarray, kind: CommandKind) -> None:
+        if kind is CommandKind.APPLY:
+            self._time = self._applies * self.time_step_s
+            self._applies += 1
+        else:
+            self._time = max(self._applies - 0.5, 0.0) * self.time_step_s
+        self._control = np.array(control, dtype=np.float64, copy=True)
+
+    def _on_read(self) -> Measurement:
+        if self._control is None:
+            self._control = self.describe().safe_command
+        metric, image = self.measure(self._control, self._time)
+        return Measurement(self._time, metric, image, self._control)
+
+    @abc.abstractmethod
+    def measure(self, control: np.ndarray, t: float) -> tuple[float, np.ndarray]:
+        """Pure physics: (metric J, float32 image) for a control vector at simulated time t."""

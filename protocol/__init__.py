@@ -1,0 +1,73 @@
+"""powerbeam protocol v1: keys, messages, the protobuf codec, and Zenoh session settings.
+
+The one schema source is ``protocol/powerbeam.proto``; ``powerbeam_pb2.py`` is
+generated from it (``python -m grpc_tools.protoc -Iprotocol --python_out=protocol
+protocol/powerbeam.proto``; a test checks it is up to date). The full
+specification is docs/protocol.md.
+"""
+
+from protocol import keys
+from protocol.codec import (
+    decode_command,
+    decode_frame,
+    decode_rig_description,
+    decode_status,
+    encode_command,
+    encode_frame,
+    encode_rig_description,
+    encode_status,
+)
+from protocol.errors import (
+    ChannelCountMismatch,
+    ImageShapeMismatch,
+    InvalidField,
+    MalformedMessage,
+    NonFiniteValue,
+    ProtocolError,
+    VersionMismatch,
+)
+from protocol.messages import (
+    IMAGE_ENCODING,
+    PROTOCOL_VERSION,
+    ChannelSpec,
+    Command,
+    CommandKind,
+    Frame,
+    FrameFlag,
+    Geometry,
+    ImageSpec,
+    RigDescription,
+    Status,
+    TimingMode,
+)
+
+__all__ = [
+    "keys",
+    "decode_command",
+    "decode_frame",
+    "decode_rig_description",
+    "decode_status",
+    "encode_command",
+    "encode_frame",
+    "encode_rig_description",
+    "encode_status",
+    "ChannelCountMismatch",
+    "ImageShapeMismatch",
+    "InvalidField",
+    "MalformedMessage",
+    "NonFiniteValue",
+    "ProtocolError",
+    "VersionMismatch",
+    "IMAGE_ENCODING",
+    "PROTOCOL_VERSION",
+    "ChannelSpec",
+    "Command",
+    "CommandKind",
+    "Frame",
+    "FrameFlag",
+    "Geometry",
+    "ImageSpec",
+    "RigDescription",
+    "Status",
+    "TimingMode",
+]

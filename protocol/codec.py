@@ -1,0 +1,332 @@
+"""Encoding and validating decoding of every protocol message (docs/protocol.md).
+
+The wire format is protobuf (``protocol/powerbeam.proto``, package
+``powerbeam.v1``), so generic tools decode it from the schema alone.
+Decoders never return a half-valid message: any rule broken raises a
+:class:`~protocol.errors.ProtocolError` subclass and nothing else.
+
+Fresh protobuf objects are built per call on purpose: upb keeps every
+assignment in the message's arena, so reusing one message for large
+payloads grows memory and time without bound.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from google.protobuf.message import DecodeError, Message
+
+from protocol import powerbeam_pb2 as pb
+from protocol.errors import (
+    ChannelCountMismatch,
+    ImageShapeMismatch,
+    InvalidField,
+    MalformedMessage,
+    NonFiniteValue,
+    VersionMismatch,
+)
+from protocol.messages import (
+    IMAGE_ENCODING,
+    KNOWN_COMMAND_FLAGS,
+    KNOWN_FRAME_FLAGS,
+    PROTOCOL_VERSION,
+    ChannelSpec,
+    Command,
+    CommandKind,
+    Frame,
+    Geometry,
+    ImageSpec,
+    RigDescription,
+    Status,
+    TimingMode,
+)
+
+_PIXEL = np.dtype("<f4")
+_TIMING_TO_WIRE = {TimingMode.LOCKSTEP: pb.TIMING_MODE_LOCKSTEP, TimingMode.FREERUN: pb.TIMING_MODE_FREERUN}
+_TIMING_FROM_WIRE = {v: k for k, v in _TIMING_TO_WIRE.items()}
+
+
+def _parse(message: Message, data: bytes, name: str) -> Message:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise MalformedMessage(name, f"payload must be bytes, got {type(data).__name__}")
+    try:
+        message.ParseFromString(bytes(data) if not isinstance(data, bytes) else data)
+    except (DecodeError, ValueError, RuntimeError) as exc:
+        raise MalformedMessage(name, f"not a valid {name} message ({len(data)} bytes): {exc}") from None
+    if message.version != PROTOCOL_VERSION:
+        if message.version == 0:
+            raise VersionMismatch(
+                name, f"no protocol version in payload ({len(data)} bytes); expected {PROTOCOL_VERSION}"
+            )
+        raise VersionMismatch(name, f"protocol version {message.version}, this build speaks {PROTOCOL_VERSION}")
+    return message
+
+
+def _control_vector(values, name: str, expected: int | None) -> np.ndarray:
+    control = np.fromiter(values, dtype=np.float64, count=len(values))
+    if expected is not None and control.shape[0] != expected:
+        raise ChannelCountMismatch(name, f"control has {control.shape[0]} values, the rig has K = {expected}")
+    if not np.isfinite(control).all():
+        bad = int(np.flatnonzero(~np.isfinite(control))[0])
+        raise NonFiniteValue(name, f"control[{bad}] = {float(control[bad])} is not finite")
+    return control
+
+
+# --- Command -----------------------------------------------------------------
+
+
+def encode_command(command: Command) -> bytes:
+    """Serialize a :class:`Command` to protobuf bytes."""
+    return pb.Command(
+        version=command.version,
+        seq=command.seq,
+        frame_seq=command.frame_seq,
+        publish_time_ns=command.publish_time_ns,
+        kind=int(command.kind),
+        flags=command.flags,
+        control=np.asarray(command.control, dtype=np.float64).tolist(),
+    ).SerializeToString()
+
+
+def decode_command(data: bytes, *, channels: int | None = None) -> Command:
+    """Parse and validate a command; ``channels`` is the rig's K when known.
+
+    Raises :class:`ProtocolError` for malformed bytes, a wrong version, a wrong
+    K, a NaN/Inf value, an unknown kind, reserved flags, or a zero sequence number.
+    """
+    msg = _parse(pb.Command(), data, "Command")
+    if msg.seq == 0:
+        raise InvalidField("Command", "seq must be >= 1")
+    if msg.kind not in (pb.COMMAND_KIND_APPLY, pb.COMMAND_KIND_MEASURE):
+        raise InvalidField("Command", f"unknown kind {msg.kind}")
+    if msg.flags & ~KNOWN_COMMAND_FLAGS:
+        raise InvalidField("Command", f"reserved flag bits set: {msg.flags:#x}")
+    control = _control_vector(msg.control, "Command", channels)
+    return Command(
+        seq=msg.seq,
+        frame_seq=msg.frame_seq,
+        control=control,
+        kind=CommandKind(msg.kind),
+        publish_time_ns=msg.publish_time_ns,
+        flags=msg.flags,
+        version=msg.version,
+    )
+
+
+# --- Frame -------------------------------------------------------------------
+
+
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while value > 0x7F:
+        out.append((value & 0x7F) | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)
+
+
+# Tag byte of field 15, wire type 2 (length-delimited): Frame.image and Image.data.
+_TAG_15_LEN = bytes([(15 << 3) | 2])
+
+
+def encode_frame(frame: Frame) -> bytes:
+    """Serialize a :class:`Frame` (image as float32 little-endian, row-major).
+
+    The output is byte-identical to ``pb.Frame(...).SerializeToString()`` (a test
+    checks it), but the pixels are copied once instead of three times: protobuf
+    serializes the small fields, and the length-delimited image field (number 15,
+    emitted last as protobuf itself does) is framed around the raw pixel buffer.
+    """
+    image = np.ascontiguousarray(frame.image, dtype=_PIXEL)
+    if image.ndim != 2:
+        raise ValueError(f"frame image must be 2-D, got shape {image.shape}")
+    head = pb.Frame(
+        version=frame.version,
+        seq=frame.seq,
+        command_seq=frame.command_seq,
+        sim_time_s=frame.sim_time_s,
+        publish_time_ns=frame.publish_time_ns,
+        metric=frame.metric,
+        flags=frame.flags,
+        control=np.asarray(frame.control, dtype=np.float64).tolist(),
+    ).SerializeToString()
+    image_head = pb.Image(
+        width=image.shape[1], height=image.shape[0], pixel_pitch_m=frame.pixel_pitch_m, encoding=IMAGE_ENCODING
+    ).SerializeToString()
+    pixels = memoryview(image).cast("B")
+    data_field_head = _TAG_15_LEN + _varint(pixels.nbytes)
+    image_len = len(image_head) + len(data_field_head) + pixels.nbytes
+    return b"".join((head, _TAG_15_LEN, _varint(image_len), image_head, data_field_head, pixels))
+
+
+def decode_frame(
+    data: bytes, *, channels: int | None = None, image_shape: tuple[int, int] | None = None
+) -> Frame:
+    """Parse and validate a frame; ``channels`` (K) and ``image_shape`` (height, width) when known.
+
+    The returned image is a read-only float32 view of the payload (no extra copy).
+    """
+    msg = _parse(pb.Frame(), data, "Frame")
+    if msg.seq == 0:
+        raise InvalidField("Frame", "seq must be >= 1")
+    if not msg.HasField("image"):
+        raise ImageShapeMismatch("Frame", "no image in frame (payload truncated?)")
+    img = msg.image
+    if img.encoding != IMAGE_ENCODING:
+        raise ImageShapeMismatch("Frame", f"image encoding {img.encoding!r}, expected {IMAGE_ENCODING!r}")
+    if image_shape is not None and (img.height, img.width) != tuple(image_shape):
+        raise ImageShapeMismatch(
+            "Frame", f"image is {img.height}x{img.width}, the rig publishes {image_shape[0]}x{image_shape[1]}"
+        )
+    pixels = img.data
+    if len(pixels) != img.width * img.height * _PIXEL.itemsize or img.width == 0 or img.height == 0:
+        raise ImageShapeMismatch(
+            "Frame", f"image {img.height}x{img.width} needs {img.width * img.height * 4} bytes, got {len(pixels)}"
+        )
+    if not math.isfinite(msg.metric):
+        raise NonFiniteValue("Frame", f"metric {msg.metric!r} is not finite")
+    if msg.flags & ~KNOWN_FRAME_FLAGS:
+        raise InvalidField("Frame", f"unknown flag bits set: {msg.flags:#x}")
+    control = _control_vector(msg.control, "Frame", channels)
+    image = np.frombuffer(pixels, dtype=_PIXEL).reshape(img.height, img.width)
+    return Frame(
+        seq=msg.seq,
+        command_seq=msg.command_seq,
+        sim_time_s=msg.sim_time_s,
+        metric=msg.metric,
+        image=image,
+        control=control,
+        pixel_pitch_m=img.pixel_pitch_m,
+        publish_time_ns=msg.publish_time_ns,
+        flags=msg.flags,
+        version=msg.version,
+    )
+
+
+# --- RigDescription ----------------------------------------------------------
+
+
+def encode_rig_description(desc: RigDescription) -> bytes:
+    """Serialize a :class:`RigDescription`."""
+    g = desc.geometry
+    return pb.RigDescription(
+        version=desc.version,
+        rig=desc.rig,
+        scenario=desc.scenario,
+        channels=[
+            pb.ChannelSpec(name=c.name, unit=c.unit, min=c.min, max=c.max, safe=c.safe, max_slew=c.max_slew)
+            for c in desc.channels
+        ],
+        image=pb.ImageSpec(
+            width=desc.image.width,
+            height=desc.image.height,
+            pixel_pitch_m=desc.image.pixel_pitch_m,
+            origin_x_m=desc.image.origin_x_m,
+            origin_y_m=desc.image.origin_y_m,
+            encoding=desc.image.encoding,
+        ),
+        time_step_s=desc.time_step_s,
+        timing_mode=_TIMING_TO_WIRE[TimingMode(desc.timing_mode)],
+        frame_period_s=desc.frame_period_s,
+        geometry=pb.Geometry(
+            subaperture_x_m=list(g.subaperture_x_m),
+            subaperture_y_m=list(g.subaperture_y_m),
+            subaperture_diameter_m=g.subaperture_diameter_m,
+            beamlet_radius_m=g.beamlet_radius_m,
+            wavelength_m=g.wavelength_m,
+            distance_m=g.distance_m,
+            controls_per_subaperture=g.controls_per_subaperture,
+            aperture_diameter_m=g.aperture_diameter_m,
+        ),
+        metric=desc.metric,
+        config_json=desc.config_json,
+        software=desc.software,
+        state=desc.state,
+        seed=desc.seed,
+    ).SerializeToString()
+
+
+def decode_rig_description(data: bytes) -> RigDescription:
+    """Parse and validate a rig description (at least one channel, a sane image, finite limits)."""
+    msg = _parse(pb.RigDescription(), data, "RigDescription")
+    if len(msg.channels) == 0:
+        raise InvalidField("RigDescription", "no channels")
+    channels = []
+    for i, c in enumerate(msg.channels):
+        if not (math.isfinite(c.min) and math.isfinite(c.max) and c.min <= c.max):
+            raise InvalidField("RigDescription", f"channel {i} ({c.name!r}) has invalid limits [{c.min}, {c.max}]")
+        if not (c.min <= c.safe <= c.max):
+            raise InvalidField("RigDescription", f"channel {i} ({c.name!r}) safe value {c.safe} outside its limits")
+        channels.append(ChannelSpec(c.name, c.unit, c.min, c.max, c.safe, c.max_slew))
+    im = msg.image
+    if im.width == 0 or im.height == 0:
+        raise ImageShapeMismatch("RigDescription", f"image shape {im.height}x{im.width}")
+    if im.encoding != IMAGE_ENCODING:
+        raise ImageShapeMismatch("RigDescription", f"image encoding {im.encoding!r}, expected {IMAGE_ENCODING!r}")
+    if msg.timing_mode not in _TIMING_FROM_WIRE:
+        raise InvalidField("RigDescription", f"unknown timing mode {msg.timing_mode}")
+    g = msg.geometry
+    if len(g.subaperture_x_m) != len(g.subaperture_y_m):
+        raise InvalidField("RigDescription", "subaperture x and y centre lists differ in length")
+    return RigDescription(
+        rig=msg.rig,
+        scenario=msg.scenario,
+        channels=tuple(channels),
+        image=ImageSpec(im.width, im.height, im.pixel_pitch_m, im.origin_x_m, im.origin_y_m, im.encoding),
+        time_step_s=msg.time_step_s,
+        timing_mode=_TIMING_FROM_WIRE[msg.timing_mode],
+        frame_period_s=msg.frame_period_s,
+        geometry=Geometry(
+            subaperture_x_m=tuple(g.subaperture_x_m),
+            subaperture_y_m=tuple(g.subaperture_y_m),
+            subaperture_diameter_m=g.subaperture_diameter_m,
+            beamlet_radius_m=g.beamlet_radius_m,
+            wavelength_m=g.wavelength_m,
+            distance_m=g.distance_m,
+            controls_per_subaperture=g.controls_per_subaperture,
+            aperture_diameter_m=g.aperture_diameter_m,
+        ),
+        metric=msg.metric,
+        config_json=msg.config_json,
+        software=msg.software,
+        state=msg.state,
+        seed=msg.seed,
+        version=msg.version,
+    )
+
+
+# --- Status ------------------------------------------------------------------
+
+
+def encode_status(status: Status) -> bytes:
+    """Serialize a :class:`Status`."""
+    return pb.Status(
+        version=status.version,
+        node=status.node,
+        role=status.role,
+        publish_time_ns=status.publish_time_ns,
+        state=status.state,
+        counters={k: int(v) for k, v in status.counters.items()},
+        gauges={k: float(v) for k, v in status.gauges.items()},
+        errors=list(status.errors),
+        seq=status.seq,
+    ).SerializeToString()
+
+
+def decode_status(data: bytes) -> Status:
+    """Parse a status message."""
+    msg = _parse(pb.Status(), data, "Status")
+    if not msg.node:
+        raise InvalidField("Status", "no node name")
+    return Status(
+        node=msg.node,
+        role=msg.role,
+        state=msg.state,
+        publish_time_ns=msg.publish_time_ns,
+        counters=dict(msg.counters),
+        gauges=dict(msg.gauges),
+        errors=tuple(msg.errors),
+        seq=msg.seq,
+        version=msg.version,
+    )

@@ -1,0 +1,204 @@
+"""What every powerbeam process does on the network besides its own job.
+
+A :class:`Node` owns the Zenoh session, declares the node's liveliness token
+(``powerbeam/<rig>/alive/<node>``), publishes its status periodically
+(``powerbeam/<rig>/status/<node>``), turns SIGINT/SIGTERM into a clean stop, and
+can wake its own blocked receive loop with a session-local sample. Services
+(plant, controller, recorder) are thin shells built on it.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from protocol import keys
+from protocol.codec import encode_status
+from protocol.messages import Status
+from protocol.session import STATUS_QOS, TransportConfig
+
+
+class NodeError(RuntimeError):
+    """A node could not do its job (peer missing, timeout); the message says what and why."""
+
+
+class Node:
+    """Session, presence, status and stop handling of one process."""
+
+    def __init__(
+        self, rig: str, name: str, role: str, transport: TransportConfig, status_period_s: float = 1.0
+    ) -> None:
+        self.rig_name = keys.check_name("rig", rig)
+        self.name = keys.check_name("node", name)
+        self.role = role
+        self.transport = transport
+        self.status_period_s = status_period_s
+        self.stop_event = threading.Event()
+        self.state = "starting"
+        self.errors: list[str] = []
+        # Local wake-up samples carry this token so they are never mistaken for remote data.
+        self.wake_token = b"powerbeam-wake:" + os.urandom(16)
+        self.session: zenoh.Session | None = None
+        self._token = None
+        self._status_pub = None
+        self._status_thread: threading.Thread | None = None
+        self._status_seq = 0
+        self._wake_keys: list[str] = []
+        self.parent_pid: int | None = None
+        """If set, the node stops when this process (its launcher) goes away."""
+
+    # --- lifecycle -----------------------------------------------------------------
+
+    def open(self) -> zenoh.Session:
+        self.session = self.transport.open()
+        self._status_pub = self.session.declare_publisher(keys.status(self.rig_name, self.name), **STATUS_QOS)
+        return self.session
+
+    def announce(self) -> None:
+        """Declare the liveliness token and start the status thread (call when ready to serve)."""
+        assert self.session is not None
+        self._token = self.session.liveliness().declare_token(keys.alive(self.rig_name, self.name))
+        self._status_thread = threading.Thread(target=self._status_loop, name=f"{self.name}-status", daemon=True)
+        self._status_thread.start()
+
+    def close(self) -> None:
+        self.stop_event.set()
+        if self._status_thread is not None:
+            self._status_thread.join(timeout=2 * self.status_period_s + 1)
+        if self.session is not None:
+            try:
+                self.publish_status()
+            except Exception:
+                pass
+            if self._token is not None:
+                self._token.undeclare()
+            self.session.close()
+            self.session = None
+
+    def install_signal_handlers(self) -> None:
+        """SIGINT/SIGTERM request a clean stop (only from the main thread)."""
+
+        def handler(signum, _frame):
+            self.request_stop()
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+    def run_until_stopped(self, fn: Callable[[], object]) -> object:
+        """Run ``fn`` in a worker thread while the main thread stays free for signals.
+
+        Receive loops block inside Zenoh (outside the interpreter), where Python
+        cannot run a signal handler; so the main thread waits here instead, turns
+        SIGINT/SIGTERM or the death of the launcher into :meth:`request_stop`, and
+        re-raises whatever the worker raised.
+        """
+        outcome: dict[str, object] = {}
+        done = threading.Event()
+
+        def work() -> None:
+            try:
+                outcome["value"] = fn()
+            except BaseException as exc:  # re-raised in the main thread
+                outcome["error"] = exc
+            finally:
+                done.set()
+
+        worker = threading.Thread(target=work, name=f"{self.name}-loop")
+        worker.start()
+        while not done.wait(0.1):
+            if self.parent_pid is not None and os.getppid() != self.parent_pid and not self.stop_event.is_set():
+                self.request_stop()
+        worker.join()
+        if "error" in outcome:
+            raise outcome["error"]  # type: ignore[misc]
+        return outcome.get("value")
+
+    def request_stop(self) -> None:
+        self.stop_event.set()
+        for key in self._wake_keys:
+            self.wake(key)
+
+    def wake_on_stop(self, key: str) -> None:
+        """Register a key whose local receive loop must be woken when a stop is requested."""
+        self._wake_keys.append(key)
+
+    def wake(self, key: str) -> None:
+        """Deliver the wake token to this session's own subscribers of ``key`` only."""
+        if self.session is not None:
+            try:
+                self.session.put(key, self.wake_token, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+            except Exception:
+                pass
+
+    # --- status ----------------------------------------------------------------------
+
+    def status_snapshot(self) -> tuple[dict[str, int], dict[str, float]]:
+        """Counters and gauges for the status message; services override this."""
+        return {}, {}
+
+    def publish_status(self) -> None:
+        if self._status_pub is None:
+            return
+        counters, gauges = self.status_snapshot()
+        self._status_seq += 1
+        status = Status(
+            node=self.name,
+            role=self.role,
+            state=self.state,
+            publish_time_ns=time.time_ns(),
+            counters=counters,
+            gauges=gauges,
+            errors=tuple(self.errors[-5:]),
+            seq=self._status_seq,
+        )
+        self._status_pub.put(encode_status(status))
+
+    def _status_loop(self) -> None:
+        while not self.stop_event.wait(self.status_period_s):
+            try:
+                self.publish_status()
+            except Exception as exc:  # the session may be closing under us
+                if not self.stop_event.is_set():
+                    self.errors.append(f"status: {exc}")
+
+    # --- presence ------------------------------------------------------------------
+
+    def wait_for_nodes(self, names: list[str], timeout_s: float, on_tick: Callable[[], None] | None = None) -> None:
+        """Block until every named node of this rig has a liveliness token, or raise :class:`NodeError`."""
+        assert self.session is not None
+        seen: set[str] = set()
+        lock = threading.Condition()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            with lock:
+                node = keys.node_of(str(sample.key_expr))
+                if sample.kind == zenoh.SampleKind.PUT:
+                    seen.add(node)
+                else:
+                    seen.discard(node)
+                lock.notify_all()
+
+        sub = self.session.liveliness().declare_subscriber(keys.alive(self.rig_name), on_sample, history=True)
+        deadline = time.monotonic() + timeout_s
+        try:
+            with lock:
+                while not set(names) <= seen:
+                    left = deadline - time.monotonic()
+                    if left <= 0 or self.stop_event.is_set():
+                        missing = ", ".join(sorted(set(names) - seen))
+                        if self.stop_event.is_set():
+                            raise NodeError("stopped while waiting for nodes")
+                        raise NodeError(
+                            f"node(s) {missing} of rig {self.rig_name!r} not found within {timeout_s:g} s "
+                            f"(endpoints: {', '.join(self.transport.connect) or 'none'})"
+                        )
+                    lock.wait(min(left, 0.1))
+                    if on_tick:
+                        on_tick()
+        finally:
+            sub.undeclare()

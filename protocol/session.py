@@ -1,0 +1,105 @@
+"""Zenoh session configuration and the QoS of each key (docs/protocol.md, "QoS").
+
+The embedded default is hermetic: peer mode, multicast scouting off, and only
+the endpoints given explicitly. The same services run across machines by
+passing ``connect``/``listen`` endpoints or a Zenoh config file.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+MODES = ("peer", "client", "router")
+
+
+class TransportConfigError(ValueError):
+    """A transport setting that Zenoh cannot use (bad endpoint, missing file, bad mode)."""
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    """Where a node listens and whom it connects to."""
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    config_file: str | None = None
+    multicast_scouting: bool = False
+    extra: dict = field(default_factory=dict)
+    """Further ``insert_json5`` settings, path -> JSON value (e.g. TLS or access control)."""
+
+    def to_zenoh(self) -> zenoh.Config:
+        """Build the Zenoh config; raise :class:`TransportConfigError` with a clear message if invalid."""
+        if self.mode not in MODES:
+            raise TransportConfigError(f"unknown Zenoh mode {self.mode!r}; choose one of {', '.join(MODES)}")
+        try:
+            if self.config_file:
+                path = Path(self.config_file)
+                if not path.is_file():
+                    raise TransportConfigError(f"Zenoh config file not found: {path}")
+                conf = zenoh.Config.from_file(str(path))
+            else:
+                conf = zenoh.Config()
+            conf.insert_json5("mode", json.dumps(self.mode))
+            if not self.config_file or not self.multicast_scouting:
+                conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+            if self.listen:
+                conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+            if self.connect:
+                conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+                # Fast reconnection: a restarted peer is found again within ~0.1-1 s.
+                conf.insert_json5(
+                    "connect/retry",
+                    json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}),
+                )
+            for key, value in self.extra.items():
+                conf.insert_json5(key, json.dumps(value))
+        except TransportConfigError:
+            raise
+        except Exception as exc:  # zenoh raises ZError/ValueError with its own text
+            raise TransportConfigError(f"invalid Zenoh configuration: {exc}") from None
+        return conf
+
+    def open(self) -> zenoh.Session:
+        """Open a session; raise :class:`TransportConfigError` if Zenoh refuses (e.g. port in use)."""
+        conf = self.to_zenoh()
+        try:
+            return zenoh.open(conf)
+        except Exception as exc:
+            where = ", ".join(self.listen) or "no listen endpoint"
+            raise TransportConfigError(f"cannot open Zenoh session ({where}): {exc}") from None
+
+
+def loopback(port: int) -> str:
+    """The TCP loopback endpoint of a port."""
+    return f"tcp/127.0.0.1:{port}"
+
+
+# --- QoS per key: one place, so plant, controller, recorder and docs agree ----------
+
+FRAME_QOS = dict(
+    encoding=zenoh.Encoding.APPLICATION_PROTOBUF.with_schema("powerbeam.v1.Frame"),
+    congestion_control=zenoh.CongestionControl.BLOCK,
+    priority=zenoh.Priority.DATA_HIGH,
+    express=True,
+    reliability=zenoh.Reliability.RELIABLE,
+)
+COMMAND_QOS = dict(
+    encoding=zenoh.Encoding.APPLICATION_PROTOBUF.with_schema("powerbeam.v1.Command"),
+    congestion_control=zenoh.CongestionControl.BLOCK,
+    priority=zenoh.Priority.REAL_TIME,
+    express=True,
+    reliability=zenoh.Reliability.RELIABLE,
+)
+STATUS_QOS = dict(
+    encoding=zenoh.Encoding.APPLICATION_PROTOBUF.with_schema("powerbeam.v1.Status"),
+    congestion_control=zenoh.CongestionControl.DROP,
+    priority=zenoh.Priority.DATA_LOW,
+    express=False,
+    reliability=zenoh.Reliability.RELIABLE,
+)
+INFO_ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema("powerbeam.v1.RigDescription")

@@ -1,0 +1,75 @@
+"""Test helpers: start services as child processes on loopback, and tap a rig's traffic."""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+
+import psutil
+import zenoh
+
+from controller.launcher import Child
+from protocol import keys
+from protocol.session import TransportConfig, loopback
+
+ENTRY = [sys.executable, "-m", "controller.cli"]
+
+
+def service(name: str, tmp: Path, *args: str) -> Child:
+    """A child process running ``powerbeam <args>`` with its output in tmp/<name>.log."""
+    child = Child(name, ENTRY + list(args), tmp / f"{name}.log")
+    child.start()
+    return child
+
+
+class Tap:
+    """A test's own Zenoh session that records every frame and command of a rig.
+
+    It declares the liveliness token ``alive/tap`` so a controller started with
+    ``--wait-for tap`` does not begin before the tap listens.
+    """
+
+    def __init__(self, rig: str, connect: list[int], listen: int | None = None) -> None:
+        transport = TransportConfig(
+            listen=(loopback(listen),) if listen else (), connect=tuple(loopback(p) for p in connect)
+        )
+        self.session = transport.open()
+        self.frames: list[bytes] = []
+        self.commands: list[bytes] = []
+        self._lock = threading.Lock()
+        self._subs = [
+            self.session.declare_subscriber(keys.frame(rig), lambda s: self._add(self.frames, s)),
+            self.session.declare_subscriber(keys.command(rig), lambda s: self._add(self.commands, s)),
+        ]
+        self.token = self.session.liveliness().declare_token(keys.alive(rig, "tap"))
+
+    def _add(self, store: list[bytes], sample: zenoh.Sample) -> None:
+        with self._lock:
+            store.append(sample.payload.to_bytes())
+
+    def wait_frames(self, n: int, timeout_s: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while len(self.frames) < n and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    def close(self) -> None:
+        self.token.undeclare()
+        for s in self._subs:
+            s.undeclare()
+        self.session.close()
+
+
+def wait_exit(child: Child, timeout_s: float = 60.0) -> int:
+    deadline = time.monotonic() + timeout_s
+    while child.poll() is None:
+        if time.monotonic() > deadline:
+            child.stop()
+            raise AssertionError(f"{child.name} did not exit within {timeout_s} s:\n{child.log_path.read_text()}")
+        time.sleep(0.02)
+    return child.poll()
+
+
+def descendants() -> list[psutil.Process]:
+    return psutil.Process().children(recursive=True)

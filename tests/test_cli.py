@@ -1,0 +1,103 @@
+"""The powerbeam console command: help, run summary, user errors, failures, clean shutdown."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import psutil
+import pytest
+
+from controller.launcher import LaunchError, RunSpec, launch
+from tests.helpers import descendants
+
+POWERBEAM = [sys.executable, "-m", "controller.cli"]
+
+
+def powerbeam(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(POWERBEAM + list(args), capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("sub", [[], ["run"], ["plant"], ["controller"]])
+def test_help(sub: list[str]) -> None:
+    out = powerbeam(*sub, "--help")
+    assert out.returncode == 0 and "Usage:" in out.stdout
+
+
+def test_run_json_summary() -> None:
+    out = powerbeam("run", "--iterations", "400", "--seed", "2", "--json")
+    assert out.returncode == 0, out.stderr
+    s = json.loads(out.stdout)
+    for key in ("iterations", "mean_metric", "final_metric", "iterations_per_s", "rtt_p50_us", "rtt_p99_us",
+                "overruns", "phases"):
+        assert key in s, key
+    assert s["iterations"] == 400
+    (phase,) = s["phases"]
+    assert phase["name"] == "run" and phase["iterations"] == 400
+    assert phase["mean_metric"] == pytest.approx(s["mean_metric"], rel=1e-12)
+    assert s["rtt_p50_us"] > 0 and s["iterations_per_s"] > 0
+
+
+def test_run_human_summary_and_none_controller() -> None:
+    out = powerbeam("run", "--iterations", "100", "--controller", "none")
+    assert out.returncode == 0, out.stderr
+    assert "controller none" in out.stdout and "mean 0.422" in out.stdout
+
+
+@pytest.mark.parametrize(
+    "args, text",
+    [
+        (["run", "--set", "plant.beta1=-1"], "beta1"),
+        (["run", "--set", "controller.a_gamma=x"], "a_gamma"),
+        (["run", "--set", "nonsense"], "must start with plant."),
+        (["run", "--scenario", "moon"], "moon"),
+        (["run", "--iterations", "0"], "iterations"),
+        (["plant", "--set", "grid=3"], "grid"),
+        (["plant", "--listen", "bogus/endpoint"], "endpoint"),
+        (["controller", "--connect", "tcp/127.0.0.1:1", "--wait-timeout", "0.5"], "not found within"),
+    ],
+)
+def test_user_errors_are_one_line(args: list[str], text: str) -> None:
+    out = powerbeam(*args, timeout=60)
+    assert out.returncode != 0
+    assert "Traceback" not in out.stderr
+    assert text in out.stderr
+    assert len([ln for ln in out.stderr.splitlines() if ln.strip().startswith(("powerbeam:", "Error:"))]) == 1
+
+
+def test_failed_child_is_named_and_others_stopped() -> None:
+    def kill_plant_soon(children):
+        plant = children[0]
+
+        def later():
+            time.sleep(2.0)
+            plant.process.kill()
+
+        import threading
+
+        threading.Thread(target=later, daemon=True).start()
+
+    with pytest.raises(LaunchError, match="plant exited early"):
+        launch(RunSpec(iterations=10_000_000, timeout_s=60), on_start=kill_plant_soon)
+    assert not descendants()
+
+
+def test_ctrl_c_stops_everything() -> None:
+    proc = subprocess.Popen(POWERBEAM + ["run", "--iterations", "100000000"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    parent = psutil.Process(proc.pid)
+    deadline = time.monotonic() + 30
+    while len(parent.children()) < 2 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    kids = parent.children(recursive=True)
+    assert len(kids) >= 2
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    gone, alive = psutil.wait_procs(kids, timeout=10)
+    assert not alive

@@ -1,0 +1,96 @@
+"""Tracking rig (paper section 3.1): image (I), metric (M), trajectories, lifecycle."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from plant.rig import RigError, RigState
+from plant.scenarios import ScenarioError, make_rig
+from plant.tracking import TrackingConfig, TrackingRig
+from protocol.messages import CommandKind
+
+
+def test_metric_matches_closed_form() -> None:
+    rig = TrackingRig()
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        u, t = rng.uniform(-2, 2, 2), rng.uniform(0, 300)
+        assert rig.measure(u, t)[0] == pytest.approx(rig.analytic_metric(u, t), abs=1e-9)
+
+
+def test_centred_spot_has_unit_metric_and_none_gives_042() -> None:
+    rig = TrackingRig()
+    t = 37.0
+    x, y = rig.trajectory.position(t)
+    assert rig.measure(np.array([x, y]), t)[0] == pytest.approx(1.0, abs=1e-9)
+    assert rig.measure(np.zeros(2), t)[0] == pytest.approx(np.exp(-1 / 1.16), abs=1e-9)  # 0.422
+
+
+def test_image_is_the_gaussian_spot_of_equation_I() -> None:
+    rig = TrackingRig()
+    u = np.array([0.3, -0.2])
+    _, image = rig.measure(u, 0.0)
+    assert image.dtype == np.float32 and image.shape == (256, 256)
+    x_t, y_t = rig.trajectory.position(0.0)
+    xx, yy = np.meshgrid(rig.axis, rig.axis)  # rows are y
+    expected = np.exp(-((xx - x_t + u[0]) ** 2 + (yy - y_t + u[1]) ** 2) / 0.4**2)
+    assert np.max(np.abs(image - expected)) < 1e-6
+    row, col = np.unravel_index(np.argmax(image), image.shape)
+    assert abs(rig.axis[col] - (x_t - u[0])) < rig.pixel_pitch and abs(rig.axis[row] - (y_t - u[1])) < rig.pixel_pitch
+
+
+def test_circle_makes_one_revolution_per_period() -> None:
+    rig = TrackingRig()
+    assert rig.trajectory.position(0.0) == pytest.approx((0.0, 1.0))
+    assert rig.trajectory.position(75.0) == pytest.approx((1.0, 0.0), abs=1e-12)
+    assert rig.trajectory.position(300.0) == pytest.approx((0.0, 1.0), abs=1e-12)
+
+
+def test_gaussian_trajectory_is_seeded_and_order_independent() -> None:
+    a = TrackingRig(TrackingConfig(trajectory="gauss", seed=5))
+    b = TrackingRig(TrackingConfig(trajectory="gauss", seed=5))
+    c = TrackingRig(TrackingConfig(trajectory="gauss", seed=6))
+    times = [0.0, 0.05, 3.0, 1000.0]
+    pa = [a.trajectory.position(t) for t in times]
+    pb = [b.trajectory.position(t) for t in times[::-1]][::-1]
+    assert pa == pb
+    assert pa != [c.trajectory.position(t) for t in times]
+    samples = np.array([a.trajectory.position(t) for t in np.arange(0, 30000, 5.0)])
+    assert np.std(samples, axis=0) == pytest.approx([1.0, 1.0], rel=0.15)  # stationary sigma
+
+
+def test_lockstep_time_rule() -> None:
+    """APPLY n is measured at n*dt; MEASURE half a step after the last APPLY."""
+    rig = TrackingRig()
+    with rig:
+        times = []
+        for kind in [CommandKind.APPLY, CommandKind.MEASURE, CommandKind.APPLY, CommandKind.MEASURE,
+                     CommandKind.MEASURE, CommandKind.APPLY]:
+            rig.apply_command(np.zeros(2), kind)
+            times.append(rig.read().sim_time_s)
+    assert times == pytest.approx([0.0, 0.05, 0.1, 0.15, 0.15, 0.2])
+
+
+def test_lifecycle_is_enforced() -> None:
+    rig = TrackingRig()
+    with pytest.raises(RigError, match="needs state active"):
+        rig.read()
+    rig.configure()
+    rig.activate()
+    assert rig.state is RigState.ACTIVE
+    rig.shutdown()
+    assert rig.state is RigState.FINALIZED
+    with pytest.raises(RigError):
+        rig.apply_command(np.zeros(2))
+
+
+def test_bad_settings_give_scenario_errors() -> None:
+    with pytest.raises(ScenarioError, match="beta1"):
+        make_rig("tracking", overrides={"beta1": -1})
+    with pytest.raises(ScenarioError, match="unknown scenario"):
+        make_rig("nope")
+    with pytest.raises(ScenarioError, match="not sampled"):
+        make_rig("tracking", overrides={"beta1": 0.01})
+    with pytest.raises(ScenarioError, match="bogus"):
+        make_rig("tracking", overrides={"bogus": 1})
