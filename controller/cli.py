@@ -22,9 +22,11 @@ from plant.scenarios import SCENARIOS, ScenarioError, make_rig, parse_overrides
 from protocol.errors import ProtocolError
 from protocol.node import NodeError
 from protocol.session import TransportConfigError
+from recorder.cli import record_command, recover_command, replay_command, report_command
+from recorder.reading import RecordingError
 
 USER_ERRORS = (ScenarioError, ControllerConfigError, TransportConfigError, NodeError, LaunchError, RigError,
-               ProtocolError)
+               ProtocolError, RecordingError)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -39,6 +41,8 @@ def cli() -> None:
 
 
 cli.add_command(plant_command)
+for command in (record_command, replay_command, report_command, recover_command):
+    cli.add_command(command)
 
 
 @cli.command("controller")
@@ -95,9 +99,11 @@ def controller_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pi
               help="Zenoh config file passed to every process")
 @click.option("--timeout", type=click.FloatRange(min=1), default=600.0, show_default=True,
               help="give up after this many seconds")
+@click.option("--out", "-o", default="run.mcap", show_default=True, help="MCAP recording of the run")
+@click.option("--no-record", is_flag=True, help="do not start the recorder")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
 def run_command(scenario, preset, name, iterations, seed, mode, frame_rate, budget_us, rig, settings, zenoh_config,
-                timeout, as_json):
+                timeout, out, no_record, as_json):
     """Run plant and controller as separate processes over Zenoh on loopback, then print a summary."""
     plant_settings, controller_settings = [], []
     for item in settings:
@@ -114,7 +120,8 @@ def run_command(scenario, preset, name, iterations, seed, mode, frame_rate, budg
     build_controller(name, rig_preview.describe(), parse_overrides(controller_settings), seed)
     spec = RunSpec(scenario=scenario, preset=preset, controller=name, iterations=iterations, seed=seed, mode=mode,
                    frame_rate_hz=frame_rate, budget_us=budget_us, rig=rig, plant_settings=plant_settings,
-                   controller_settings=controller_settings, zenoh_config=zenoh_config, timeout_s=timeout)
+                   controller_settings=controller_settings, zenoh_config=zenoh_config, timeout_s=timeout,
+                   record=not no_record, out=out)
     summary = launch(spec)
     click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
 
@@ -146,6 +153,14 @@ def format_summary(s: dict) -> str:
     extra = {k: s[k] for k in ("stale_frames", "protocol_errors", "resends") if s.get(k)}
     if extra:
         lines.append("  anomalies    " + ", ".join(f"{k} {v}" for k, v in extra.items()))
+    rec = s.get("recording")
+    if rec:
+        counts = ", ".join(f"{t.rsplit('/', 1)[-1] if '/status/' not in t else t.split('/', 2)[-1]} {c['messages']}"
+                           for t, c in sorted(rec["channels"].items()))
+        lines.append(f"  recording    {', '.join(rec['files'])}: {rec['messages']} messages ({counts})")
+        if rec["dropped"]:
+            lines.append(f"  WARNING      recorder dropped {rec['dropped']} messages: " + ", ".join(
+                f"{t} {c['dropped']}" for t, c in rec["channels"].items() if c["dropped"]))
     return "\n".join(lines)
 
 

@@ -86,7 +86,14 @@ class RunSpec:
     controller_settings: list[str] = field(default_factory=list)
     zenoh_config: str | None = None
     timeout_s: float = 600.0
+    record: bool = True
+    out: str = "run.mcap"
+    compression: str = "zstd"
     extra_controller_args: list[str] = field(default_factory=list)
+
+    def run_config(self) -> dict:
+        """What is stored in the recording's run_config metadata."""
+        return {k: v for k, v in self.__dict__.items() if k not in ("extra_controller_args", "timeout_s")}
 
 
 def _entry() -> list[str]:
@@ -100,9 +107,9 @@ def launch(spec: RunSpec, *, workdir: str | None = None, on_start=None) -> dict:
     """
     tmp = Path(workdir or tempfile.mkdtemp(prefix="powerbeam-run-"))
     tmp.mkdir(parents=True, exist_ok=True)
-    plant_port, controller_port = free_port(), free_port()
-    plant_ep, controller_ep = f"tcp/127.0.0.1:{plant_port}", f"tcp/127.0.0.1:{controller_port}"
+    plant_ep, controller_ep, recorder_ep = (f"tcp/127.0.0.1:{free_port()}" for _ in range(3))
     summary_path = tmp / "summary.json"
+    recording_path = tmp / "recording.json"
     common = ["--rig", spec.rig, "--parent-pid", str(os.getpid())]
     if spec.zenoh_config:
         common += ["--zenoh-config", spec.zenoh_config]
@@ -121,9 +128,17 @@ def launch(spec: RunSpec, *, workdir: str | None = None, on_start=None) -> dict:
         controller_argv += ["--set", s]
     controller_argv += spec.extra_controller_args
 
-    children = [Child("plant", plant_argv, tmp / "plant.log"), Child("controller", controller_argv,
-                                                                      tmp / "controller.log")]
-    controller = children[1]
+    children = [Child("plant", plant_argv, tmp / "plant.log")]
+    if spec.record:
+        recorder_argv = _entry() + ["record", *common, "--listen", recorder_ep, "--connect", plant_ep,
+                                    "--connect", controller_ep, "--expect", "plant", "--expect", "controller",
+                                    "--out", spec.out, "--compression",
+                                    spec.compression, "--summary", str(recording_path),
+                                    "--run-config", json.dumps(spec.run_config())]
+        children.append(Child("recorder", recorder_argv, tmp / "recorder.log"))
+        controller_argv += ["--wait-for", "recorder"]
+    controller = Child("controller", controller_argv, tmp / "controller.log")
+    children.append(controller)
     try:
         for child in children:
             child.start()
@@ -145,9 +160,14 @@ def launch(spec: RunSpec, *, workdir: str | None = None, on_start=None) -> dict:
                 raise LaunchError(f"run did not finish within {spec.timeout_s:g} s (see logs in {tmp})")
             time.sleep(0.05)
     finally:
-        # Controller first (it may still be publishing), then the plant.
-        for child in children[::-1]:
-            child.stop()
+        # Controller first (it may still be publishing), then the plant, the recorder last (it drains).
+        for child in sorted(children, key=lambda c: ["controller", "plant", "recorder"].index(c.name)):
+            child.stop(timeout_s=10.0 if child.name == "recorder" else 5.0)
     summary = json.loads(summary_path.read_text())
+    if spec.record:
+        recorder = next(c for c in children if c.name == "recorder")
+        if recorder.poll() != 0 or not recording_path.exists():
+            raise LaunchError(f"recorder failed (exit {recorder.poll()}): {recorder.last_words() or 'no output'}")
+        summary["recording"] = json.loads(recording_path.read_text())
     summary["logs"] = str(tmp)
     return summary

@@ -57,7 +57,46 @@ class Node:
     def open(self) -> zenoh.Session:
         self.session = self.transport.open()
         self._status_pub = self.session.declare_publisher(keys.status(self.rig_name, self.name), **STATUS_QOS)
+        # The status key is also a queryable answering the current status: `powerbeam status`
+        # uses it, and a reply proves the link from this node has processed earlier declarations.
+        self._status_queryable = self.session.declare_queryable(
+            keys.status(self.rig_name, self.name), self._answer_status
+        )
         return self.session
+
+    def current_status(self) -> Status:
+        counters, gauges = self.status_snapshot()
+        return Status(node=self.name, role=self.role, state=self.state, publish_time_ns=time.time_ns(),
+                      counters=counters, gauges=gauges, errors=tuple(self.errors[-5:]), seq=self._status_seq)
+
+    def _answer_status(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(keys.status(self.rig_name, self.name), encode_status(self.current_status()),
+                        encoding=STATUS_QOS["encoding"])
+        except Exception as exc:  # a reply to a vanished querier is not our failure
+            self.errors.append(f"status query: {exc}")
+
+    def wait_for_status_replies(self, names: list[str], timeout_s: float) -> None:
+        """Query ``status/*`` until every named node replied, or raise :class:`NodeError`.
+
+        Zenoh processes a link's messages in order, so a node's reply also proves it
+        has registered this session's subscriptions declared before the query: after
+        this, nothing those nodes publish can miss us.
+        """
+        assert self.session is not None
+        replied: set[str] = set()
+        deadline = time.monotonic() + timeout_s
+        while not set(names) <= replied:
+            if self.stop_event.is_set():
+                raise NodeError("stopped while waiting for nodes")
+            if time.monotonic() > deadline:
+                missing = ", ".join(sorted(set(names) - replied))
+                raise NodeError(f"node(s) {missing} of rig {self.rig_name!r} did not answer within {timeout_s:g} s")
+            for reply in self.session.get(keys.status(self.rig_name), timeout=0.5):
+                if reply.ok is not None:
+                    replied.add(keys.node_of(str(reply.ok.key_expr)))
+            if not set(names) <= replied:
+                time.sleep(0.05)
 
     def announce(self) -> None:
         """Declare the liveliness token and start the status thread (call when ready to serve)."""
@@ -77,6 +116,7 @@ class Node:
                 pass
             if self._token is not None:
                 self._token.undeclare()
+            self._status_queryable.undeclare()
             self.session.close()
             self.session = None
 
@@ -144,19 +184,8 @@ class Node:
     def publish_status(self) -> None:
         if self._status_pub is None:
             return
-        counters, gauges = self.status_snapshot()
         self._status_seq += 1
-        status = Status(
-            node=self.name,
-            role=self.role,
-            state=self.state,
-            publish_time_ns=time.time_ns(),
-            counters=counters,
-            gauges=gauges,
-            errors=tuple(self.errors[-5:]),
-            seq=self._status_seq,
-        )
-        self._status_pub.put(encode_status(status))
+        self._status_pub.put(encode_status(self.current_status()))
 
     def _status_loop(self) -> None:
         while not self.stop_event.wait(self.status_period_s):

@@ -1,0 +1,88 @@
+"""How each Zenoh key of a rig becomes an MCAP channel, with its schema embedded.
+
+Protocol messages keep their protobuf bytes unchanged (schema: the FileDescriptorSet
+of ``powerbeam.proto``), so any MCAP reader with a protobuf decoder reads them.
+Liveliness changes become JSON messages; PVA previews are ``foxglove.RawImage``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+from google.protobuf.message import DecodeError
+from mcap_protobuf.schema import build_file_descriptor_set
+
+from protocol import powerbeam_pb2 as pb
+
+PROTOBUF = "protobuf"
+
+
+@dataclass(frozen=True)
+class ChannelKind:
+    """Message type recorded on a channel: schema name/encoding/data and the message encoding."""
+
+    name: str
+    message_encoding: str
+    schema_encoding: str
+    schema_data: bytes
+    proto: type | None = None
+
+
+def _protobuf(message_class: type) -> ChannelKind:
+    return ChannelKind(
+        message_class.DESCRIPTOR.full_name,
+        PROTOBUF,
+        PROTOBUF,
+        build_file_descriptor_set(message_class).SerializeToString(),
+        message_class,
+    )
+
+
+FRAME = _protobuf(pb.Frame)
+COMMAND = _protobuf(pb.Command)
+STATUS = _protobuf(pb.Status)
+RIG_DESCRIPTION = _protobuf(pb.RigDescription)
+LIVELINESS = ChannelKind(
+    "powerbeam.Liveliness",
+    "json",
+    "jsonschema",
+    json.dumps(
+        {
+            "title": "powerbeam.Liveliness",
+            "description": "A node's liveliness token appeared (alive=true) or disappeared (alive=false)",
+            "type": "object",
+            "properties": {"node": {"type": "string"}, "key": {"type": "string"}, "alive": {"type": "boolean"}},
+            "required": ["node", "key", "alive"],
+        }
+    ).encode(),
+)
+UNKNOWN = ChannelKind("", "application/octet-stream", "", b"")
+
+
+def _raw_image_kind() -> ChannelKind:
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+    return _protobuf(RawImage)
+
+
+RAW_IMAGE = _raw_image_kind()
+
+
+def kind_of(key: str) -> ChannelKind:
+    """The channel kind of a key under ``powerbeam/<rig>/``."""
+    parts = key.split("/")
+    leaf = parts[2] if len(parts) > 2 else ""
+    return {"frame": FRAME, "command": COMMAND, "status": STATUS, "info": RIG_DESCRIPTION}.get(leaf, UNKNOWN)
+
+
+def header_of(kind: ChannelKind, data: bytes) -> tuple[int, int]:
+    """(publish_time_ns, sequence) of a recorded payload; (0, 0) when it has none or does not parse."""
+    if kind.proto is None or kind.proto not in (pb.Frame, pb.Command, pb.Status):
+        return 0, 0
+    msg = kind.proto()
+    try:
+        msg.ParseFromString(data)
+    except (DecodeError, ValueError, RuntimeError):
+        return 0, 0
+    return max(int(msg.publish_time_ns), 0), int(msg.seq) & 0xFFFFFFFF

@@ -1,0 +1,196 @@
+"""``powerbeam replay``: republish a recording onto Zenoh, or re-run a controller open loop on it.
+
+Republishing keeps the original relative timing (log times, scaled by
+``speed``; ``None`` = as fast as possible) and byte-identical payloads, on the
+recorded keys or under a renamed rig. Liveliness and the rig description (a
+queryable's reply) are recorded for the record, not republished.
+
+Open-loop re-evaluation feeds the recorded frames to a controller in process
+and compares the commands it issues with the recorded ones; replaying a
+lockstep run with the controller and seed that made it reproduces its
+commands exactly (the regression tool for controllers).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from controller.core import ControllerCore
+from controller.registry import build_controller
+from protocol import keys
+from protocol.codec import decode_command, decode_frame, decode_rig_description
+from protocol.errors import ProtocolError
+from protocol.node import Node
+from protocol.session import COMMAND_QOS, FRAME_QOS, STATUS_QOS, TransportConfig
+from recorder.reading import RecordingError, RecordingScan
+
+NOT_REPUBLISHED = ("*/alive", "*/info")
+
+
+def rename_rig(topic: str, rig: str | None) -> str:
+    if not rig:
+        return topic
+    parts = topic.split("/", 2)
+    if len(parts) < 3 or parts[0] != keys.ROOT:
+        return topic
+    return f"{keys.ROOT}/{keys.check_name('rig', rig)}/{parts[2]}"
+
+
+def _recorded_rig(scan: RecordingScan) -> str | None:
+    for msg in scan.messages():
+        parts = msg.topic.split("/")
+        if len(parts) > 2 and parts[0] == keys.ROOT:
+            return parts[1]
+    return None
+
+
+def _qos_for(topic: str) -> dict:
+    leaf = topic.split("/")[2] if topic.count("/") >= 2 else ""
+    return {"frame": FRAME_QOS, "command": COMMAND_QOS, "status": STATUS_QOS}.get(leaf, {})
+
+
+def republish(
+    path: str | Path,
+    transport: TransportConfig,
+    *,
+    speed: float | None = 1.0,
+    loop: bool = False,
+    topics: list[str] | None = None,
+    rig: str | None = None,
+    stop: Callable[[], bool] = lambda: False,
+    on_message: Callable[[int], None] | None = None,
+    wait_for: tuple[str, ...] = (),
+    wait_timeout_s: float = 30.0,
+    node_name: str = "replay",
+) -> dict:
+    """Publish the recording's messages with their relative timing; returns counts per topic.
+
+    The replay is a node of the target rig (liveliness ``alive/replay``); with
+    ``wait_for`` it starts only when those nodes are alive, so they miss nothing.
+    """
+    import fnmatch
+
+    if speed is not None and speed <= 0:
+        raise RecordingError(f"speed must be > 0 (or max), got {speed}")
+    scan = RecordingScan(path)  # fail on a bad file before touching the network
+    target_rig = rig or _recorded_rig(scan) or keys.DEFAULT_RIG
+    node = Node(target_rig, node_name, "replay", transport)
+    session = node.open()
+    node.announce()
+    if wait_for:
+        node.wait_for_nodes(list(wait_for), wait_timeout_s)
+    publishers: dict[str, object] = {}
+    counts: dict[str, int] = {}
+    passes = 0
+    try:
+        while True:
+            scan = RecordingScan(path)
+            first_log: int | None = None
+            t0 = time.perf_counter()
+            for msg in scan.messages(topics):
+                if stop():
+                    return {"published": counts, "passes": passes}
+                if any(fnmatch.fnmatchcase(msg.topic, p) for p in NOT_REPUBLISHED):
+                    continue
+                if first_log is None:
+                    first_log = msg.log_time
+                if speed is not None:
+                    due = t0 + (msg.log_time - first_log) / 1e9 / speed
+                    delay = due - time.perf_counter()
+                    if delay > 0:
+                        time.sleep(delay)
+                key = rename_rig(msg.topic, rig)
+                pub = publishers.get(key)
+                if pub is None:
+                    pub = publishers[key] = session.declare_publisher(key, **_qos_for(key))
+                pub.put(msg.data)
+                counts[key] = counts.get(key, 0) + 1
+                if on_message:
+                    on_message(sum(counts.values()))
+            passes += 1
+            if first_log is None:
+                raise RecordingError(f"{path}: no messages to replay ({scan.stop_reason or 'empty recording'})")
+            if not loop:
+                break
+    finally:
+        for pub in publishers.values():
+            pub.undeclare()
+        node.close()
+    return {"published": counts, "passes": passes, "complete": scan.complete, "stop_reason": scan.stop_reason}
+
+
+def reevaluate(path: str | Path, controller: str, *, seed: int | None = None, overrides: dict | None = None) -> dict:
+    """Feed the recorded frames to ``controller`` open loop and compare its commands with the recorded ones.
+
+    Returns the number of commands compared, the maximum absolute difference per
+    channel, mismatched kinds, and whether the commands were reproduced exactly.
+    """
+    scan = RecordingScan(path)
+    run_seed = None
+    description = None
+    core: ControllerCore | None = None
+    waiting: list = []  # frames seen before the rig description (normally none)
+    produced: dict[int, object] = {}
+    recorded: dict[int, object] = {}
+
+    def feed(frame) -> None:
+        if frame.command_seq == core.command_seq:
+            cmd = core.on_frame(frame, clock=lambda: 0)
+            produced[cmd.seq] = cmd
+
+    for msg in scan.messages(["*/info", "*/frame", "*/command"]):
+        leaf = msg.topic.rsplit("/", 1)[-1]
+        try:
+            if leaf == "info" and description is None:
+                description = decode_rig_description(msg.data)
+                if seed is None:
+                    run_seed = int(scan.run_config().get("seed", description.seed))
+                core = ControllerCore(build_controller(controller, description, overrides,
+                                                       seed if seed is not None else run_seed), description)
+                first = core.start(clock=lambda: 0)
+                produced[first.seq] = first
+                for frame in waiting:
+                    feed(frame)
+                waiting.clear()
+            elif leaf == "frame":
+                # Frames only, not images, are kept: the controller consumes each one at once.
+                frame = decode_frame(msg.data)
+                if core is None:
+                    waiting.append(frame)
+                else:
+                    feed(frame)
+            elif leaf == "command":
+                cmd = decode_command(msg.data)
+                recorded[cmd.seq] = cmd
+        except ProtocolError as exc:
+            raise RecordingError(f"{path}: recorded {leaf} does not decode: {exc}") from None
+    if description is None:
+        raise RecordingError(f"{path}: no rig description in the recording (powerbeam/<rig>/info)")
+    if not recorded:
+        raise RecordingError(f"{path}: no commands recorded")
+    seed = seed if seed is not None else run_seed
+    k = description.num_channels
+    max_diff = np.zeros(k)
+    compared = kinds = 0
+    for cmd in produced.values():
+        ref = recorded.get(cmd.seq)
+        if ref is None:
+            continue
+        compared += 1
+        np.maximum(max_diff, np.abs(cmd.control - ref.control), out=max_diff)
+        kinds += cmd.kind != ref.kind
+    return {
+        "controller": controller,
+        "seed": seed,
+        "commands_recorded": len(recorded),
+        "commands_compared": compared,
+        "kind_mismatches": kinds,
+        "max_abs_diff": max_diff.tolist(),
+        "max_abs_diff_all": float(max_diff.max()) if k else 0.0,
+        "exact": bool(compared > 0 and kinds == 0 and not max_diff.any()),
+        "channels": [c.name for c in description.channels],
+    }
