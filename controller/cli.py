@@ -13,6 +13,7 @@ import sys
 
 import click
 
+from controller.bench_cli import bench_group
 from controller.launcher import LaunchError, RunSpec, launch
 from controller.registry import CONTROLLERS, ControllerConfigError, build_controller
 from controller.service import ControllerService, ControllerServiceConfig
@@ -41,7 +42,7 @@ def cli() -> None:
 
 
 cli.add_command(plant_command)
-for command in (record_command, replay_command, report_command, recover_command):
+for command in (record_command, replay_command, report_command, recover_command, bench_group):
     cli.add_command(command)
 
 
@@ -62,14 +63,21 @@ for command in (record_command, replay_command, report_command, recover_command)
               help="write the run summary as JSON to this file")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
 @click.option("--quiet", is_flag=True, help="print nothing (use with --summary)")
+@click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="stop after this many seconds of loop")
+@click.option("--warmup", type=click.IntRange(min=0), default=0, show_default=True,
+              help="iterations left out of the latency statistics")
+@click.option("--samples", "samples_path", type=click.Path(dir_okay=False), default=None, hidden=True)
 def controller_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, name, iterations, seed, budget_us,
-                       wait_for, wait_timeout, node, settings, summary_path, as_json, quiet):
+                       wait_for, wait_timeout, node, settings, summary_path, as_json, quiet, duration, warmup,
+                       samples_path):
     """Run a controller against a live plant until it has done --iterations."""
     service = ControllerService(
         ControllerServiceConfig(
             rig=rig, node=node, controller=name, overrides=parse_overrides(settings), seed=seed,
             iterations=iterations or None, budget_us=budget_us, wait_for=tuple(wait_for),
-            wait_timeout_s=wait_timeout, summary_path=summary_path,
+            wait_timeout_s=wait_timeout, summary_path=summary_path, duration_s=duration,
+            warmup_iterations=warmup, samples_path=samples_path,
             transport=make_transport(listen, connect, zenoh_config, zenoh_mode),
         )
     )

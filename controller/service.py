@@ -46,6 +46,12 @@ class ControllerServiceConfig:
     """Lockstep: resend the last command when no answer came within this time."""
     give_up_s: float = 30.0
     """Fail when no frame at all arrived for this long."""
+    duration_s: float | None = None
+    """Stop after this many seconds of loop (whichever comes first with ``iterations``)."""
+    warmup_iterations: int = 0
+    """Iterations at the start left out of the latency statistics."""
+    samples_path: str | None = None
+    """Write every RTT sample (ns) as JSON here (for histograms)."""
     status_period_s: float = 1.0
     summary_path: str | None = None
     transport: TransportConfig = dataclasses.field(default_factory=TransportConfig)
@@ -159,7 +165,10 @@ class ControllerService(Node):
         t_sent = time.perf_counter_ns()
         t_start = time.perf_counter()
         self._last_activity = last_frame_time = time.monotonic()
+        end = time.monotonic() + cfg.duration_s if cfg.duration_s else float("inf")
         while not self.stop_event.is_set() and (cfg.iterations is None or core.stats.iterations < cfg.iterations):
+            if time.monotonic() >= end:
+                break
             sample = frames.recv()
             t_recv = time.perf_counter_ns()
             payload = sample.payload.to_bytes()
@@ -198,9 +207,15 @@ class ControllerService(Node):
             if not done:
                 commands.put(encode_command(command))
             t_sent = time.perf_counter_ns()
-            core.stats.add_timing(rtt, t_sent - t_recv, budget_ns)
+            if core.stats.iterations > cfg.warmup_iterations:
+                core.stats.add_timing(rtt, t_sent - t_recv, budget_ns)
+            elif core.stats.iterations == cfg.warmup_iterations:
+                t_start = time.perf_counter()
         wall = time.perf_counter() - t_start
         summary = core.stats.summary()
         summary["wall_s"] = wall
-        summary["iterations_per_s"] = core.stats.iterations / wall if wall > 0 else 0.0
+        measured = core.stats.iterations - min(cfg.warmup_iterations, core.stats.iterations)
+        summary["iterations_per_s"] = measured / wall if wall > 0 else 0.0
+        if cfg.samples_path:
+            Path(cfg.samples_path).write_text(json.dumps({"rtt_us": [x / 1e3 for x in core.stats.rtt_ns]}))
         return summary

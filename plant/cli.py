@@ -44,13 +44,18 @@ def make_transport(listen, connect, zenoh_config, zenoh_mode) -> TransportConfig
               help="free-run frame rate, Hz")
 @click.option("--node", default="plant", show_default=True, help="node name (liveliness and status keys)")
 @click.option("--set", "settings", multiple=True, metavar="KEY=VALUE", help="scenario setting (repeatable)")
+@click.option("--budget-us", type=click.FloatRange(min=0, min_open=True), default=500.0, show_default=True,
+              help="free-run: a frame is answered in time if its command arrives within this many microseconds")
+@click.option("--summary", "summary_path", type=click.Path(dir_okay=False), default=None,
+              help="write the plant's summary (counters, free-run command age) as JSON on exit")
 def plant_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, scenario, preset, seed, mode,
-                  frame_rate, node, settings):
+                  frame_rate, node, settings, budget_us, summary_path):
     """Run an emulated rig (tracking or beam) as a plant service until stopped (Ctrl-C)."""
     emulator = make_rig(scenario, preset=preset, overrides=parse_overrides(settings), rig_name=rig, seed=seed)
     service = PlantService(
         emulator,
-        PlantServiceConfig(rig=rig, node=node, mode=TimingMode(mode), frame_rate_hz=frame_rate,
+        PlantServiceConfig(rig=rig, node=node, mode=TimingMode(mode), frame_rate_hz=frame_rate, budget_us=budget_us,
+                           summary_path=summary_path,
                            transport=make_transport(listen, connect, zenoh_config, zenoh_mode)),
     )
     service.parent_pid = parent_pid

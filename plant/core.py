@@ -38,11 +38,15 @@ class PlantCore:
 
         A repeated sequence number (a controller resending after a timeout) gets the
         last frame again, unchanged; an older one is ignored (None): neither touches the rig.
+        Command 1 answering no frame (frame_seq 0) starts a new command stream: a new or
+        restarted controller is accepted whatever came before.
         """
         if command.seq == self.last_command_seq and self.last_frame is not None:
             self.duplicates += 1
             return self.last_frame
-        if command.seq < self.last_command_seq:
+        if command.seq == 1 and command.frame_seq == 0:
+            self.last_command_seq = 0  # a new (or restarted) controller starts its own numbering
+        elif command.seq < self.last_command_seq:
             self.stale += 1
             return None
         control, flags = self.guard.admit(command.control)

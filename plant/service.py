@@ -11,10 +11,12 @@ the latest accepted command (the rig's safe command until the first one).
 from __future__ import annotations
 
 import dataclasses
-import threading
+import json
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from plant.core import PlantCore
@@ -35,6 +37,9 @@ class PlantServiceConfig:
     frame_rate_hz: float = 1000.0
     """Free-run frame rate (wall clock); simulated time still advances one time step per frame."""
     status_period_s: float = 1.0
+    budget_us: float = 500.0
+    """Free-run: a frame counts as answered in time if a command answering it arrives within this budget."""
+    summary_path: str | None = None
     transport: TransportConfig = dataclasses.field(default_factory=TransportConfig)
 
 
@@ -49,7 +54,10 @@ class PlantService(Node):
         self.description: RigDescription | None = None
         self.frames_published = 0
         self._rate_mark = (time.monotonic(), 0)
-        self._lock = threading.Lock()
+        self.command_age_us: list[float] = []
+        self.command_age_frames: list[int] = []
+        self._publish_times: dict[int, int] = {}
+        self.answered_in_budget = 0
 
     # --- status ------------------------------------------------------------------------
 
@@ -102,6 +110,24 @@ class PlantService(Node):
             self.state = "stopped"
             self.rig.shutdown()
             self.close()
+            if self.config.summary_path:
+                Path(self.config.summary_path).write_text(json.dumps(self.summary(), indent=2))
+
+    def summary(self) -> dict:
+        """Counters, and in free-run the command age at application and the fraction answered in time."""
+        counters, _ = self.status_snapshot()
+        out: dict = {"counters": counters, "mode": self.config.mode.value, "frames": self.frames_published}
+        if self.command_age_us:
+            ages = np.asarray(self.command_age_us)
+            frames = np.asarray(self.command_age_frames)
+            out.update(
+                command_age_p50_us=float(np.percentile(ages, 50)), command_age_p99_us=float(np.percentile(ages, 99)),
+                command_age_mean_frames=float(frames.mean()), command_age_max_frames=int(frames.max()),
+                commands_applied=int(ages.size),
+                answered_in_budget_fraction=self.answered_in_budget / max(self.frames_published, 1),
+                budget_us=self.config.budget_us,
+            )
+        return out
 
     def _decode(self, payload: bytes):
         try:
@@ -114,6 +140,9 @@ class PlantService(Node):
     def _publish(self, frame) -> None:
         self._frames.put(encode_frame(frame))
         self.frames_published += 1
+        if self.config.mode is TimingMode.FREERUN:
+            self._publish_times[frame.seq] = frame.publish_time_ns
+            self._publish_times.pop(frame.seq - 4096, None)
 
     def _run_lockstep(self) -> None:
         core = self.core
@@ -130,6 +159,16 @@ class PlantService(Node):
             if frame is not None:
                 self._publish(frame)
 
+    def _account_age(self, command) -> None:
+        now = time.time_ns()
+        self.command_age_us.append((now - command.publish_time_ns) / 1e3)
+        self.command_age_frames.append(self.core.frame_seq - command.frame_seq)
+        # In time = the controller published its answer within the budget after the frame was
+        # published (frame transport + controller compute; same-host clocks, or synchronized ones).
+        published = self._publish_times.pop(command.frame_seq, None)
+        if published is not None and (command.publish_time_ns - published) / 1e3 <= self.config.budget_us:
+            self.answered_in_budget += 1
+
     def _run_freerun(self) -> None:
         core = self.core
         period = 1.0 / self.config.frame_rate_hz
@@ -143,13 +182,18 @@ class PlantService(Node):
                 if payload == self.wake_token:
                     continue
                 command = self._decode(payload)
-                if command is None or command.seq <= core.last_command_seq:
+                if command is None:
+                    continue
+                if command.seq == 1 and command.frame_seq == 0:
+                    core.last_command_seq = 0  # a new controller's numbering
+                if command.seq <= core.last_command_seq:
                     continue
                 control, fresh_flags = core.guard.admit(command.control)
                 if command.kind is CommandKind.MEASURE:
                     fresh_flags |= FrameFlag.PROBE
                 core.last_command_seq = command.seq
                 fresh = True
+                self._account_age(command)
             flags = fresh_flags if fresh else fresh_flags | FrameFlag.HELD
             self._publish(core.hold(control, flags))
             next_tick += period

@@ -1,0 +1,208 @@
+"""``powerbeam bench latency``: the HIL loop beside the raw Zenoh ping-pong, in one run.
+
+Cases, each as separate processes on loopback with the services' session
+configuration and QoS:
+
+- ``raw``: ping-pong with exactly the payload sizes of a command and a frame;
+- ``loop_null``: plant <-> controller in lockstep, tracking rig, ``none`` controller;
+- ``loop_spgd``: the same with SPGD;
+- ``freerun``: the plant at a fixed frame rate with SPGD: command age at
+  application and the fraction of frames answered within the budget.
+
+Ratios are loop over raw, measured minutes apart at most on the same machine,
+so machine noise largely cancels.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from controller.launcher import Child, _entry, free_port
+from protocol.codec import encode_command, encode_frame
+from protocol.messages import Command, Frame
+
+CASE_KEYS = ("rtt_p50_us", "rtt_p90_us", "rtt_p99_us", "rtt_p999_us", "rtt_max_us", "rtt_mean_us", "jitter_us",
+             "iterations_per_s", "overruns", "iterations")
+
+
+def payload_sizes(scenario: str = "tracking", preset: str | None = None) -> tuple[int, int]:
+    """(command bytes, frame bytes) of the scenario's rig, as encoded on the wire."""
+    from plant.scenarios import make_rig
+
+    desc = make_rig(scenario, preset=preset).describe()
+    k = desc.num_channels
+    frame = Frame(seq=1, command_seq=1, sim_time_s=0.0, metric=0.5,
+                  image=np.zeros((desc.image.height, desc.image.width), np.float32), control=np.zeros(k),
+                  pixel_pitch_m=desc.image.pixel_pitch_m, publish_time_ns=time.time_ns())
+    command = Command(seq=1, frame_seq=1, control=np.zeros(k), publish_time_ns=time.time_ns())
+    return len(encode_command(command)), len(encode_frame(frame))
+
+
+def _wait(children: list[Child], main: Child, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while main.poll() is None:
+        for c in children:
+            if c is not main and c.poll() is not None:
+                raise RuntimeError(f"{c.name} exited early ({c.poll()}): {c.last_words()}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"{main.name} did not finish within {timeout_s:g} s")
+        time.sleep(0.05)
+    if main.poll() != 0:
+        raise RuntimeError(f"{main.name} failed ({main.poll()}): {main.last_words()}")
+
+
+def _raw_case(tmp: Path, duration_s: float, sizes: tuple[int, int], rig: str) -> tuple[dict, list[float]]:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp / "raw.json"
+    pong = Child("pong", _entry() + ["bench", "pong", "--rig", rig, "--listen", ep, "--bytes", str(sizes[1])],
+                 tmp / "pong.log")
+    ping = Child("ping", _entry() + ["bench", "ping", "--rig", rig, "--connect", ep, "--bytes", str(sizes[0]),
+                                     "--duration", str(duration_s), "--out", str(out)], tmp / "ping.log")
+    children = [pong, ping]
+    try:
+        for c in children:
+            c.start()
+        _wait(children, ping, duration_s + 60)
+    finally:
+        for c in children[::-1]:
+            c.stop()
+    data = json.loads(out.read_text())
+    return data["summary"], data["rtt_us"]
+
+
+def _loop_case(tmp: Path, name: str, controller: str, duration_s: float, rig: str, budget_us: float,
+               mode: str = "lockstep", frame_rate: float = 1000.0) -> tuple[dict, list[float], dict]:
+    plant_ep, ctrl_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    summary, samples, plant_summary = tmp / f"{name}.json", tmp / f"{name}_rtt.json", tmp / f"{name}_plant.json"
+    plant = Child(f"{name}-plant", _entry() + ["plant", "--rig", rig, "--listen", plant_ep, "--mode", mode,
+                                               "--frame-rate", str(frame_rate), "--budget-us", str(budget_us),
+                                               "--summary", str(plant_summary)], tmp / f"{name}_plant.log")
+    ctrl = Child(f"{name}-controller", _entry() + [
+        "controller", "--rig", rig, "--listen", ctrl_ep, "--connect", plant_ep, "--controller", controller,
+        "--iterations", "0", "--duration", str(duration_s), "--warmup", "200", "--budget-us", str(budget_us),
+        "--summary", str(summary), "--samples", str(samples), "--quiet"], tmp / f"{name}_controller.log")
+    children = [plant, ctrl]
+    try:
+        for c in children:
+            c.start()
+        _wait(children, ctrl, duration_s + 60)
+    finally:
+        for c in (ctrl, plant):
+            c.stop()
+    return (json.loads(summary.read_text()), json.loads(samples.read_text())["rtt_us"],
+            json.loads(plant_summary.read_text()) if plant_summary.exists() else {})
+
+
+def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_rate_hz: float = 500.0,
+                  rig: str = "bench", progress: Callable[[str], None] | None = None,
+                  keep_samples: bool = False) -> dict:
+    """Run the four cases for ``duration_s`` each and return figures and ratios (loop over raw)."""
+    say = progress or (lambda _msg: None)
+    sizes = payload_sizes()
+    cases: dict[str, dict] = {}
+    samples: dict[str, list[float]] = {}
+    with tempfile.TemporaryDirectory(prefix="powerbeam-bench-") as tmpdir:
+        tmp = Path(tmpdir)
+        say(f"raw ping-pong ({sizes[0]} B -> {sizes[1]} B), {duration_s:g} s")
+        raw, samples["raw"] = _raw_case(tmp, duration_s, sizes, rig)
+        cases["raw"] = {k: raw[k] for k in CASE_KEYS}
+        for name, controller in (("loop_null", "none"), ("loop_spgd", "spgd")):
+            say(f"{name}: lockstep tracking loop, controller {controller}, {duration_s:g} s")
+            summary, samples[name], _ = _loop_case(tmp, name, controller, duration_s, rig, budget_us)
+            cases[name] = {k: summary[k] for k in CASE_KEYS}
+            cases[name]["compute_p50_us"] = summary["compute_p50_us"]
+            cases[name]["compute_p99_us"] = summary["compute_p99_us"]
+        say(f"freerun: plant at {freerun_rate_hz:g} Hz, SPGD, {duration_s:g} s")
+        summary, samples["freerun"], plant = _loop_case(tmp, "freerun", "spgd", duration_s, rig, budget_us,
+                                                        mode="freerun", frame_rate=freerun_rate_hz)
+        freerun = {k: summary[k] for k in CASE_KEYS}
+        freerun.update({k: plant.get(k) for k in ("command_age_p50_us", "command_age_p99_us",
+                                                   "command_age_mean_frames", "command_age_max_frames",
+                                                   "answered_in_budget_fraction", "frames")})
+        freerun["frame_rate_hz"] = freerun_rate_hz
+    raw = cases["raw"]
+
+    def ratios(case: dict) -> dict:
+        return {"p50": case["rtt_p50_us"] / raw["rtt_p50_us"], "p99": case["rtt_p99_us"] / raw["rtt_p99_us"],
+                "rate": case["iterations_per_s"] / raw["iterations_per_s"]}
+
+    result = {
+        "duration_s": duration_s,
+        "budget_us": budget_us,
+        "payload_bytes": {"command": sizes[0], "frame": sizes[1]},
+        "cases": cases,
+        "ratios": ratios(cases["loop_spgd"]),
+        "ratios_null": ratios(cases["loop_null"]),
+        "goals": {"p50": 1.3, "p99": 2.0, "rate": 0.75},
+        "freerun": freerun,
+    }
+    result["goals_met"] = {
+        "p50": result["ratios"]["p50"] <= 1.3, "p99": result["ratios"]["p99"] <= 2.0,
+        "rate": result["ratios"]["rate"] >= 0.75,
+    }
+    if keep_samples:
+        result["samples_us"] = samples
+    return result
+
+
+def plot_latency(result: dict, path: str) -> None:
+    """RTT histograms (log scale) of the baseline and the loops."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    samples = result["samples_us"]
+    everything = np.concatenate([np.asarray(v) for v in samples.values() if len(v)])
+    bins = np.logspace(np.log10(max(everything.min(), 1.0)), np.log10(everything.max() * 1.01), 80)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, values in samples.items():
+        if len(values):
+            ax.hist(values, bins=bins, histtype="step", lw=1.2, label=f"{name} (p50 {np.median(values):.0f} us)")
+    ax.set(xscale="log", yscale="log", xlabel="round-trip time, us", ylabel="count",
+           title="powerbeam loop vs raw Zenoh ping-pong")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def bench_spgd(k: int = 57, image: tuple[int, int] = (256, 256), seconds: float = 1.0) -> dict:
+    """Cost of one SPGD exchange (``step`` on a frame) for K channels, and of the same with frame decoding."""
+    from controller.spgd import SPGD
+    from protocol.codec import decode_frame
+    from protocol.messages import ChannelSpec, ImageSpec, RigDescription, TimingMode
+
+    desc = RigDescription(rig="bench", scenario="beam",
+                          channels=tuple(ChannelSpec(f"c{i}", "rad", -10, 10) for i in range(k)),
+                          image=ImageSpec(image[1], image[0], 1e-3, 0.0, 0.0), time_step_s=1.0,
+                          timing_mode=TimingMode.LOCKSTEP)
+    spgd = SPGD()
+    spgd.reset(desc)
+    spgd.start()
+    rng = np.random.default_rng(0)
+    frame = Frame(seq=1, command_seq=1, sim_time_s=0.0, metric=0.5, image=rng.random(image, dtype=np.float32),
+                  control=np.zeros(k), pixel_pitch_m=1e-3)
+    payload = encode_frame(frame)
+
+    def rate(fn) -> float:
+        n = 0
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            for _ in range(100):
+                fn()
+            n += 100
+        return (time.perf_counter() - t0) / n * 1e6
+
+    step_us = rate(lambda: spgd.step(frame))
+    with_decode_us = rate(lambda: spgd.step(decode_frame(payload, channels=k, image_shape=image)))
+    command = Command(seq=1, frame_seq=1, control=np.zeros(k))
+    encode_us = rate(lambda: encode_command(command))
+    return {"k": k, "step_us": step_us, "step_with_frame_decode_us": with_decode_us, "command_encode_us": encode_us,
+            "exchanges_per_s_compute_bound": 1e6 / (with_decode_us + encode_us)}

@@ -1,0 +1,133 @@
+"""``powerbeam bench ...``: latency, plant, controller and recorder benchmarks (docs/benchmarks.md)."""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+from plant.cli import make_transport, transport_options
+
+
+def _progress(quiet: bool):
+    return (lambda msg: None) if quiet else (lambda msg: click.echo(f"[bench] {msg}", err=True))
+
+
+@click.group("bench")
+def bench_group() -> None:
+    """Benchmarks, each against its physical floor measured in the same run."""
+
+
+@bench_group.command("latency")
+@click.option("--duration", type=click.FloatRange(min=0.2), default=10.0, show_default=True,
+              help="seconds per case")
+@click.option("--budget-us", type=click.FloatRange(min=0, min_open=True), default=500.0, show_default=True)
+@click.option("--freerun-rate", type=click.FloatRange(min=1), default=500.0, show_default=True,
+              help="free-run frame rate, Hz")
+@click.option("--plot", "plot_path", type=click.Path(dir_okay=False), default=None,
+              help="write RTT histograms (log scale) to this PNG")
+@click.option("--json", "as_json", is_flag=True)
+@click.option("--quiet", is_flag=True, help="no progress messages")
+def latency_command(duration, budget_us, freerun_rate, plot_path, as_json, quiet):
+    """Raw Zenoh ping-pong vs the plant<->controller loop (none, SPGD), plus free-run command age."""
+    from controller.bench import bench_latency, plot_latency
+
+    result = bench_latency(duration, budget_us, freerun_rate, progress=_progress(quiet),
+                           keep_samples=plot_path is not None)
+    if plot_path:
+        plot_latency(result, plot_path)
+        result.pop("samples_us")
+        result["plot"] = plot_path
+    click.echo(json.dumps(result, indent=2) if as_json else format_latency(result))
+
+
+def format_latency(r: dict) -> str:
+    head = f"{'case':10s} {'p50':>7s} {'p90':>7s} {'p99':>7s} {'p99.9':>7s} {'max':>8s} {'mean':>7s} {'jitter':>7s} " \
+           f"{'it/s':>7s} {'overruns':>8s}"
+    lines = [f"RTT in us, {r['duration_s']:g} s per case, payloads {r['payload_bytes']['command']} B / "
+             f"{r['payload_bytes']['frame']} B", head]
+    for name, c in list(r["cases"].items()) + [("freerun", r["freerun"])]:
+        lines.append(f"{name:10s} {c['rtt_p50_us']:7.0f} {c['rtt_p90_us']:7.0f} {c['rtt_p99_us']:7.0f} "
+                     f"{c['rtt_p999_us']:7.0f} {c['rtt_max_us']:8.0f} {c['rtt_mean_us']:7.0f} {c['jitter_us']:7.0f} "
+                     f"{c['iterations_per_s']:7.0f} {c['overruns']:8d}")
+    ra, goals, met = r["ratios"], r["goals"], r["goals_met"]
+    lines.append(f"loop_spgd / raw: p50 {ra['p50']:.2f}x (goal <= {goals['p50']}) {'ok' if met['p50'] else 'MISSED'}, "
+                 f"p99 {ra['p99']:.2f}x (goal <= {goals['p99']}) {'ok' if met['p99'] else 'MISSED'}, "
+                 f"rate {ra['rate']:.2f}x (goal >= {goals['rate']}) {'ok' if met['rate'] else 'MISSED'}")
+    f = r["freerun"]
+    if f.get("command_age_p50_us") is not None:
+        lines.append(f"freerun at {f['frame_rate_hz']:g} Hz: command age p50 {f['command_age_p50_us']:.0f} us, "
+                     f"p99 {f['command_age_p99_us']:.0f} us, mean {f['command_age_mean_frames']:.2f} frames; "
+                     f"{100 * f['answered_in_budget_fraction']:.1f}% of frames answered within "
+                     f"{r['budget_us']:g} us")
+    return "\n".join(lines)
+
+
+@bench_group.command("recorder")
+@click.option("--duration", type=click.FloatRange(min=0.2), default=3.0, show_default=True,
+              help="seconds per case")
+@click.option("--compression", "compressions", multiple=True, type=click.Choice(["zstd", "lz4", "none"]),
+              help="compression settings to measure (default: all)")
+@click.option("--json", "as_json", is_flag=True)
+@click.option("--quiet", is_flag=True)
+def recorder_bench_command(duration, compressions, as_json, quiet):
+    """Sustained recorder throughput with zero loss vs the raw MCAP writer, per message size and compression."""
+    from recorder.bench import bench_recorder
+
+    r = bench_recorder(duration, tuple(compressions) or ("zstd", "lz4", "none"), progress=_progress(quiet))
+    if as_json:
+        click.echo(json.dumps(r, indent=2))
+        return
+    click.echo(f"{'case':16s} {'bytes':>8s} {'raw msg/s':>10s} {'raw MB/s':>9s} {'rec msg/s':>10s} {'rec MB/s':>9s} "
+               f"{'ratio':>6s} {'zero loss':>9s}")
+    for name, c in r["cases"].items():
+        click.echo(f"{name:16s} {c['payload_bytes']:8d} {c['raw']['messages_per_s']:10.0f} {c['raw']['mb_per_s']:9.0f} "
+                   f"{c['recorder']['messages_per_s']:10.0f} {c['recorder']['mb_per_s']:9.0f} {c['ratio']:6.2f} "
+                   f"{str(c['recorder']['zero_loss']):>9s}")
+
+
+@bench_group.command("controller")
+@click.option("--duration", type=click.FloatRange(min=0.1), default=1.0, show_default=True)
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+def controller_bench_command(duration, device, as_json):
+    """SPGD step cost (K = 57) and, when available, AI inference and training-update cost per preset."""
+    from controller.bench import bench_spgd
+
+    r = {"spgd": bench_spgd(seconds=duration)}
+    try:
+        from controller.ai.bench import bench_ai
+    except ImportError:
+        bench_ai = None
+    if bench_ai is not None:
+        r["ai"] = bench_ai(device=device)
+    if as_json:
+        click.echo(json.dumps(r, indent=2))
+        return
+    s = r["spgd"]
+    click.echo(f"SPGD K={s['k']}: step {s['step_us']:.1f} us, with frame decode "
+               f"{s['step_with_frame_decode_us']:.1f} us, command encode {s['command_encode_us']:.1f} us")
+    if "ai" in r:
+        click.echo(json.dumps(r["ai"], indent=2))
+
+
+@bench_group.command("pong", hidden=True)
+@transport_options()
+@click.option("--bytes", "reply_bytes", type=int, required=True)
+def pong_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, reply_bytes):
+    """Raw ping-pong responder (used by bench latency)."""
+    from protocol.pingpong import run_pong
+
+    run_pong(rig, make_transport(listen, connect, zenoh_config, zenoh_mode), reply_bytes)
+
+
+@bench_group.command("ping", hidden=True)
+@transport_options()
+@click.option("--bytes", "ping_bytes", type=int, required=True)
+@click.option("--duration", type=float, required=True)
+@click.option("--out", type=click.Path(dir_okay=False), required=True)
+def ping_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, ping_bytes, duration, out):
+    """Raw ping-pong initiator (used by bench latency)."""
+    from protocol.pingpong import run_ping
+
+    run_ping(rig, make_transport(listen, connect, zenoh_config, zenoh_mode), ping_bytes, duration, out=out)

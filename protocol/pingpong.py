@@ -1,0 +1,96 @@
+"""The raw Zenoh ping-pong: the transport floor the HIL loop is compared with.
+
+Two processes, the same session configuration and QoS as the services: the
+ping side publishes a command-sized payload on ``.../ping`` with the command QoS,
+the pong side answers each with a frame-sized payload on ``.../pong`` with the
+frame QoS. Both sides read the payload out of Zenoh (``to_bytes``), as any
+real receiver must, and do nothing else.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from protocol import keys
+from protocol.node import Node
+from protocol.session import COMMAND_QOS, FRAME_QOS, TransportConfig
+
+
+def _keys(rig: str) -> tuple[str, str]:
+    return f"{keys.prefix(rig)}/bench/ping", f"{keys.prefix(rig)}/bench/pong"
+
+
+def run_pong(rig: str, transport: TransportConfig, reply_bytes: int) -> int:
+    """Answer every ping with ``reply_bytes`` bytes until stopped; returns the number answered."""
+    node = Node(rig, "pong", "bench", transport)
+    ping_key, pong_key = _keys(rig)
+    session = node.open()
+    answered = 0
+    try:
+        pub = session.declare_publisher(pong_key, **FRAME_QOS)
+        sub = session.declare_subscriber(ping_key, zenoh.handlers.FifoChannel(1024))
+        node.wake_on_stop(ping_key)
+        node.announce()
+        reply = bytes(reply_bytes)
+
+        def loop() -> None:
+            nonlocal answered
+            while not node.stop_event.is_set():
+                data = sub.recv().payload.to_bytes()
+                if data == node.wake_token:
+                    continue
+                pub.put(reply)
+                answered += 1
+
+        node.install_signal_handlers()
+        node.run_until_stopped(loop)
+    finally:
+        node.close()
+    return answered
+
+
+def run_ping(rig: str, transport: TransportConfig, ping_bytes: int, duration_s: float, warmup: int = 200,
+             wait_timeout_s: float = 30.0, out: str | None = None) -> dict:
+    """Ping for ``duration_s`` after a warm-up; returns the RTT samples' summary (and writes it to ``out``)."""
+    from controller.stats import latency_summary
+
+    node = Node(rig, "ping", "bench", transport)
+    ping_key, pong_key = _keys(rig)
+    session = node.open()
+    try:
+        pub = session.declare_publisher(ping_key, **COMMAND_QOS)
+        sub = session.declare_subscriber(pong_key, zenoh.handlers.FifoChannel(1024))
+        node.announce()
+        node.wait_for_nodes(["pong"], wait_timeout_s)
+        node.wait_for_status_replies(["pong"], wait_timeout_s)
+        payload = bytes(ping_bytes)
+        rtts = []
+        end = None
+        i = 0
+        t_start = time.perf_counter()
+        while end is None or time.perf_counter() < end:
+            t0 = time.perf_counter_ns()
+            pub.put(payload)
+            sub.recv().payload.to_bytes()
+            t1 = time.perf_counter_ns()
+            i += 1
+            if i == warmup:
+                end = time.perf_counter() + duration_s
+                t_start = time.perf_counter()
+            elif i > warmup:
+                rtts.append(t1 - t0)
+        wall = time.perf_counter() - t_start
+    finally:
+        node.close()
+    samples = np.asarray(rtts, dtype=np.float64)
+    summary = latency_summary(samples)
+    summary.update(iterations=int(samples.size), iterations_per_s=samples.size / wall if wall > 0 else 0.0,
+                   overruns=0, ping_bytes=ping_bytes)
+    if out:
+        Path(out).write_text(json.dumps({"summary": summary, "rtt_us": (samples / 1e3).tolist()}))
+    return summary

@@ -1,0 +1,54 @@
+"""Each bench mode runs briefly, reports every figure, and leaves no process behind."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tests.helpers import descendants
+
+POWERBEAM = [sys.executable, "-m", "controller.cli"]
+FIGURES = ("rtt_p50_us", "rtt_p90_us", "rtt_p99_us", "rtt_p999_us", "rtt_max_us", "jitter_us", "iterations_per_s",
+           "overruns")
+
+
+def bench(*args: str) -> dict:
+    out = subprocess.run(POWERBEAM + ["bench", *args, "--json"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert not descendants()
+    return json.loads(out.stdout)
+
+
+def test_bench_latency_reports_every_figure(tmp_path) -> None:
+    plot = tmp_path / "rtt.png"
+    r = bench("latency", "--duration", "1", "--quiet", "--plot", str(plot))
+    assert set(r["cases"]) == {"raw", "loop_null", "loop_spgd"}
+    for name, case in r["cases"].items():
+        for key in FIGURES:
+            assert isinstance(case[key], (int, float)), (name, key)
+        assert case["iterations"] > 50 and case["rtt_p50_us"] > 0
+    assert set(r["ratios"]) == {"p50", "p99", "rate"} and all(v > 0 for v in r["ratios"].values())
+    f = r["freerun"]
+    assert f["command_age_p50_us"] > 0 and 0 <= f["answered_in_budget_fraction"] <= 1
+    assert plot.stat().st_size > 1000
+
+
+def test_bench_recorder_has_zero_loss() -> None:
+    r = bench("recorder", "--duration", "0.3", "--compression", "none", "--quiet")
+    for name, case in r["cases"].items():
+        assert case["recorder"]["zero_loss"], name
+        assert case["raw"]["messages_per_s"] > 0 and case["recorder"]["mb_per_s"] > 0 and case["ratio"] > 0
+
+
+def test_bench_controller() -> None:
+    r = bench("controller", "--duration", "0.1")
+    assert r["spgd"]["k"] == 57 and r["spgd"]["step_us"] > 0
+
+
+@pytest.mark.slow
+def test_bench_latency_long() -> None:
+    r = bench("latency", "--duration", "10", "--quiet")
+    assert r["cases"]["loop_spgd"]["iterations"] > 1000
