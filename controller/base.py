@@ -56,6 +56,12 @@ class Controller(abc.ABC):
         """Controller-specific gauges for status messages and summaries."""
         return {}
 
+    def on_loop_broken(self) -> None:  # noqa: B027 - optional hook
+        """The loop is broken (plant gone, frames missing): learning controllers pause their training."""
+
+    def on_loop_restored(self) -> None:  # noqa: B027 - optional hook
+        """Frames answer commands again after a break."""
+
 
 class NullController(Controller):
     """No compensation: a constant command (the rig's safe command unless given), always APPLY."""

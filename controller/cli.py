@@ -88,6 +88,38 @@ def controller_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pi
         click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
 
 
+@cli.command("status")
+@transport_options(default_connect=("tcp/127.0.0.1:7447",))
+@click.option("--timeout", type=click.FloatRange(min=0.1), default=2.0, show_default=True,
+              help="seconds to look for nodes")
+@click.option("--json", "as_json", is_flag=True)
+def status_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, timeout, as_json):
+    """Live nodes of a rig: state, rates and counters."""
+    from protocol.status import format_status, rig_status
+
+    entries = rig_status(rig, make_transport(listen, connect, zenoh_config, zenoh_mode), timeout)
+    click.echo(json.dumps(entries, indent=2) if as_json else format_status(rig, entries))
+
+
+@cli.command("soak")
+@click.option("--duration", type=click.FloatRange(min=1), default=600.0, show_default=True, help="seconds")
+@click.option("--out", "-o", default="soak.mcap", show_default=True, help="recording (rotated every GB)")
+@click.option("--grid", type=click.IntRange(min=8), default=64, show_default=True,
+              help="tracking grid (pixels per side): 64 keeps a 10-minute recording near 10 GB")
+@click.option("--compression", type=click.Choice(["zstd", "lz4", "none"]), default="zstd", show_default=True)
+@click.option("--keep", is_flag=True, help="keep the recording after the audit")
+@click.option("--json", "as_json", is_flag=True)
+def soak_command(duration, out, grid, compression, keep, as_json):
+    """Long run at full rate with the recorder; then audit sequence numbers and memory growth."""
+    from controller.soak import format_soak, soak
+
+    r = soak(duration, out=out, grid=grid, compression=compression, keep=keep,
+             progress=lambda m: click.echo(f"[soak] {m}", err=True))
+    click.echo(json.dumps(r, indent=2) if as_json else format_soak(r))
+    if not r["passed"]:
+        raise SystemExit(1)
+
+
 @cli.command("run")
 @click.option("--scenario", type=click.Choice(sorted(SCENARIOS)), default="tracking", show_default=True)
 @click.option("--preset", default=None, help="scenario preset (beam: fast | paper)")

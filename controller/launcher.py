@@ -89,6 +89,7 @@ class RunSpec:
     record: bool = True
     out: str = "run.mcap"
     compression: str = "zstd"
+    rotate_mb: float | None = None
     extra_controller_args: list[str] = field(default_factory=list)
 
     def run_config(self) -> dict:
@@ -135,6 +136,8 @@ def launch(spec: RunSpec, *, workdir: str | None = None, on_start=None) -> dict:
                                     "--out", spec.out, "--compression",
                                     spec.compression, "--summary", str(recording_path),
                                     "--run-config", json.dumps(spec.run_config())]
+        if spec.rotate_mb:
+            recorder_argv += ["--rotate-mb", str(spec.rotate_mb)]
         children.append(Child("recorder", recorder_argv, tmp / "recorder.log"))
         controller_argv += ["--wait-for", "recorder"]
     controller = Child("controller", controller_argv, tmp / "controller.log")

@@ -42,10 +42,10 @@ class ControllerServiceConfig:
     wait_for: tuple[str, ...] = ()
     """Nodes besides the plant that must be alive before the loop starts (e.g. the recorder)."""
     wait_timeout_s: float = 30.0
-    frame_timeout_s: float = 2.0
-    """Lockstep: resend the last command when no answer came within this time."""
-    give_up_s: float = 30.0
-    """Fail when no frame at all arrived for this long."""
+    frame_timeout_s: float = 1.0
+    """Resend the last command when no frame answered it within this time (the loop is then broken)."""
+    give_up_s: float = 0.0
+    """Fail when no frame at all arrived for this long; 0 = wait for the plant forever (and say so in status)."""
     duration_s: float | None = None
     """Stop after this many seconds of loop (whichever comes first with ``iterations``)."""
     warmup_iterations: int = 0
@@ -67,6 +67,13 @@ class ControllerService(Node):
         self.description: RigDescription | None = None
         self.protocol_errors = 0
         self.resends = 0
+        self.frames_missed = 0
+        self.late_frames = 0
+        self.plant_restarts = 0
+        self.loop_breaks = 0
+        self.loop_broken = False
+        self._rate_mark = (time.monotonic(), 0)
+        self._iteration_rate = 0.0
         self._last_activity = time.monotonic()
         self._plant_present = threading.Event()
 
@@ -81,11 +88,25 @@ class ControllerService(Node):
             "protocol_errors": self.protocol_errors,
             "resends": self.resends,
             "updates": self.core.controller.updates,
+            "frames_missed": self.frames_missed,
+            "late_frames": self.late_frames,
+            "plant_restarts": self.plant_restarts,
+            "loop_breaks": self.loop_breaks,
         }
         gauges = dict(self.core.controller.status())
-        if stats.metrics:
-            gauges["metric"] = stats.metrics[-1]
+        gauges["iteration_rate_hz"] = self._iteration_rate
+        if stats.metric_count:
+            gauges["metric"] = stats.last_metric
         return counters, gauges
+
+    def update_rates(self) -> None:
+        if self.core is None:
+            return
+        now = time.monotonic()
+        t0, n0 = self._rate_mark
+        if now > t0:
+            self._iteration_rate = (self.core.stats.iterations - n0) / (now - t0)
+        self._rate_mark = (now, self.core.stats.iterations)
 
     def query_info(self, timeout_s: float = 5.0) -> RigDescription:
         """Ask the plant's ``info`` queryable for the rig description."""
@@ -104,7 +125,29 @@ class ControllerService(Node):
             self._plant_present.set()
         else:
             self._plant_present.clear()
+            self.errors.append("plant left the network")
             self.wake(keys.frame(self.rig_name))
+
+    def _break_loop(self, why: str) -> None:
+        if not self.loop_broken:
+            self.loop_broken = True
+            self.loop_breaks += 1
+            self.state = "waiting"
+            self.errors.append(f"loop broken: {why}")
+            self.core.controller.on_loop_broken()
+
+    def _restore_loop(self) -> None:
+        if self.loop_broken:
+            self.loop_broken = False
+            self.state = "running"
+            self.core.controller.on_loop_restored()
+
+    def _check_sequence(self, frame, last_seq: int) -> None:
+        """Count frames we never got (gaps) and plant restarts (sequence starting again)."""
+        if frame.seq > last_seq + 1 and last_seq:
+            self.frames_missed += frame.seq - last_seq - 1
+        elif frame.seq <= last_seq:
+            self.plant_restarts += 1
 
     def _watchdog(self) -> None:
         # Wakes the blocking receive loop so it can resend or give up; it never touches the controller.
@@ -145,6 +188,10 @@ class ControllerService(Node):
             stale_frames=core.stale_frames,
             protocol_errors=self.protocol_errors,
             resends=self.resends,
+            frames_missed=self.frames_missed,
+            late_frames=self.late_frames,
+            plant_restarts=self.plant_restarts,
+            loop_breaks=self.loop_breaks,
             updates=controller.updates,
         )
         if cfg.summary_path:
@@ -165,6 +212,7 @@ class ControllerService(Node):
         t_sent = time.perf_counter_ns()
         t_start = time.perf_counter()
         self._last_activity = last_frame_time = time.monotonic()
+        last_seq = 0
         end = time.monotonic() + cfg.duration_s if cfg.duration_s else float("inf")
         while not self.stop_event.is_set() and (cfg.iterations is None or core.stats.iterations < cfg.iterations):
             if time.monotonic() >= end:
@@ -172,18 +220,23 @@ class ControllerService(Node):
             sample = frames.recv()
             t_recv = time.perf_counter_ns()
             payload = sample.payload.to_bytes()
-            if payload == self.wake_token:
+            if payload == self.wake_token or not self._plant_present.is_set():
                 if self.stop_event.is_set():
                     break
                 now = time.monotonic()
-                if now - last_frame_time > cfg.give_up_s:
+                if not self._plant_present.is_set():
+                    self._break_loop("plant left the network")
+                if cfg.give_up_s and now - last_frame_time > cfg.give_up_s:
                     raise NodeError(f"no frame from the plant of rig {self.rig_name!r} for {cfg.give_up_s:g} s")
-                if not freerun and now - self._last_activity > cfg.frame_timeout_s:
-                    # Lost command or frame: the plant answers a repeated seq with its last frame.
+                if now - self._last_activity > cfg.frame_timeout_s:
+                    # Lost command or frame, or a restarted plant: resend. A plant answers a repeated
+                    # seq with its last frame; a new plant takes it as its first command.
+                    self._break_loop(f"no answer to command {core.command_seq} for {cfg.frame_timeout_s:g} s")
                     commands.put(encode_command(core.last_command))
                     self.resends += 1
                     self._last_activity = now
-                continue
+                if payload == self.wake_token:
+                    continue
             if freerun:
                 # Act on the newest frame; older queued ones are stale by definition.
                 while (newer := frames.try_recv()) is not None:
@@ -197,10 +250,16 @@ class ControllerService(Node):
                 self.protocol_errors += 1
                 self.errors.append(str(exc))
                 continue
-            self._last_activity = last_frame_time = time.monotonic()
+            last_frame_time = time.monotonic()
+            self._check_sequence(frame, last_seq)
+            last_seq = frame.seq
+            if (time.time_ns() - frame.publish_time_ns) > budget_ns:
+                self.late_frames += 1
             if not core.answers_last_command(frame):
                 core.stale_frames += 1
                 continue
+            self._last_activity = last_frame_time
+            self._restore_loop()
             rtt = t_recv - t_sent
             done = cfg.iterations is not None and core.stats.iterations + 1 >= cfg.iterations
             command = core.on_frame(frame)
@@ -217,5 +276,5 @@ class ControllerService(Node):
         measured = core.stats.iterations - min(cfg.warmup_iterations, core.stats.iterations)
         summary["iterations_per_s"] = measured / wall if wall > 0 else 0.0
         if cfg.samples_path:
-            Path(cfg.samples_path).write_text(json.dumps({"rtt_us": [x / 1e3 for x in core.stats.rtt_ns]}))
+            Path(cfg.samples_path).write_text(json.dumps({"rtt_us": core.stats.recent_rtt_us()}))
         return summary

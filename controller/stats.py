@@ -1,10 +1,23 @@
-"""Run statistics: metric per phase, loop latency, compute budget (the run summary)."""
+"""Run statistics in bounded memory: metric per phase, loop latency, compute budget.
+
+Long and endless runs must not grow: latencies go into a log-bucketed
+histogram (HdrHistogram-style, 1% resolution, exact count/mean/RMS/max); the
+metric series is kept exactly for the first 65 536 values and beyond that as
+block sums of 256 values.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from protocol.latency import LatencyHistogram, latency_summary
+
+__all__ = ["LatencyHistogram", "PhaseStats", "RunStats", "latency_summary"]
+
+METRIC_BLOCK = 256
+EXACT_METRICS = 65_536
 
 
 @dataclass
@@ -19,27 +32,9 @@ class PhaseStats:
         return self.metric_sum / self.metric_count if self.metric_count else float("nan")
 
 
-def latency_summary(samples_ns: np.ndarray, prefix: str = "rtt") -> dict[str, float]:
-    """Percentiles, mean, max and RMS jitter (std) of latency samples, in microseconds."""
-    if samples_ns.size == 0:
-        keys = ("p50", "p90", "p99", "p999", "max", "mean")
-        return {**{f"{prefix}_{k}_us": float("nan") for k in keys}, "jitter_us": float("nan")}
-    us = samples_ns / 1e3
-    p50, p90, p99, p999 = np.percentile(us, [50, 90, 99, 99.9])
-    return {
-        f"{prefix}_p50_us": float(p50),
-        f"{prefix}_p90_us": float(p90),
-        f"{prefix}_p99_us": float(p99),
-        f"{prefix}_p999_us": float(p999),
-        f"{prefix}_max_us": float(us.max()),
-        f"{prefix}_mean_us": float(us.mean()),
-        "jitter_us": float(us.std()),
-    }
-
-
 @dataclass
 class RunStats:
-    """Everything the run summary reports, accumulated per loop iteration.
+    """Everything the run summary reports, accumulated per loop iteration in bounded memory.
 
     The metric statistics count frames measured under APPLY commands only: they are
     the metric of the controller's control state; SPGD's probe frames (J_{t+1/2}) are
@@ -47,11 +42,24 @@ class RunStats:
     """
 
     phases: dict[str, PhaseStats] = field(default_factory=dict)
-    metrics: list[float] = field(default_factory=list)
     iterations: int = 0
-    rtt_ns: list[int] = field(default_factory=list)
-    compute_ns: list[int] = field(default_factory=list)
+    metric_count: int = 0
+    last_metric: float = float("nan")
+    metric_blocks: list[float] = field(default_factory=list)
+    """Sums of consecutive blocks of METRIC_BLOCK metric values."""
+    exact_metrics: np.ndarray = field(default_factory=lambda: np.zeros(EXACT_METRICS))
+    _block_sum: float = 0.0
+    _block_n: int = 0
+    metric_total: float = 0.0
+    rtt: LatencyHistogram = field(default_factory=LatencyHistogram)
+    compute: LatencyHistogram = field(default_factory=LatencyHistogram)
     overruns: int = 0
+    recent_rtt_ns: np.ndarray = field(default_factory=lambda: np.zeros(100_000, dtype=np.int64))
+    """The last 100 000 RTT samples (a ring), for histograms."""
+
+    @property
+    def metrics_available(self) -> bool:
+        return self.metric_count > 0
 
     def add_frame(self, phase: str, metric: float, probe: bool) -> None:
         stats = self.phases.get(phase)
@@ -62,31 +70,55 @@ class RunStats:
         if not probe:
             stats.metric_sum += metric
             stats.metric_count += 1
-            self.metrics.append(metric)
+            self.metric_count += 1
+            self.metric_total += metric
+            self.last_metric = metric
+            if self.metric_count <= EXACT_METRICS:
+                self.exact_metrics[self.metric_count - 1] = metric
+            self._block_sum += metric
+            self._block_n += 1
+            if self._block_n == METRIC_BLOCK:
+                self.metric_blocks.append(self._block_sum)
+                self._block_sum, self._block_n = 0.0, 0
 
     def add_timing(self, rtt_ns: int | None, compute_ns: int, budget_ns: int) -> None:
         if rtt_ns is not None:
-            self.rtt_ns.append(rtt_ns)
-        self.compute_ns.append(compute_ns)
+            self.recent_rtt_ns[self.rtt.count % self.recent_rtt_ns.size] = rtt_ns
+            self.rtt.add(rtt_ns)
+        self.compute.add(compute_ns)
         if compute_ns > budget_ns:
             self.overruns += 1
 
+    def recent_rtt_us(self) -> list[float]:
+        n = min(self.rtt.count, self.recent_rtt_ns.size)
+        return (self.recent_rtt_ns[:n] / 1e3).tolist()
+
+    def mean_second_half(self) -> float:
+        """Mean metric over the second half of the run (beyond 65 536 values: from a block boundary)."""
+        n = self.metric_count
+        if not n:
+            return float("nan")
+        if n <= EXACT_METRICS:
+            return float(self.exact_metrics[n // 2 : n].mean())
+        blocks = self.metric_blocks[len(self.metric_blocks) // 2 :]
+        return (sum(blocks) + self._block_sum) / (len(blocks) * METRIC_BLOCK + self._block_n)
+
     def summary(self) -> dict:
-        metrics = np.asarray(self.metrics)
-        half = metrics[metrics.size // 2 :]
         out = {
             "iterations": self.iterations,
-            "mean_metric": float(metrics.mean()) if metrics.size else float("nan"),
-            "final_metric": float(metrics[-1]) if metrics.size else float("nan"),
-            "mean_metric_second_half": float(half.mean()) if half.size else float("nan"),
+            "mean_metric": self.metric_total / self.metric_count if self.metric_count else float("nan"),
+            "final_metric": self.last_metric,
+            "mean_metric_second_half": self.mean_second_half(),
             "overruns": self.overruns,
             "phases": [
                 {"name": p.name, "iterations": p.iterations, "mean_metric": p.mean_metric}
                 for p in self.phases.values()
             ],
         }
-        out.update(latency_summary(np.asarray(self.rtt_ns, dtype=np.float64)))
-        compute = latency_summary(np.asarray(self.compute_ns, dtype=np.float64), "compute")
-        compute.pop("jitter_us")
+        rtt = self.rtt.summary("rtt")
+        out.update(rtt)
+        out["jitter_us"] = out.pop("rtt_rms_us")
+        compute = self.compute.summary("compute")
+        compute.pop("compute_rms_us")
         out.update(compute)
         return out

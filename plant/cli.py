@@ -48,14 +48,19 @@ def make_transport(listen, connect, zenoh_config, zenoh_mode) -> TransportConfig
               help="free-run: a frame is answered in time if its command arrives within this many microseconds")
 @click.option("--summary", "summary_path", type=click.Path(dir_okay=False), default=None,
               help="write the plant's summary (counters, free-run command age) as JSON on exit")
+@click.option("--watchdog-ms", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="free-run: safe state after this long without a valid command (default 5 frame periods)")
+@click.option("--safe-action", type=click.Choice(["safe", "hold"]), default="safe", show_default=True,
+              help="safe state: apply the rig's safe command, or hold the last valid one")
 def plant_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, scenario, preset, seed, mode,
-                  frame_rate, node, settings, budget_us, summary_path):
+                  frame_rate, node, settings, budget_us, summary_path, watchdog_ms, safe_action):
     """Run an emulated rig (tracking or beam) as a plant service until stopped (Ctrl-C)."""
     emulator = make_rig(scenario, preset=preset, overrides=parse_overrides(settings), rig_name=rig, seed=seed)
     service = PlantService(
         emulator,
         PlantServiceConfig(rig=rig, node=node, mode=TimingMode(mode), frame_rate_hz=frame_rate, budget_us=budget_us,
-                           summary_path=summary_path,
+                           summary_path=summary_path, safe_action=safe_action,
+                           watchdog_s=watchdog_ms / 1e3 if watchdog_ms else None,
                            transport=make_transport(listen, connect, zenoh_config, zenoh_mode)),
     )
     service.parent_pid = parent_pid

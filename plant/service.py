@@ -16,7 +16,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from plant.core import PlantCore
@@ -24,6 +23,7 @@ from plant.rig import Rig
 from protocol import keys
 from protocol.codec import decode_command, encode_frame, encode_rig_description
 from protocol.errors import ProtocolError
+from protocol.latency import LatencyHistogram
 from protocol.messages import CommandKind, FrameFlag, RigDescription, TimingMode
 from protocol.node import Node
 from protocol.session import FRAME_QOS, INFO_ENCODING, TransportConfig
@@ -39,6 +39,12 @@ class PlantServiceConfig:
     status_period_s: float = 1.0
     budget_us: float = 500.0
     """Free-run: a frame counts as answered in time if a command answering it arrives within this budget."""
+    watchdog_s: float | None = None
+    """Free-run: enter the safe state when no valid command arrived for this long (default: 5 frame periods).
+    Lockstep: after this long without a command the plant reports ``waiting`` (default 1 s)."""
+    safe_action: str = "safe"
+    """What the safe state applies: ``safe`` = the rig's safe command (for hardware: laser disabled),
+    ``hold`` = keep the last valid command."""
     summary_path: str | None = None
     transport: TransportConfig = dataclasses.field(default_factory=TransportConfig)
 
@@ -54,10 +60,34 @@ class PlantService(Node):
         self.description: RigDescription | None = None
         self.frames_published = 0
         self._rate_mark = (time.monotonic(), 0)
-        self.command_age_us: list[float] = []
-        self.command_age_frames: list[int] = []
+        self._frame_rate = 0.0
+        self.command_age = LatencyHistogram()
+        self.command_age_frames_total = 0
+        self.command_age_frames_max = 0
         self._publish_times: dict[int, int] = {}
         self.answered_in_budget = 0
+        self.watchdog_trips = 0
+        self.last_trip_delay_s: float | None = None
+        self._last_command_time = time.monotonic()
+        self._got_command = False
+        if config.safe_action not in ("safe", "hold"):
+            raise ValueError(f"safe action {config.safe_action!r}: choose safe or hold")
+        if config.watchdog_s is not None:
+            self.watchdog_s = config.watchdog_s
+        else:
+            self.watchdog_s = 5.0 / config.frame_rate_hz if config.mode is TimingMode.FREERUN else 1.0
+
+    @property
+    def state(self) -> str:
+        """running / waiting / safe / fault / stopped (lockstep: waiting when no command came lately)."""
+        if (self._state == "running" and self.config.mode is TimingMode.LOCKSTEP
+                and time.monotonic() - self._last_command_time > self.watchdog_s):
+            return "waiting"
+        return self._state
+
+    @state.setter
+    def state(self, value: str) -> None:
+        self._state = value
 
     # --- status ------------------------------------------------------------------------
 
@@ -68,12 +98,16 @@ class PlantService(Node):
             counters.update(self.core.guard.counters.as_dict())
             counters["commands_duplicate"] = self.core.duplicates
             counters["commands_stale"] = self.core.stale
+            counters["watchdog_trips"] = self.watchdog_trips
+        gauges["frame_rate_hz"] = self._frame_rate
+        return counters, gauges
+
+    def update_rates(self) -> None:
         now = time.monotonic()
         t0, n0 = self._rate_mark
         if now > t0:
-            gauges["frame_rate_hz"] = (self.frames_published - n0) / (now - t0)
+            self._frame_rate = (self.frames_published - n0) / (now - t0)
         self._rate_mark = (now, self.frames_published)
-        return counters, gauges
 
     # --- main loop -----------------------------------------------------------------------
 
@@ -89,7 +123,6 @@ class PlantService(Node):
         )
         self.description = desc
         self.core = PlantCore(self.rig)
-        info_payload = encode_rig_description(desc)
         session = self.open()
         try:
             self._frames = session.declare_publisher(keys.frame(self.rig_name), **FRAME_QOS)
@@ -97,10 +130,12 @@ class PlantService(Node):
             self.wake_on_stop(keys.command(self.rig_name))
 
             def answer_info(query: zenoh.Query) -> None:
-                query.reply(keys.info(self.rig_name), info_payload, encoding=INFO_ENCODING)
+                payload = encode_rig_description(dataclasses.replace(desc, state=self.state))
+                query.reply(keys.info(self.rig_name), payload, encoding=INFO_ENCODING)
 
             self._info = session.declare_queryable(keys.info(self.rig_name), answer_info)
-            self.state = "waiting" if self.config.mode is TimingMode.LOCKSTEP else "running"
+            self.state = "waiting"
+            self._last_command_time = time.monotonic() - self.watchdog_s
             self.announce()
             if self.config.mode is TimingMode.LOCKSTEP:
                 self._run_lockstep()
@@ -117,13 +152,12 @@ class PlantService(Node):
         """Counters, and in free-run the command age at application and the fraction answered in time."""
         counters, _ = self.status_snapshot()
         out: dict = {"counters": counters, "mode": self.config.mode.value, "frames": self.frames_published}
-        if self.command_age_us:
-            ages = np.asarray(self.command_age_us)
-            frames = np.asarray(self.command_age_frames)
+        if self.command_age.count:
+            ages = self.command_age
             out.update(
-                command_age_p50_us=float(np.percentile(ages, 50)), command_age_p99_us=float(np.percentile(ages, 99)),
-                command_age_mean_frames=float(frames.mean()), command_age_max_frames=int(frames.max()),
-                commands_applied=int(ages.size),
+                command_age_p50_us=ages.percentile(50) / 1e3, command_age_p99_us=ages.percentile(99) / 1e3,
+                command_age_mean_frames=self.command_age_frames_total / ages.count,
+                command_age_max_frames=self.command_age_frames_max, commands_applied=ages.count,
                 answered_in_budget_fraction=self.answered_in_budget / max(self.frames_published, 1),
                 budget_us=self.config.budget_us,
             )
@@ -155,47 +189,82 @@ class PlantService(Node):
             if command is None:
                 continue
             self.state = "running"
+            self._last_command_time = time.monotonic()
             frame = core.handle(command)
             if frame is not None:
                 self._publish(frame)
 
     def _account_age(self, command) -> None:
         now = time.time_ns()
-        self.command_age_us.append((now - command.publish_time_ns) / 1e3)
-        self.command_age_frames.append(self.core.frame_seq - command.frame_seq)
+        self.command_age.add(max(now - command.publish_time_ns, 0))
+        frames = self.core.frame_seq - command.frame_seq
+        self.command_age_frames_total += frames
+        self.command_age_frames_max = max(self.command_age_frames_max, frames)
         # In time = the controller published its answer within the budget after the frame was
         # published (frame transport + controller compute; same-host clocks, or synchronized ones).
         published = self._publish_times.pop(command.frame_seq, None)
         if published is not None and (command.publish_time_ns - published) / 1e3 <= self.config.budget_us:
             self.answered_in_budget += 1
 
+    def _latest_command(self):
+        """Drain the command queue; the newest valid command of the current stream, or None."""
+        core = self.core
+        latest = None
+        while (sample := self._commands.try_recv()) is not None:
+            payload = sample.payload.to_bytes()
+            if payload == self.wake_token:
+                continue
+            command = self._decode(payload)
+            if command is None:
+                continue
+            if command.seq == 1 and command.frame_seq == 0:
+                core.last_command_seq = 0  # a new controller's numbering
+            if command.seq <= core.last_command_seq:
+                core.stale += 1
+                continue
+            core.last_command_seq = command.seq
+            latest = command
+        return latest
+
     def _run_freerun(self) -> None:
+        """Fixed-rate frames with the latest valid command; the watchdog enters the safe state.
+
+        Until the first command, and whenever no valid command came for ``watchdog_s``,
+        the plant is in its safe state: it applies the rig's safe command (or holds the
+        last one) and flags every frame SAFE_STATE, until a valid new command arrives.
+        """
         core = self.core
         period = 1.0 / self.config.frame_rate_hz
-        control = self.description.safe_command
-        fresh_flags = 0
+        safe = self.description.safe_command
+        control = safe
+        flags = 0
         next_tick = time.perf_counter()
         while not self.stop_event.is_set():
-            fresh = False
-            while (sample := self._commands.try_recv()) is not None:
-                payload = sample.payload.to_bytes()
-                if payload == self.wake_token:
-                    continue
-                command = self._decode(payload)
-                if command is None:
-                    continue
-                if command.seq == 1 and command.frame_seq == 0:
-                    core.last_command_seq = 0  # a new controller's numbering
-                if command.seq <= core.last_command_seq:
-                    continue
-                control, fresh_flags = core.guard.admit(command.control)
+            command = self._latest_command()
+            now = time.monotonic()
+            if command is not None:
+                control, flags = core.guard.admit(command.control)
                 if command.kind is CommandKind.MEASURE:
-                    fresh_flags |= FrameFlag.PROBE
-                core.last_command_seq = command.seq
-                fresh = True
+                    flags |= FrameFlag.PROBE
                 self._account_age(command)
-            flags = fresh_flags if fresh else fresh_flags | FrameFlag.HELD
-            self._publish(core.hold(control, flags))
+                self._last_command_time = now
+                self._got_command = True
+                self.state = "running"
+                frame_flags = flags
+            elif self._state == "running" and now - self._last_command_time > self.watchdog_s:
+                self.watchdog_trips += 1
+                self.last_trip_delay_s = now - self._last_command_time
+                self.state = "safe"
+                self.errors.append(f"watchdog: no valid command for {self.last_trip_delay_s * 1e3:.1f} ms")
+                frame_flags = flags | FrameFlag.HELD
+            else:
+                frame_flags = flags | FrameFlag.HELD
+            if self._state in ("safe", "waiting"):
+                applied = safe if (self.config.safe_action == "safe" or not self._got_command) else control
+                frame_flags = (frame_flags & ~FrameFlag.PROBE) | FrameFlag.SAFE_STATE
+            else:
+                applied = control
+            self._publish(core.hold(applied, frame_flags))
             next_tick += period
             delay = next_tick - time.perf_counter()
             if delay > 0:

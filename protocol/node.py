@@ -9,6 +9,7 @@ can wake its own blocked receive loop with a session-local sample. Services
 
 from __future__ import annotations
 
+import collections
 import os
 import signal
 import threading
@@ -40,7 +41,8 @@ class Node:
         self.status_period_s = status_period_s
         self.stop_event = threading.Event()
         self.state = "starting"
-        self.errors: list[str] = []
+        self.errors: collections.deque[str] = collections.deque(maxlen=20)
+        """The most recent error messages (bounded: a long run must not grow)."""
         # Local wake-up samples carry this token so they are never mistaken for remote data.
         self.wake_token = b"powerbeam-wake:" + os.urandom(16)
         self.session: zenoh.Session | None = None
@@ -67,7 +69,7 @@ class Node:
     def current_status(self) -> Status:
         counters, gauges = self.status_snapshot()
         return Status(node=self.name, role=self.role, state=self.state, publish_time_ns=time.time_ns(),
-                      counters=counters, gauges=gauges, errors=tuple(self.errors[-5:]), seq=self._status_seq)
+                      counters=counters, gauges=gauges, errors=tuple(self.errors)[-5:], seq=self._status_seq)
 
     def _answer_status(self, query: zenoh.Query) -> None:
         try:
@@ -185,7 +187,11 @@ class Node:
         if self._status_pub is None:
             return
         self._status_seq += 1
+        self.update_rates()
         self._status_pub.put(encode_status(self.current_status()))
+
+    def update_rates(self) -> None:  # noqa: B027 - optional hook
+        """Recompute rate gauges; called once per status period (not by status queries)."""
 
     def _status_loop(self) -> None:
         while not self.stop_event.wait(self.status_period_s):

@@ -17,6 +17,7 @@ import numpy as np
 import zenoh
 
 from protocol import keys
+from protocol.latency import latency_summary
 from protocol.node import Node
 from protocol.session import COMMAND_QOS, FRAME_QOS, TransportConfig
 
@@ -57,8 +58,6 @@ def run_pong(rig: str, transport: TransportConfig, reply_bytes: int) -> int:
 def run_ping(rig: str, transport: TransportConfig, ping_bytes: int, duration_s: float, warmup: int = 200,
              wait_timeout_s: float = 30.0, out: str | None = None) -> dict:
     """Ping for ``duration_s`` after a warm-up; returns the RTT samples' summary (and writes it to ``out``)."""
-    from controller.stats import latency_summary
-
     node = Node(rig, "ping", "bench", transport)
     ping_key, pong_key = _keys(rig)
     session = node.open()

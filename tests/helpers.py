@@ -49,6 +49,15 @@ class Tap:
         with self._lock:
             store.append(sample.payload.to_bytes())
 
+    def ready(self, rig: str, node: str = "plant", timeout_s: float = 30.0) -> None:
+        """Wait until ``node`` answers a status query: it has then registered the tap's subscriptions."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if any(r.ok is not None for r in self.session.get(keys.status(rig, node), timeout=0.5)):
+                return
+            time.sleep(0.05)
+        raise AssertionError(f"{node} of rig {rig} never answered")
+
     def wait_frames(self, n: int, timeout_s: float = 30.0) -> None:
         deadline = time.monotonic() + timeout_s
         while len(self.frames) < n and time.monotonic() < deadline:

@@ -24,6 +24,7 @@ def run_two_process(tmp_path, ports, controller: str, iterations: int, seed: int
     plant = service("plant", tmp_path, "plant", "--listen", f"tcp/127.0.0.1:{plant_port}", "--seed", str(seed),
                     *plant_args)
     tap = Tap("sim", connect=[plant_port], listen=tap_port)
+    tap.ready("sim")
     try:
         ctrl = service("controller", tmp_path, "controller", "--listen", f"tcp/127.0.0.1:{ctrl_port}",
                        "--connect", f"tcp/127.0.0.1:{plant_port}", "--connect", f"tcp/127.0.0.1:{tap_port}",
