@@ -26,6 +26,9 @@ from plant.trajectories import CircularTrajectory, GaussianTrajectory, Trajector
 from protocol.messages import ChannelSpec, ImageSpec, RigDescription, TimingMode
 
 
+_UNDERFLOW = 1.1e-19
+
+
 class TrackingConfig(BaseModel):
     """Parameters of the tracking rig; defaults are the paper's (section 3.1)."""
 
@@ -91,18 +94,30 @@ class TrackingRig(EmulatedRig):
         return self._description
 
     def spot_profiles(self, control: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """The separable factors (along x, along y) of the spot of equation (I)."""
+        """The separable factors (along x, along y) of the spot of equation (I).
+
+        Values below sqrt(FLT_MIN) ~ 1.1e-19 are set to zero: their products would be
+        float32 denormals, which are ~10x slower to multiply and carry no signal
+        (the image is exact to 1e-19 of its peak).
+        """
         x_t, y_t = self.trajectory.position(t)
         b1 = self.config.beta1
         gx = np.exp(-((self.axis - x_t + control[0]) ** 2) / b1**2)
         gy = np.exp(-((self.axis - y_t + control[1]) ** 2) / b1**2)
+        gx[gx < _UNDERFLOW] = 0.0
+        gy[gy < _UNDERFLOW] = 0.0
         return gx, gy
 
     def measure(self, control: np.ndarray, t: float) -> tuple[float, np.ndarray]:
         """Spot image (I) and metric (M) by grid quadrature; both separable, so O(N) + one outer product."""
         gx, gy = self.spot_profiles(control, t)
         metric = float(self._metric_norm * (gx @ self._metric_window) * (gy @ self._metric_window))
-        image = np.multiply.outer(gy.astype(np.float32), gx.astype(np.float32))
+        # Only the rows and columns the spot reaches are multiplied; the rest of the frame is zero.
+        image = np.zeros((gy.size, gx.size), dtype=np.float32)
+        cols, rows = np.flatnonzero(gx), np.flatnonzero(gy)
+        if cols.size and rows.size:
+            c0, c1, r0, r1 = cols[0], cols[-1] + 1, rows[0], rows[-1] + 1
+            np.multiply.outer(gy[r0:r1].astype(np.float32), gx[c0:c1].astype(np.float32), out=image[r0:r1, c0:c1])
         return metric, image
 
     def analytic_metric(self, control: np.ndarray, t: float) -> float:
