@@ -263,8 +263,10 @@ def test_soak_short(tmp_path) -> None:
     out = subprocess.run([sys.executable, "-m", "controller.cli", "soak", "--duration", "30", "--out",
                           str(tmp_path / "soak.mcap"), "--json"], capture_output=True, text=True, timeout=300)
     r = json.loads(out.stdout)
-    assert out.returncode == 0, (r["checks"], out.stderr[-2000:])
-    assert r["passed"] and r["iterations"] > 1000
+    checks = r["checks"]
+    # 30 s is too short for allocator arenas to plateau: memory growth is asserted by the 10-minute soak.
+    assert all(ok for name, ok in checks.items() if name != "memory_growth_below_limit"), checks
+    assert r["iterations"] > 1000 and set(r["memory"]) == {"plant", "controller", "recorder"}
     assert not list(tmp_path.glob("soak*.mcap"))  # audited and deleted
     assert not descendants()
 
@@ -274,3 +276,4 @@ def test_soak_ten_minutes(tmp_path) -> None:
     out = subprocess.run([sys.executable, "-m", "controller.cli", "soak", "--duration", "600", "--out",
                           str(tmp_path / "soak.mcap"), "--json"], capture_output=True, text=True, timeout=1200)
     assert out.returncode == 0, out.stdout[-3000:]
+    assert json.loads(out.stdout)["passed"]
