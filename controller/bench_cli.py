@@ -63,6 +63,24 @@ def format_latency(r: dict) -> str:
     return "\n".join(lines)
 
 
+@bench_group.command("plant")
+@click.option("--preset", "presets", multiple=True, type=click.Choice(["fast", "paper"]),
+              help="beam presets to measure (default: fast and paper)")
+@click.option("--backend", "backends", multiple=True, type=click.Choice(["fftw", "torch", "torch-cuda"]),
+              help="FFT backends (default: fftw and torch)")
+@click.option("--repeats", type=click.IntRange(min=1), default=5, show_default=True,
+              help="rounds of the interleaved floor/propagation timing (best of)")
+@click.option("--frames", type=click.IntRange(min=1), default=20, show_default=True,
+              help="full measure() calls timed for frames/s")
+@click.option("--json", "as_json", is_flag=True)
+def plant_bench_command(presets, backends, repeats, frames, as_json):
+    """One propagation per preset and backend against the bare FFTs it needs (same run), and frames/s."""
+    from plant.bench import bench_plant, format_report
+
+    r = bench_plant(tuple(presets) or ("fast", "paper"), tuple(backends) or ("fftw", "torch"), repeats, frames)
+    click.echo(json.dumps(r, indent=2) if as_json else format_report(r))
+
+
 @bench_group.command("recorder")
 @click.option("--duration", type=click.FloatRange(min=0.2), default=3.0, show_default=True,
               help="seconds per case")

@@ -20,8 +20,11 @@ from controller.service import ControllerService, ControllerServiceConfig
 from plant.cli import make_transport, plant_command, transport_options
 from plant.rig import RigError
 from plant.scenarios import SCENARIOS, ScenarioError, make_rig, parse_overrides
+from protocol.conformance_cli import conformance_command
 from protocol.errors import ProtocolError
 from protocol.node import NodeError
+from protocol.router_cli import router_command
+from protocol.security_cli import security_group
 from protocol.session import TransportConfigError
 from recorder.cli import record_command, recover_command, replay_command, report_command
 from recorder.reading import RecordingError
@@ -42,7 +45,8 @@ def cli() -> None:
 
 
 cli.add_command(plant_command)
-for command in (record_command, replay_command, report_command, recover_command, bench_group):
+for command in (record_command, replay_command, report_command, recover_command, bench_group, conformance_command,
+                router_command, security_group):
     cli.add_command(command)
 
 

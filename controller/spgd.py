@@ -38,14 +38,18 @@ class SPGDConfig(BaseModel):
     b_gamma: float = Field(5.0, ge=0, description="gain floor b_gamma")
     perturbation: Literal["uniform", "bernoulli"] = "uniform"
     channel_scale: list[float] | None = Field(None, description="per-channel scaling du^k (length K); default 1")
+    tilt_scale: Literal["aperture", "none"] = Field(
+        "aperture", description="scale rad/m channels by 2/d (d: subaperture diameter), so a tilt perturbation "
+        "moves the subaperture edge's phase as much as a piston perturbation moves it")
     seed: int = Field(0, ge=0)
 
 
 SCENARIO_DEFAULTS: dict[str, dict] = {
     # Tracking (section 3.1): controls in scene units; the spot radius is 0.4.
     "tracking": dict(a_sigma=0.1, b_sigma=0.05, mu=1.0, a_gamma=20.0, b_gamma=50.0),
-    # Fiber array (section 3.2): phases in radians, tilts in rad/m; tuned for K = 57.
-    "beam": dict(a_sigma=0.3, b_sigma=0.05, mu=1.0, a_gamma=3.0, b_gamma=1.0),
+    # Fiber array (section 3.2): phases in radians, tilts in rad/m scaled by 2/d (tilt_scale); tuned on the
+    # fast preset from u = 0 (collimated): 4000 exchanges reach J ~ 0.4 (none: 0.007).
+    "beam": dict(a_sigma=0.2, b_sigma=0.05, mu=1.0, a_gamma=50.0, b_gamma=20.0),
 }
 
 
@@ -66,6 +70,10 @@ class SPGD(Controller):
         if c.channel_scale is not None and len(c.channel_scale) != k:
             raise ValueError(f"channel_scale has {len(c.channel_scale)} values, the rig has K = {k}")
         self.scale = np.ones(k) if c.channel_scale is None else np.asarray(c.channel_scale, dtype=np.float64)
+        d = description.geometry.subaperture_diameter_m
+        if c.tilt_scale == "aperture" and d > 0:
+            tilts = np.array([ch.unit == "rad/m" for ch in description.channels])
+            self.scale = np.where(tilts, self.scale * 2.0 / d, self.scale)
         self.u = description.safe_command.copy()
         self.du = np.zeros(k)
         self._probe = np.zeros(k)

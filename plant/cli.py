@@ -49,15 +49,23 @@ def make_transport(listen, connect, zenoh_config, zenoh_mode) -> TransportConfig
 @click.option("--summary", "summary_path", type=click.Path(dir_okay=False), default=None,
               help="write the plant's summary (counters, free-run command age) as JSON on exit")
 @click.option("--watchdog-ms", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="free-run: safe state after this long without a valid command (default 5 frame periods)")
+              help="free-run: safe state after this long without a valid command (default 5 frame periods, >= 20 ms)")
 @click.option("--safe-action", type=click.Choice(["safe", "hold"]), default="safe", show_default=True,
               help="safe state: apply the rig's safe command, or hold the last valid one")
+@click.option("--driver", default=None, metavar="MODULE:CLASS",
+              help="run a hardware driver (a plant.rig.Rig subclass) instead of an emulated scenario; "
+                   "--set KEY=VALUE go to its constructor (docs/hardware.md)")
 def plant_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, scenario, preset, seed, mode,
-                  frame_rate, node, settings, budget_us, summary_path, watchdog_ms, safe_action):
-    """Run an emulated rig (tracking or beam) as a plant service until stopped (Ctrl-C)."""
-    emulator = make_rig(scenario, preset=preset, overrides=parse_overrides(settings), rig_name=rig, seed=seed)
+                  frame_rate, node, settings, budget_us, summary_path, watchdog_ms, safe_action, driver):
+    """Run an emulated rig (tracking or beam) or a hardware driver as a plant service until stopped (Ctrl-C)."""
+    if driver:
+        from plant.drivers import load_driver
+
+        device = load_driver(driver, rig_name=rig, settings=parse_overrides(settings))
+    else:
+        device = make_rig(scenario, preset=preset, overrides=parse_overrides(settings), rig_name=rig, seed=seed)
     service = PlantService(
-        emulator,
+        device,
         PlantServiceConfig(rig=rig, node=node, mode=TimingMode(mode), frame_rate_hz=frame_rate, budget_us=budget_us,
                            summary_path=summary_path, safe_action=safe_action,
                            watchdog_s=watchdog_ms / 1e3 if watchdog_ms else None,

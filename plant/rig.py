@@ -80,12 +80,24 @@ class Rig(abc.ABC):
         self._state = RigState.INACTIVE
 
     def shutdown(self) -> None:
-        """Release everything; the rig cannot be used afterwards."""
+        """Release everything; the rig cannot be used afterwards.
+
+        After a fault the deactivate hook still runs (for hardware: the laser is switched
+        off); an error there is raised after the rig is finalized, never swallowed.
+        """
+        error: Exception | None = None
         if self._state is RigState.ACTIVE:
             self.deactivate()
+        elif self._state is RigState.FAULT:
+            try:
+                self._on_deactivate()
+            except Exception as exc:
+                error = exc
         if self._state is not RigState.FINALIZED:
             self._on_shutdown()
             self._state = RigState.FINALIZED
+        if error is not None:
+            raise RigError(f"{type(self).__name__}: deactivation after a fault failed: {error}") from error
 
     def __enter__(self) -> Rig:
         if self._state is RigState.UNCONFIGURED:

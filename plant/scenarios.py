@@ -29,8 +29,9 @@ def _beam(preset: str | None, overrides: dict, rig_name: str, seed: int) -> Emul
     name = preset or "fast"
     if name not in beam.PRESETS:
         raise ScenarioError(f"beam has no preset {name!r}; choose one of {', '.join(beam.PRESETS)}")
-    config = _validate(beam.BeamConfig, {**beam.PRESETS[name], "seed": seed, **overrides}, "beam")
-    return beam.BeamRig(config, rig_name=rig_name)
+    config = _validate(beam.BeamConfig, {**beam.PRESETS[name], "seed": seed, "rig_name": rig_name, **overrides},
+                       "beam")
+    return beam.BeamRig(config)
 
 
 SCENARIOS: dict[str, Callable[[str | None, dict, str, int], EmulatedRig]] = {

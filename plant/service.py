@@ -40,7 +40,8 @@ class PlantServiceConfig:
     budget_us: float = 500.0
     """Free-run: a frame counts as answered in time if a command answering it arrives within this budget."""
     watchdog_s: float | None = None
-    """Free-run: enter the safe state when no valid command arrived for this long (default: 5 frame periods).
+    """Free-run: enter the safe state when no valid command arrived for this long (default: 5 frame periods,
+    at least 20 ms).
     Lockstep: after this long without a command the plant reports ``waiting`` (default 1 s)."""
     safe_action: str = "safe"
     """What the safe state applies: ``safe`` = the rig's safe command (for hardware: laser disabled),
@@ -75,7 +76,9 @@ class PlantService(Node):
         if config.watchdog_s is not None:
             self.watchdog_s = config.watchdog_s
         else:
-            self.watchdog_s = 5.0 / config.frame_rate_hz if config.mode is TimingMode.FREERUN else 1.0
+            # A few frame periods, but not less than 20 ms: a controller on a busy general-purpose
+            # host stalls for milliseconds now and then, and each stall would drop the loop to safe.
+            self.watchdog_s = max(5.0 / config.frame_rate_hz, 0.02) if config.mode is TimingMode.FREERUN else 1.0
 
     @property
     def state(self) -> str:

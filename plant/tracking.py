@@ -25,7 +25,6 @@ from plant.rig import EmulatedRig
 from plant.trajectories import CircularTrajectory, GaussianTrajectory, Trajectory
 from protocol.messages import ChannelSpec, ImageSpec, RigDescription, TimingMode
 
-
 _UNDERFLOW = 1.1e-19
 
 

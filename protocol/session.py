@@ -29,6 +29,11 @@ class TransportConfig:
     connect: tuple[str, ...] = ()
     config_file: str | None = None
     multicast_scouting: bool = False
+    lease_ms: int | None = 3000
+    """Zenoh lease: a silent peer is declared gone after this long (Zenoh's default is 10 s)."""
+    block_close_ms: int | None = 1000
+    """A link whose send queue stays blocked this long is closed (Zenoh's default is 5 s). Frames and
+    commands use BLOCK congestion control, so a dead subscriber would otherwise stall the plant."""
     extra: dict = field(default_factory=dict)
     """Further ``insert_json5`` settings, path -> JSON value (e.g. TLS or access control)."""
 
@@ -56,6 +61,11 @@ class TransportConfig:
                     "connect/retry",
                     json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}),
                 )
+            if self.lease_ms is not None:
+                conf.insert_json5("transport/link/tx/lease", json.dumps(self.lease_ms))
+            if self.block_close_ms is not None:
+                conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
+                                  json.dumps(self.block_close_ms * 1000))
             for key, value in self.extra.items():
                 conf.insert_json5(key, json.dumps(value))
         except TransportConfigError:

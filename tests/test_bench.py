@@ -43,6 +43,14 @@ def test_bench_recorder_has_zero_loss() -> None:
         assert case["raw"]["messages_per_s"] > 0 and case["recorder"]["mb_per_s"] > 0 and case["ratio"] > 0
 
 
+def test_bench_plant() -> None:
+    r = bench("plant", "--preset", "fast", "--backend", "fftw", "--backend", "torch", "--repeats", "1",
+              "--frames", "2")
+    assert [c["backend"] for c in r["cases"]] == ["fftw", "torch"]
+    for c in r["cases"]:
+        assert c["fft_floor_s"] > 0 and c["propagation_s"] > 0 and c["ratio_to_floor"] > 0.5 and c["frames_per_s"] > 0
+
+
 def test_bench_controller() -> None:
     r = bench("controller", "--duration", "0.1")
     assert r["spgd"]["k"] == 57 and r["spgd"]["step_us"] > 0

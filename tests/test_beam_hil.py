@@ -1,0 +1,16 @@
+"""The beam scenario through the same Zenoh services: SPGD raises the metric well above no control."""
+
+from __future__ import annotations
+
+from controller.launcher import RunSpec, launch
+from tests.helpers import descendants
+
+
+def test_spgd_on_the_beam_plant_over_zenoh(tmp_path) -> None:
+    common = dict(scenario="beam", preset="fast", iterations=2000, seed=3, record=False, timeout_s=900)
+    spgd = launch(RunSpec(controller="spgd", **common), workdir=str(tmp_path / "spgd"))
+    none = launch(RunSpec(controller="none", **common), workdir=str(tmp_path / "none"))
+    assert spgd["scenario"] == "beam" and spgd["iterations"] == 2000
+    assert none["mean_metric"] < 0.05  # collimated beamlets (u = 0) barely hit the smooth-Strehl window
+    assert spgd["mean_metric_second_half"] > 5 * none["mean_metric"]
+    assert not descendants()

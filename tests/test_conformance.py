@@ -1,0 +1,148 @@
+"""The conformance suite (protocol/conformance.py): emulated rigs and the example driver pass, a broken plant fails."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from click.testing import CliRunner
+
+from plant.drivers import load_driver
+from plant.service import PlantService, PlantServiceConfig
+from protocol import keys
+from protocol.codec import encode_frame, encode_rig_description, encode_status
+from protocol.conformance import format_results, run_conformance
+from protocol.conformance_cli import conformance_command
+from protocol.messages import ChannelSpec, Frame, ImageSpec, RigDescription, Status, TimingMode
+from protocol.session import FRAME_QOS, TransportConfig, loopback
+from tests.helpers import descendants, service
+
+SMALL = ("--set", "grid=64")
+
+
+def _failures(results) -> list[str]:
+    return [f"{r.name}: {r.detail}" for r in results if not r.passed]
+
+
+def test_tracking_rig_lockstep_passes_through_the_cli(tmp_path, free_port) -> None:
+    plant = service("plant", tmp_path, "plant", "--listen", loopback(free_port), "--rig", "conf", *SMALL)
+    try:
+        out = CliRunner().invoke(conformance_command, ["--rig", "conf", "--connect", loopback(free_port)])
+    finally:
+        plant.stop()
+    assert out.exit_code == 0, out.output
+    assert "FAIL" not in out.output and "19/19 checks passed" in out.output
+    assert plant.poll() == 0, (tmp_path / "plant.log").read_text()
+    assert not descendants()
+
+
+def test_tracking_rig_freerun_passes(tmp_path, free_port) -> None:
+    plant = service("plant", tmp_path, "plant", "--listen", loopback(free_port), "--rig", "conf", "--mode", "freerun",
+                    "--frame-rate", "100", *SMALL)
+    try:
+        results = run_conformance("conf", TransportConfig(connect=(loopback(free_port),)))
+    finally:
+        plant.stop()
+    assert not _failures(results), format_results(results)
+    names = {r.name for r in results}
+    assert {"watchdog", "timing mode", "clamping", "reject malformed", "new stream"} <= names
+    assert not descendants()
+
+
+@pytest.mark.parametrize("mode", [TimingMode.LOCKSTEP, TimingMode.FREERUN])
+def test_example_mopa_driver_passes_behind_the_plant_service(free_port, mode) -> None:
+    rig = load_driver("plant.drivers.example_mopa:ExampleMopaRig", rig_name="mopa", settings={"seed": 3})
+    plant = PlantService(rig, PlantServiceConfig(rig="mopa", mode=mode, frame_rate_hz=100.0,
+                                                 transport=TransportConfig(listen=(loopback(free_port),))))
+    errors: list[BaseException] = []
+
+    def serve() -> None:
+        try:
+            plant.run()
+        except BaseException as exc:  # reported by the test, not lost in the thread
+            errors.append(exc)
+
+    thread = threading.Thread(target=serve, name="mopa-plant")
+    thread.start()
+    try:
+        results = run_conformance("mopa", TransportConfig(connect=(loopback(free_port),)))
+    finally:
+        plant.request_stop()
+        thread.join(30)
+    assert not thread.is_alive() and not errors, errors
+    assert not _failures(results), format_results(results)
+    info = next(r for r in results if r.name == "info")
+    assert "example_mopa: K = 7 (piston_00...)" in info.detail
+    assert rig.state.value == "finalized" and not rig.card.output_enabled  # shut down with the laser off
+
+
+class BrokenPlant:
+    """A lockstep plant written with plain Zenoh that answers every command with a bad frame."""
+
+    def __init__(self, rig: str, port: int, breakage: str) -> None:
+        self.rig, self.breakage = rig, breakage
+        self.desc = RigDescription(rig=rig, scenario="broken", channels=(ChannelSpec("u1", "1", -1.0, 1.0),
+                                                                          ChannelSpec("u2", "1", -1.0, 1.0)),
+                                   image=ImageSpec(8, 8, 0.1, 0.0, 0.0), time_step_s=0.1,
+                                   timing_mode=TimingMode.LOCKSTEP, state="waiting")
+        self.session = TransportConfig(listen=(loopback(port),)).open()
+        self.stop = threading.Event()
+        self.frames = self.session.declare_publisher(keys.frame(rig), **FRAME_QOS)
+        self.commands = self.session.declare_subscriber(keys.command(rig), zenoh.handlers.FifoChannel(256))
+        self.queryables = [
+            self.session.declare_queryable(keys.info(rig), lambda q: q.reply(
+                keys.info(rig), encode_rig_description(self.desc))),
+            self.session.declare_queryable(keys.status(rig, "plant"), lambda q: q.reply(
+                keys.status(rig, "plant"), encode_status(Status(node="plant", role="plant", state="waiting", counters={
+                    c: 0 for c in ("frames_published", "commands_accepted", "commands_clamped", "commands_rejected",
+                                   "commands_duplicate", "commands_stale")})))),
+        ]
+        self.token = self.session.liveliness().declare_token(keys.alive(rig, "plant"))
+        self.thread = threading.Thread(target=self._serve, name="broken-plant")
+        self.thread.start()
+
+    def _serve(self) -> None:
+        seq = 0
+        while not self.stop.is_set():
+            if self.commands.try_recv() is None:
+                time.sleep(0.005)
+                continue
+            seq += 1
+            image = np.zeros((4, 4) if self.breakage == "image" else (8, 8), np.float32)
+            frame = Frame(seq=seq, command_seq=seq, sim_time_s=0.0, metric=0.5, image=image, control=np.zeros(2),
+                          pixel_pitch_m=0.1, publish_time_ns=time.time_ns(),
+                          version=2 if self.breakage == "version" else 1)
+            self.frames.put(encode_frame(frame))
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(5)
+        self.token.undeclare()
+        for q in self.queryables:
+            q.undeclare()
+        self.session.close()
+
+
+@pytest.mark.parametrize(("breakage", "why"), [("version", "protocol version 2"), ("image", "image is 4x4")])
+def test_the_suite_detects_a_broken_plant(free_port, breakage, why) -> None:
+    broken = BrokenPlant("broken", free_port, breakage)
+    try:
+        results = run_conformance("broken", TransportConfig(connect=(loopback(free_port),)), timeout_s=3.0,
+                                  quiet_s=0.2)
+    finally:
+        broken.close()
+    by_name = {r.name: r for r in results}
+    assert by_name["liveliness"].passed and by_name["info"].passed and by_name["status"].passed
+    assert not by_name["frame fields"].passed and why in by_name["frame fields"].detail
+    text = format_results(results, "broken")
+    assert "FAIL  frame fields" in text and "FAILED" in text
+
+
+def test_results_are_plain_data() -> None:
+    r = run_conformance("nobody", TransportConfig(listen=(), connect=()), timeout_s=0.5)
+    assert [x.name for x in r] == ["liveliness", "remaining checks"] and not r[0].passed
+    assert dataclasses.asdict(r[0])["passed"] is False
