@@ -28,6 +28,8 @@ class Controller(abc.ABC):
     """Base class of SPGD, the AI controllers and the ``none`` baseline."""
 
     name: str = "controller"
+    learns: bool = False
+    """True for controllers with trainable weights (they implement set_training, save, load)."""
 
     def __init__(self) -> None:
         self.description: RigDescription | None = None
@@ -55,6 +57,18 @@ class Controller(abc.ABC):
     def status(self) -> dict[str, float]:
         """Controller-specific gauges for status messages and summaries."""
         return {}
+
+    @property
+    def training(self) -> bool:
+        return False
+
+    def set_training(self, on: bool) -> None:
+        """Switch weight training on or off (learning controllers only)."""
+        raise NotImplementedError(f"controller {self.name} has no weights to train")
+
+    def save(self, path) -> None:
+        """Save the learned state (learning controllers only)."""
+        raise NotImplementedError(f"controller {self.name} has no learned state to save")
 
     def on_loop_broken(self) -> None:  # noqa: B027 - optional hook
         """The loop is broken (plant gone, frames missing): learning controllers pause their training."""

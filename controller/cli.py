@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+from pathlib import Path
 
 import click
 
@@ -56,8 +57,9 @@ for command in (record_command, replay_command, report_command, recover_command,
 @click.option("--iterations", type=click.IntRange(min=0), default=1000, show_default=True,
               help="loop iterations (command/frame exchanges); 0 = until stopped")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
-@click.option("--budget-us", type=click.FloatRange(min=0, min_open=True), default=500.0, show_default=True,
-              help="compute budget per iteration (frame in -> command out), microseconds")
+@click.option("--budget-us", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="compute budget per iteration (frame in -> command out), microseconds "
+                   "[default: 500, 2500 for AI controllers]")
 @click.option("--wait-for", multiple=True, metavar="NODE", help="also wait for this node to be alive (repeatable)")
 @click.option("--wait-timeout", type=click.FloatRange(min=0), default=30.0, show_default=True,
               help="seconds to wait for the plant and --wait-for nodes")
@@ -72,13 +74,23 @@ for command in (record_command, replay_command, report_command, recover_command,
 @click.option("--warmup", type=click.IntRange(min=0), default=0, show_default=True,
               help="iterations left out of the latency statistics")
 @click.option("--samples", "samples_path", type=click.Path(dir_okay=False), default=None, hidden=True)
+@click.option("--train-iterations", type=click.IntRange(min=0), default=None,
+              help="learning controllers: train for this many iterations, then inference only")
+@click.option("--load", "load_path", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="start from a saved AI controller (its config and weights)")
+@click.option("--save", "save_path", type=click.Path(dir_okay=False), default=None,
+              help="save the AI controller (weights + config) when the run ends")
 def controller_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, name, iterations, seed, budget_us,
                        wait_for, wait_timeout, node, settings, summary_path, as_json, quiet, duration, warmup,
-                       samples_path):
+                       samples_path, train_iterations, load_path, save_path):
     """Run a controller against a live plant until it has done --iterations."""
+    overrides = parse_overrides(settings)
+    if train_iterations is not None:
+        overrides["train_iterations"] = train_iterations
     service = ControllerService(
         ControllerServiceConfig(
-            rig=rig, node=node, controller=name, overrides=parse_overrides(settings), seed=seed,
+            rig=rig, node=node, controller=name, overrides=overrides, seed=seed, load_path=load_path,
+            save_path=save_path,
             iterations=iterations or None, budget_us=budget_us, wait_for=tuple(wait_for),
             wait_timeout_s=wait_timeout, summary_path=summary_path, duration_s=duration,
             warmup_iterations=warmup, samples_path=samples_path,
@@ -124,6 +136,33 @@ def soak_command(duration, out, grid, compression, keep, as_json):
         raise SystemExit(1)
 
 
+@cli.command("control")
+@transport_options(default_connect=("tcp/127.0.0.1:7447",))
+@click.argument("action", type=click.Choice(["status", "train", "save", "load"]))
+@click.argument("value", required=False)
+@click.option("--node", default="controller", show_default=True, help="the controller node to ask")
+@click.option("--timeout", type=click.FloatRange(min=0.1), default=5.0, show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+def control_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, action, value, node, timeout,
+                    as_json):
+    """Runtime requests to a controller: status | train on|off | save PATH | load PATH."""
+    from protocol.control import ask
+
+    if action == "train" and value not in ("on", "off"):
+        raise click.BadParameter("train needs on or off", param_hint="VALUE")
+    if action in ("save", "load") and not value:
+        raise click.BadParameter(f"{action} needs a PATH (on the controller's host)", param_hint="VALUE")
+    reply = ask(rig, node, make_transport(listen, connect, zenoh_config, zenoh_mode), action,
+                training=value == "on", path=value if action in ("save", "load") else "", timeout_s=timeout)
+    if as_json:
+        click.echo(json.dumps(reply.__dict__, indent=2))
+    else:
+        click.echo(f"{node}: {reply.message} (controller {reply.controller}, phase {reply.phase}, training "
+                   f"{'on' if reply.training else 'off'})")
+    if not reply.ok:
+        raise SystemExit(1)
+
+
 @cli.command("run")
 @click.option("--scenario", type=click.Choice(sorted(SCENARIOS)), default="tracking", show_default=True)
 @click.option("--preset", default=None, help="scenario preset (beam: fast | paper)")
@@ -134,8 +173,8 @@ def soak_command(duration, out, grid, compression, keep, as_json):
 @click.option("--mode", type=click.Choice(["lockstep", "freerun"]), default="lockstep", show_default=True)
 @click.option("--frame-rate", type=click.FloatRange(min=0, min_open=True), default=1000.0, show_default=True,
               help="free-run frame rate, Hz")
-@click.option("--budget-us", type=click.FloatRange(min=0, min_open=True), default=500.0, show_default=True,
-              help="controller compute budget per iteration, microseconds")
+@click.option("--budget-us", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="controller compute budget per iteration, microseconds [default: 500, 2500 for AI]")
 @click.option("--rig", default="sim", show_default=True, help="rig name")
 @click.option("--set", "settings", multiple=True, metavar="plant.KEY=V|controller.KEY=V",
               help="scenario or controller setting (repeatable), e.g. plant.trajectory=gauss")
@@ -145,9 +184,15 @@ def soak_command(duration, out, grid, compression, keep, as_json):
               help="give up after this many seconds")
 @click.option("--out", "-o", default="run.mcap", show_default=True, help="MCAP recording of the run")
 @click.option("--no-record", is_flag=True, help="do not start the recorder")
+@click.option("--train-iterations", type=click.IntRange(min=0), default=None,
+              help="AI controllers: train for this many iterations, then inference only")
+@click.option("--load", "load_path", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="AI controllers: start from a saved network")
+@click.option("--save", "save_path", type=click.Path(dir_okay=False), default=None,
+              help="AI controllers: save the network when the run ends")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
 def run_command(scenario, preset, name, iterations, seed, mode, frame_rate, budget_us, rig, settings, zenoh_config,
-                timeout, out, no_record, as_json):
+                timeout, out, no_record, train_iterations, load_path, save_path, as_json):
     """Run plant and controller as separate processes over Zenoh on loopback, then print a summary."""
     plant_settings, controller_settings = [], []
     for item in settings:
@@ -158,6 +203,8 @@ def run_command(scenario, preset, name, iterations, seed, mode, frame_rate, budg
             controller_settings.append(rest)
         else:
             raise click.BadParameter(f"{item!r} must start with plant. or controller.", param_hint="--set")
+    if train_iterations is not None:
+        controller_settings.append(f"train_iterations={train_iterations}")
     # Validate here so a typo fails at once with one line, before any process starts
     # (building an emulated rig is cheap; its expensive set-up happens in configure()).
     rig_preview = make_rig(scenario, preset=preset, overrides=parse_overrides(plant_settings), rig_name=rig, seed=seed)
@@ -165,7 +212,9 @@ def run_command(scenario, preset, name, iterations, seed, mode, frame_rate, budg
     spec = RunSpec(scenario=scenario, preset=preset, controller=name, iterations=iterations, seed=seed, mode=mode,
                    frame_rate_hz=frame_rate, budget_us=budget_us, rig=rig, plant_settings=plant_settings,
                    controller_settings=controller_settings, zenoh_config=zenoh_config, timeout_s=timeout,
-                   record=not no_record, out=out)
+                   record=not no_record, out=out,
+                   extra_controller_args=(["--load", str(Path(load_path).resolve())] if load_path else [])
+                   + (["--save", str(Path(save_path).resolve())] if save_path else []))
     summary = launch(spec)
     click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
 

@@ -26,6 +26,12 @@ class ControllerCore:
         self.stats = RunStats()
         self.stale_frames = 0
 
+    def replace_controller(self, controller: Controller) -> None:
+        """Swap in another controller (e.g. a loaded network); the command stream goes on unbroken."""
+        controller.reset(self.description)
+        controller.start()  # its first action is superseded: it answers the frame now in flight
+        self.controller = controller
+
     def _command(self, action: Action, frame_seq: int, clock) -> Command:
         self.command_seq += 1
         self.last_kind = action.kind

@@ -80,7 +80,7 @@ class RunSpec:
     seed: int = 0
     mode: str = "lockstep"
     frame_rate_hz: float = 1000.0
-    budget_us: float = 500.0
+    budget_us: float | None = None
     rig: str = "sim"
     plant_settings: list[str] = field(default_factory=list)
     controller_settings: list[str] = field(default_factory=list)
@@ -123,8 +123,9 @@ def launch(spec: RunSpec, *, workdir: str | None = None, on_start=None) -> dict:
         plant_argv += ["--set", s]
     controller_argv = _entry() + ["controller", *common, "--listen", controller_ep, "--connect", plant_ep,
                                   "--controller", spec.controller, "--iterations", str(spec.iterations),
-                                  "--seed", str(spec.seed), "--budget-us", str(spec.budget_us),
-                                  "--summary", str(summary_path), "--quiet"]
+                                  "--seed", str(spec.seed), "--summary", str(summary_path), "--quiet"]
+    if spec.budget_us is not None:
+        controller_argv += ["--budget-us", str(spec.budget_us)]
     for s in spec.controller_settings:
         controller_argv += ["--set", s]
     controller_argv += spec.extra_controller_args

@@ -33,13 +33,40 @@ def _none(description: RigDescription, overrides: dict, seed: int) -> Controller
 
 
 def _spgd(description: RigDescription, overrides: dict, seed: int) -> Controller:
+    """SPGD on the channels, or in Zernike space (``space=zernike``, ``zernike_order``; section 2.6)."""
     defaults = SCENARIO_DEFAULTS.get(description.scenario, {})
-    return SPGD(validate(SPGDConfig, {**defaults, "seed": seed, **overrides}, "spgd"))
+    overrides = dict(overrides)
+    space = overrides.pop("space", "channels")
+    order = overrides.pop("zernike_order", 4)
+    config = validate(SPGDConfig, {**defaults, "seed": seed, **overrides}, "spgd")
+    if space == "channels":
+        return SPGD(config)
+    if space != "zernike":
+        raise ControllerConfigError(f"spgd setting space: 'channels' or 'zernike', not {space!r}")
+    from controller.zernike import zernike_spgd
+
+    try:
+        return zernike_spgd(description, config, int(order))
+    except ValueError as exc:
+        raise ControllerConfigError(f"spgd setting space: {exc}") from None
+
+
+def _ai(name: str) -> Callable[[RigDescription, dict, int], Controller]:
+    def build(description: RigDescription, overrides: dict, seed: int) -> Controller:
+        # Imported on use: torch stays out of the start-up of every other command.
+        from controller.ai import build_ai_controller
+
+        return build_ai_controller(name, description, overrides, seed)
+
+    return build
 
 
 CONTROLLERS: dict[str, Callable[[RigDescription, dict, int], Controller]] = {
     "none": _none,
     "spgd": _spgd,
+    "ai": _ai("ai"),
+    "ai-onestep": _ai("ai-onestep"),
+    "ai-spgd": _ai("ai-spgd"),
 }
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import queue
 import threading
 import time
 from dataclasses import dataclass
@@ -21,11 +22,17 @@ import zenoh
 from controller.core import ControllerCore
 from controller.registry import build_controller
 from protocol import keys
-from protocol.codec import decode_frame, decode_rig_description, encode_command
+from protocol.codec import (
+    decode_control_request,
+    decode_frame,
+    decode_rig_description,
+    encode_command,
+    encode_control_reply,
+)
 from protocol.errors import ProtocolError
-from protocol.messages import RigDescription, TimingMode
+from protocol.messages import ControlReply, ControlRequest, RigDescription, TimingMode
 from protocol.node import Node, NodeError
-from protocol.session import COMMAND_QOS, TransportConfig
+from protocol.session import COMMAND_QOS, CONTROL_REPLY_ENCODING, TransportConfig
 
 
 @dataclass(frozen=True)
@@ -37,8 +44,9 @@ class ControllerServiceConfig:
     seed: int = 0
     iterations: int | None = 1000
     """Loop iterations (command/frame exchanges) to run; None = until stopped."""
-    budget_us: float = 500.0
-    """Compute budget per iteration: frame received -> next command published."""
+    budget_us: float | None = None
+    """Compute budget per iteration (frame received -> next command encoded); None: 500 us, or 2500 us
+    for learning controllers (whose network inference alone takes about a millisecond)."""
     wait_for: tuple[str, ...] = ()
     """Nodes besides the plant that must be alive before the loop starts (e.g. the recorder)."""
     wait_timeout_s: float = 30.0
@@ -54,6 +62,10 @@ class ControllerServiceConfig:
     """Write every RTT sample (ns) as JSON here (for histograms)."""
     status_period_s: float = 1.0
     summary_path: str | None = None
+    load_path: str | None = None
+    """Start from a saved learning controller (its config and weights) instead of a fresh one."""
+    save_path: str | None = None
+    """Save the learning controller's state here when the run ends."""
     transport: TransportConfig = dataclasses.field(default_factory=TransportConfig)
 
 
@@ -74,6 +86,7 @@ class ControllerService(Node):
         self.loop_broken = False
         self._rate_mark = (time.monotonic(), 0)
         self._iteration_rate = 0.0
+        self._requests: queue.SimpleQueue = queue.SimpleQueue()
         self._last_activity = time.monotonic()
         self._plant_present = threading.Event()
 
@@ -128,6 +141,65 @@ class ControllerService(Node):
             self.errors.append("plant left the network")
             self.wake(keys.frame(self.rig_name))
 
+    # --- runtime control (docs/protocol.md, "Control") ------------------------------------
+
+    def _on_control_query(self, query: zenoh.Query) -> None:
+        # Requests are applied by the loop thread between iterations; the reply is sent from there.
+        self._requests.put(query)
+        self.wake(keys.frame(self.rig_name))
+
+    def _serve_requests(self) -> None:
+        while True:
+            try:
+                query = self._requests.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                reply = self.handle_control(decode_control_request(payload))
+            except ProtocolError as exc:
+                reply = ControlReply(ok=False, message=str(exc))
+            try:
+                query.reply(keys.control(self.rig_name, self.name), encode_control_reply(reply),
+                            encoding=CONTROL_REPLY_ENCODING)
+            except Exception as exc:  # the asker may be gone
+                self.errors.append(f"control reply: {exc}")
+
+    def handle_control(self, request: ControlRequest) -> ControlReply:
+        """Apply a runtime request to the controller: status, training on/off, save, load."""
+        core = self.core
+        if core is None:
+            return ControlReply(ok=False, message="the controller has not started its loop yet")
+        c = core.controller
+        message = ""
+        try:
+            if request.action == "train":
+                c.set_training(request.training)
+                message = f"training {'on' if request.training else 'off'}"
+            elif request.action == "save":
+                c.save(request.path)
+                message = f"saved to {request.path}"
+            elif request.action == "load":
+                loaded = self._load_controller(request.path)
+                core.replace_controller(loaded)
+                c = loaded
+                message = f"loaded {request.path}"
+        except (NotImplementedError, ValueError, OSError, RuntimeError) as exc:
+            return ControlReply(ok=False, message=str(exc), controller=c.name, phase=c.phase, training=c.training)
+        return ControlReply(ok=True, message=message or "ok", controller=c.name, phase=c.phase,
+                            training=c.training, values=dict(c.status()))
+
+    def _load_controller(self, path: str):
+        """A saved AI controller, with this run's settings (e.g. train_iterations) applied over its own."""
+        from controller.ai import AIController
+
+        if not Path(path).is_file():
+            raise ValueError(f"no saved controller at {path}")
+        try:
+            return AIController.load(path, **getattr(self, "_overrides", self.config.overrides))
+        except Exception as exc:  # pydantic and torch errors: a bad file or a bad setting
+            raise ValueError(f"cannot load {path}: {exc}") from None
+
     def _break_loop(self, why: str) -> None:
         if not self.loop_broken:
             self.loop_broken = True
@@ -169,12 +241,27 @@ class ControllerService(Node):
             )
             self.announce()
             self.wait_for_nodes(["plant", *cfg.wait_for], cfg.wait_timeout_s)
+            control = session.declare_queryable(keys.control(self.rig_name, self.name), self._on_control_query)
             desc = self.query_info()
             self.description = desc
-            controller = build_controller(cfg.controller, desc, cfg.overrides, cfg.seed)
+            overrides = dict(cfg.overrides)
+            if cfg.controller.startswith("ai") or cfg.load_path:
+                # One torch thread: the plant (and the recorder) need the other cores, and idle OpenMP
+                # workers spin-wait on them between steps.
+                overrides.setdefault("threads", 1)
+            self._overrides = overrides
+            if cfg.load_path:
+                controller = self._load_controller(cfg.load_path)
+            else:
+                controller = build_controller(cfg.controller, desc, overrides, cfg.seed)
             self.core = core = ControllerCore(controller, desc)
+            self.budget_us = cfg.budget_us if cfg.budget_us is not None else (2500.0 if controller.learns else 500.0)
             self.state = "running"
             summary = self._loop(frames, commands, core, desc)
+            self._serve_requests()
+            if cfg.save_path:
+                core.controller.save(cfg.save_path)
+            control.undeclare()
             plant_watch.undeclare()
         finally:
             self.state = "stopped"
@@ -184,7 +271,7 @@ class ControllerService(Node):
             scenario=desc.scenario,
             mode=desc.timing_mode.value,
             seed=cfg.seed,
-            budget_us=cfg.budget_us,
+            budget_us=self.budget_us,
             stale_frames=core.stale_frames,
             protocol_errors=self.protocol_errors,
             resends=self.resends,
@@ -192,7 +279,7 @@ class ControllerService(Node):
             late_frames=self.late_frames,
             plant_restarts=self.plant_restarts,
             loop_breaks=self.loop_breaks,
-            updates=controller.updates,
+            updates=core.controller.updates,
         )
         if cfg.summary_path:
             Path(cfg.summary_path).write_text(json.dumps(summary, indent=2))
@@ -200,7 +287,7 @@ class ControllerService(Node):
 
     def _loop(self, frames, commands, core: ControllerCore, desc: RigDescription) -> dict:
         cfg = self.config
-        budget_ns = int(cfg.budget_us * 1000)
+        budget_ns = int(self.budget_us * 1000)
         k = desc.num_channels
         shape = (desc.image.height, desc.image.width)
         freerun = desc.timing_mode is TimingMode.FREERUN
@@ -208,8 +295,8 @@ class ControllerService(Node):
         watchdog.start()
 
         command = core.start()
-        commands.put(encode_command(command))
         t_sent = time.perf_counter_ns()
+        commands.put(encode_command(command))
         t_start = time.perf_counter()
         self._last_activity = last_frame_time = time.monotonic()
         last_seq = 0
@@ -220,6 +307,8 @@ class ControllerService(Node):
             sample = frames.recv()
             t_recv = time.perf_counter_ns()
             payload = sample.payload.to_bytes()
+            if not self._requests.empty():
+                self._serve_requests()
             if payload == self.wake_token or not self._plant_present.is_set():
                 if self.stop_event.is_set():
                     break
@@ -263,9 +352,12 @@ class ControllerService(Node):
             rtt = t_recv - t_sent
             done = cfg.iterations is not None and core.stats.iterations + 1 >= cfg.iterations
             command = core.on_frame(frame)
-            if not done:
-                commands.put(encode_command(command))
+            payload = encode_command(command)
+            # The RTT runs from handing the command to Zenoh to having the answering frame's bytes,
+            # like the raw ping-pong's; compute is frame in -> command encoded.
             t_sent = time.perf_counter_ns()
+            if not done:
+                commands.put(payload)
             if core.stats.iterations > cfg.warmup_iterations:
                 core.stats.add_timing(rtt, t_sent - t_recv, budget_ns)
             elif core.stats.iterations == cfg.warmup_iterations:

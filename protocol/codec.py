@@ -27,6 +27,7 @@ from protocol.errors import (
     VersionMismatch,
 )
 from protocol.messages import (
+    CONTROL_ACTIONS,
     IMAGE_ENCODING,
     KNOWN_COMMAND_FLAGS,
     KNOWN_FRAME_FLAGS,
@@ -34,6 +35,8 @@ from protocol.messages import (
     ChannelSpec,
     Command,
     CommandKind,
+    ControlReply,
+    ControlRequest,
     Frame,
     Geometry,
     ImageSpec,
@@ -330,3 +333,36 @@ def decode_status(data: bytes) -> Status:
         seq=msg.seq,
         version=msg.version,
     )
+
+
+# --- Control -----------------------------------------------------------------------
+
+
+def encode_control_request(request: ControlRequest) -> bytes:
+    """Serialize a :class:`ControlRequest`."""
+    return pb.ControlRequest(version=request.version, action=request.action, training=request.training,
+                             path=request.path).SerializeToString()
+
+
+def decode_control_request(data: bytes) -> ControlRequest:
+    """Parse a control request; the action must be one of status, train, save, load (with a path)."""
+    msg = _parse(pb.ControlRequest(), data, "ControlRequest")
+    if msg.action not in CONTROL_ACTIONS:
+        raise InvalidField("ControlRequest", f"unknown action {msg.action!r}; one of {', '.join(CONTROL_ACTIONS)}")
+    if msg.action in ("save", "load") and not msg.path:
+        raise InvalidField("ControlRequest", f"action {msg.action} needs a path")
+    return ControlRequest(action=msg.action, training=msg.training, path=msg.path, version=msg.version)
+
+
+def encode_control_reply(reply: ControlReply) -> bytes:
+    """Serialize a :class:`ControlReply`."""
+    return pb.ControlReply(version=reply.version, ok=reply.ok, message=reply.message, controller=reply.controller,
+                           phase=reply.phase, training=reply.training,
+                           values={k: float(v) for k, v in reply.values.items()}).SerializeToString()
+
+
+def decode_control_reply(data: bytes) -> ControlReply:
+    """Parse a control reply."""
+    msg = _parse(pb.ControlReply(), data, "ControlReply")
+    return ControlReply(ok=msg.ok, message=msg.message, controller=msg.controller, phase=msg.phase,
+                        training=msg.training, values=dict(msg.values), version=msg.version)

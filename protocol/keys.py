@@ -45,6 +45,11 @@ def alive(rig: str, node: str = "*") -> str:
     return f"{prefix(rig)}/alive/{node if node == '*' else check_name('node', node)}"
 
 
+def control(rig: str, node: str = "controller") -> str:
+    """Queryable on a controller taking runtime requests (training on/off, save, load, status)."""
+    return f"{prefix(rig)}/control/{check_name('node', node)}"
+
+
 def everything(rig: str) -> str:
     """All keys of a rig (what the recorder subscribes to)."""
     return f"{prefix(rig)}/**"

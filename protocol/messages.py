@@ -182,3 +182,29 @@ class Status:
     errors: tuple[str, ...] = ()
     seq: int = 0
     version: int = PROTOCOL_VERSION
+
+
+CONTROL_ACTIONS = ("status", "train", "save", "load")
+
+
+@dataclass(frozen=True)
+class ControlRequest:
+    """A runtime request to a controller (docs/protocol.md, "Control")."""
+
+    action: str
+    training: bool = False
+    path: str = ""
+    version: int = PROTOCOL_VERSION
+
+
+@dataclass(frozen=True)
+class ControlReply:
+    """A controller's answer to a :class:`ControlRequest`."""
+
+    ok: bool
+    message: str = ""
+    controller: str = ""
+    phase: str = ""
+    training: bool = False
+    values: dict[str, float] = field(default_factory=dict)
+    version: int = PROTOCOL_VERSION

@@ -113,3 +113,5 @@ STATUS_QOS = dict(
     reliability=zenoh.Reliability.RELIABLE,
 )
 INFO_ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema("powerbeam.v1.RigDescription")
+CONTROL_REQUEST_ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema("powerbeam.v1.ControlRequest")
+CONTROL_REPLY_ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema("powerbeam.v1.ControlReply")

@@ -1,0 +1,195 @@
+"""Settings of the AI controller (paper sections 2.2-2.6, 3.1, 3.2) and their presets.
+
+Precedence, lowest first: field defaults < ``topology`` and ``strategy`` presets <
+per-scenario defaults (``SCENARIO_DEFAULTS[scenario][strategy]``, applied by the
+factory) < explicit settings. The presets fill only what was not given.
+
+Strategies (sections 3.1, 3.2):
+
+- ``soft``: small constant learning rate (1e-3 in section 3.2), adaptive perturbations
+  with mu = 1, all regularizers of section 2.5 (output smoothness S_t, L2, momentum).
+- ``aggressive``: learning rate 1e-2, mu = 0.5, the output regularizer S_t only
+  (no L2 and no momentum smoothing of the gradient).
+
+Topologies (section 2.2): ``paper`` sizes the GRU 10K and the dense layers 6K
+(K = the number of controller outputs: the rig's channels, or Q in Zernike space);
+``compact`` is a small fixed network near 6e4 parameters for K = 57, the size the paper quotes.
+
+Learning rate and gain: one update maximizes O = sum (gamma_t / a_sigma) dJ du U - S_t - L2
+(controller.ai.training) with the optimizer's step ``learning_rate`` on the whole
+gradient, gamma_t = a_gamma (1 - J_t) + b_gamma (default 1) weighting the SPGD term only.
+Section 2.5 literally puts the learning rate in gamma_t and steps alpha by g itself: that
+reading is ``learning_rate = 1``, ``b_gamma`` = the paper's rate, with gamma_S, gamma_L as given.
+
+Units: the controller works in normalized coordinates x = (u - u_safe) / s, s the
+per-channel ``channel_scale`` (1 by default), or in Zernike coefficients (rad RMS,
+section 2.6) when ``space = "zernike"``. sigma is a perturbation amplitude (uniform
+in [-sigma, sigma], as SPGD: the paper's "variance" is treated as an amplitude by its schedules).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+Algorithm = Literal["two_step", "one_step", "ai_spgd"]
+
+STRATEGY_PRESETS: dict[str, dict[str, Any]] = {
+    "soft": dict(learning_rate=1e-3, mu=1.0, smoothness_gain=1e-2, l2_gain=1e-3, optimizer="momentum"),
+    "aggressive": dict(learning_rate=1e-2, mu=0.5, smoothness_gain=1e-2, l2_gain=0.0, optimizer="sgd"),
+}
+
+TOPOLOGY_PRESETS: dict[str, dict[str, Any]] = {
+    "paper": dict(
+        conv_channels=(8, 16, 16), conv_kernels=(8, 3, 3), conv_strides=(8, 1, 1), pool_sizes=(2, 2, 2),
+        gru_units=None, dense_units=None,
+    ),
+    "compact": dict(
+        conv_channels=(4, 8, 8), conv_kernels=(5, 3, 3), conv_strides=(4, 1, 1), pool_sizes=(4, 2, 2),
+        gru_units=64, dense_units=64,
+    ),
+}
+
+
+class AIConfig(BaseModel):
+    """Everything that defines an AI controller run (sections 2.2-2.6); see the module docstring for presets."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    algorithm: Algorithm = Field("two_step", description="two_step (ts), one_step (os) or ai_spgd (section 2.4)")
+    strategy: Literal["soft", "aggressive"] = "soft"
+    topology: Literal["paper", "compact"] = "paper"
+
+    # --- control space (section 2.6) ---
+    space: Literal["channels", "zernike"] = "channels"
+    zernike_order: int = Field(4, ge=1, le=10, description="N_Z; Q = (N_Z + 1)(N_Z + 2)/2 - 1")
+    tilt_scaling: Literal["least_squares", "paper"] = "least_squares"
+    channel_scale: list[float] | None = Field(None, description="s_k of x = (u - u_safe)/s (channels space)")
+
+    # --- training schedule ---
+    train_iterations: int | None = Field(
+        None, ge=0, description="command/frame exchanges with training on, then inference only (None: always train)"
+    )
+    window: int = Field(4, ge=1, description="N_ws, steps per training window (section 2.3)")
+    update_every: int | None = Field(None, ge=1, description="steps between weight updates (None: N_ws)")
+
+    # --- perturbations and gains (sections 2.1, 2.3) ---
+    learning_rate: float = Field(1e-3, ge=0, description="optimizer step on the gradient of the objective")
+    a_sigma: float = Field(0.1, ge=0, description="perturbation amplitude sigma = a_sigma (1 - J)^mu + b_sigma")
+    b_sigma: float = Field(0.01, ge=0)
+    mu: float = Field(1.0, ge=0)
+    a_gamma: float = Field(0.0, ge=0, description="gamma_t = a_gamma (1 - J) + b_gamma, the gain of eq. (ts)")
+    b_gamma: float = Field(1.0, ge=0)
+    normalize_by: Literal["a_sigma", "sigma_t"] = Field(
+        "a_sigma", description="divide dJ du by a_sigma (eqs. (ts), (os)) or by sigma_t (eq. (08))"
+    )
+    perturbation: Literal["uniform", "bernoulli"] = "uniform"
+    credit: Literal["next", "applied"] = Field(
+        "next",
+        description="train U(I_t, u_t, J_t), the output computing u_{t+1} (eqs. (ts), (os) as written), or the "
+        "output that computed the probed control u_t (eq. (08) with U_t = u_t)",
+    )
+    ai_spgd_inference: Literal["spgd", "hold"] = Field(
+        "spgd", description="ai_spgd with training off: keep SPGD on w (section 2.4) or hold w"
+    )
+
+    # --- regularization (section 2.5) ---
+    smoothness_gain: float = Field(1e-2, ge=0, description="gamma_S of the output functional S_t")
+    l2_gain: float = Field(1e-3, ge=0, description="gamma_L of the L2 functional")
+    optimizer: Literal["momentum", "adam", "sgd"] = "momentum"
+    momentum: float = Field(0.9, ge=0, lt=1, description="nu (momentum; Adam's beta1)")
+
+    # --- topology (section 2.2) ---
+    conv_channels: tuple[int, int, int] = (8, 16, 16)
+    conv_kernels: tuple[int, int, int] = (8, 3, 3)
+    conv_strides: tuple[int, int, int] = (8, 1, 1)
+    pool_sizes: tuple[int, int, int] = (2, 2, 2)
+    gru_units: int | None = Field(None, ge=1, description="None: 10 K")
+    dense_units: int | None = Field(None, ge=1, description="None: 6 K")
+    zero_init_output: bool = Field(True, description="output layer starts at zero, so u_0 = 0 (section 2.3)")
+    output: Literal["absolute", "increment"] = Field(
+        "absolute", description="U = dense output (section 2.2) or u_{t-1} + dense output"
+    )
+    feature_norm_steps: int = Field(
+        0, ge=0, description="horizon of the running CNN-feature standardization (0: off); see network.py"
+    )
+    head_norm_steps: int = Field(0, ge=0, description="horizon of the running standardization before the output layer")
+    output_bias: bool = Field(True, description="the linear output layer has a bias")
+    control_input: bool = Field(True, description="the GRU sees u_{t-1} (and w) (section 2.2)")
+    metric_input: bool = Field(True, description="the GRU sees J_t (section 2.2)")
+    update_gate_bias: float | None = Field(None, description="initial GRU update-gate bias (None: PyTorch's init)")
+    image_norm: Literal["peak", "none"] = Field("peak", description="divide each image by its maximum, or not")
+
+    # --- execution ---
+    device: str = "cpu"
+    threads: int | None = Field(None, ge=1, description="torch.set_num_threads at reset (None: leave as is)")
+    seed: int = Field(0, ge=0)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _apply_presets(cls, values: Any) -> Any:
+        if not isinstance(values, dict):
+            return values
+        values = dict(values)
+        for field, presets in (("strategy", STRATEGY_PRESETS), ("topology", TOPOLOGY_PRESETS)):
+            name = values.get(field, cls.model_fields[field].default)
+            for key, value in presets.get(name, {}).items():
+                values.setdefault(key, value)
+        return values
+
+    @model_validator(mode="after")
+    def _consistent(self) -> AIConfig:
+        if self.normalize_by == "a_sigma" and self.a_sigma == 0:
+            raise ValueError("a_sigma = 0 with normalize_by = a_sigma divides by zero; use normalize_by = sigma_t")
+        if self.normalize_by == "sigma_t" and self.a_sigma == 0 and self.b_sigma == 0:
+            raise ValueError("a_sigma = b_sigma = 0 gives no perturbations to learn from")
+        if min(self.conv_channels + self.conv_kernels + self.conv_strides + self.pool_sizes) < 1:
+            raise ValueError("convolution channels, kernels, strides and pools must be >= 1")
+        if self.update_every is not None and self.update_every > self.window:
+            raise ValueError(f"update_every = {self.update_every} exceeds the window N_ws = {self.window}")
+        return self
+
+    def gru_width(self, outputs: int) -> int:
+        """GRU units: ``gru_units`` or 10 K (section 2.2)."""
+        return self.gru_units or 10 * outputs
+
+    def dense_width(self, outputs: int) -> int:
+        """Dense units: ``dense_units`` or 6 K (section 2.2)."""
+        return self.dense_units or 6 * outputs
+
+
+_TRACKING_NETWORK: dict[str, Any] = dict(
+    # Tuned on the circular tracking rig (section 3.1) with the two-step algorithm; see
+    # controller/ai/README.md for the experiments behind each choice.
+    output="increment",
+    output_bias=False,
+    control_input=False,
+    metric_input=False,
+    feature_norm_steps=500,
+    head_norm_steps=3000,
+    gru_units=64,
+    dense_units=64,
+    update_gate_bias=-3.0,
+    conv_kernels=(9, 3, 3),
+    conv_strides=(4, 1, 1),
+    pool_sizes=(4, 4, 2),
+    a_sigma=0.1,
+    b_sigma=0.05,
+    a_gamma=0.0,
+    b_gamma=1.0,
+    smoothness_gain=0.05,
+)
+
+SCENARIO_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
+    "tracking": {
+        "soft": dict(_TRACKING_NETWORK, learning_rate=1e-4),
+        "aggressive": dict(_TRACKING_NETWORK, learning_rate=1e-2),
+    },
+    "beam": {
+        # Not tuned: SPGD's beam schedule (controller.spgd) for the perturbations.
+        "soft": dict(a_sigma=0.3, b_sigma=0.05),
+        "aggressive": dict(a_sigma=0.3, b_sigma=0.05),
+    },
+}
+"""Per-scenario, per-strategy defaults (keyed by ``RigDescription.scenario``), over the strategy presets."""

@@ -1,0 +1,243 @@
+"""The self-learning AI controller (paper sections 1.4, 2.2-2.6) behind the ``ai*`` controller names.
+
+:class:`AIController` composes the control space (channels or Zernike, section 2.6),
+an SPGD object for the perturbation and gain schedules (section 2.1; in the combined
+mode also for w, section 2.4), the :class:`~controller.ai.learner.Learner` (network,
+replicas, window, optimizer) and one of the algorithms of controller.ai.algorithms.
+
+Training switches off after ``train_iterations`` command/frame exchanges (at the
+next step boundary, so a pending probe is still answered) or by :meth:`set_training`;
+``phase`` is ``train`` while a training step is in progress or training is on,
+``inference`` otherwise. :meth:`reset` starts a new run (zero state, empty window,
+training per the config) and keeps the learned weights when the rig has the same
+shape; a new controller object starts from the seed's initial weights.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from controller.ai.algorithms import ALGORITHMS
+from controller.ai.config import AIConfig
+from controller.ai.learner import Learner
+from controller.ai.network import TopologySpec, describe_topology, parameter_count
+from controller.ai.space import ControlSpace
+from controller.base import Action, Controller
+from controller.spgd import SPGD, SPGDConfig
+from protocol.messages import Frame, RigDescription
+
+SAVE_FORMAT = "powerbeam-ai-1"
+
+
+def _spec_dict(spec: dict) -> dict:
+    """A topology as plain JSON-like values (tuples as lists), for saving and comparing."""
+    return {k: list(v) if isinstance(v, tuple | list) else v for k, v in spec.items()}
+
+
+def topology_for(config: AIConfig, description: RigDescription, space: ControlSpace) -> TopologySpec:
+    """The network widths of section 2.2 for a rig: K outputs in the controller's space, 10K / 6K by default."""
+    d = space.dimension
+    extra = 1 + d + (d if config.algorithm == "ai_spgd" else 0)
+    return TopologySpec(
+        image_shape=(description.image.height, description.image.width),
+        num_outputs=d,
+        num_extra_inputs=extra,
+        conv_channels=tuple(config.conv_channels),
+        conv_kernels=tuple(config.conv_kernels),
+        conv_strides=tuple(config.conv_strides),
+        pool_sizes=tuple(config.pool_sizes),
+        gru_units=config.gru_width(d),
+        dense_units=config.dense_width(d),
+        output=config.output,
+        feature_norm_steps=config.feature_norm_steps,
+        head_norm_steps=config.head_norm_steps,
+        output_bias=config.output_bias,
+        control_input=config.control_input,
+        metric_input=config.metric_input,
+        update_gate_bias=config.update_gate_bias,
+    )
+
+
+class AIController(Controller):
+    """Self-learning AI controller: two-step (ts), one-step (os) or combined SPGD + AI (section 2.4)."""
+
+    learns = True
+
+    name = "ai"
+
+    def __init__(self, config: AIConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or AIConfig()
+        self.learner: Learner | None = None
+        self._learner_key: tuple | None = None
+        self._loaded: tuple[dict, dict] | None = None
+        self._training = self.config.train_iterations != 0
+        self.step_training = False
+        self.exchanges = 0
+
+    # --- set-up -------------------------------------------------------------------------
+
+    def reset(self, description: RigDescription) -> None:
+        super().reset(description)
+        c = self.config
+        if c.threads is not None:
+            torch.set_num_threads(c.threads)
+        self.space = ControlSpace(description, c.space, c.channel_scale, c.zernike_order, c.tilt_scaling)
+        spec = topology_for(c, description, self.space)
+        key = (spec, c.device, c.window, c.update_every, c.optimizer, c.learning_rate, c.momentum,
+               c.smoothness_gain, c.l2_gain, c.image_norm, c.credit)
+        if self.learner is None or self.learner.spec != spec:
+            self.learner = self._build_learner(spec)
+        elif key != self._learner_key:
+            # Same topology, new training settings: keep the learned weights, rebuild the rest.
+            self.learner = self._build_learner(spec, self.learner.network)
+        self._learner_key = key
+        self.learner.reset_state()
+        self.learner.updates = 0
+        self.helper = SPGD(
+            SPGDConfig(
+                a_sigma=c.a_sigma, b_sigma=c.b_sigma, mu=c.mu, a_gamma=c.a_gamma, b_gamma=c.b_gamma,
+                perturbation=c.perturbation, seed=c.seed,
+            )
+        )
+        self.helper.reset(self.space.description)
+        self.algorithm = ALGORITHMS[c.algorithm](self)
+        self._training = c.train_iterations != 0
+        self._resumed = False
+        self.step_training = False
+        self.exchanges = 0
+
+    def _build_learner(self, spec: TopologySpec, network=None) -> Learner:
+        c = self.config
+        learner = Learner(
+            spec,
+            seed=c.seed,
+            device=c.device,
+            window=c.window,
+            update_every=c.update_every or c.window,
+            optimizer=c.optimizer,
+            learning_rate=c.learning_rate,
+            momentum=c.momentum,
+            smoothness_gain=c.smoothness_gain,
+            l2_gain=c.l2_gain,
+            image_norm=c.image_norm,
+            zero_init_output=c.zero_init_output,
+            credit=c.credit,
+            network=network,
+        )
+        if self._loaded is not None:
+            saved_spec, state = self._loaded
+            wanted = _spec_dict(spec.__dict__)
+            if _spec_dict(saved_spec) != wanted:
+                raise ValueError(f"the saved network was built for {_spec_dict(saved_spec)}, this rig needs {wanted}")
+            learner.network.load_state_dict(state)
+            self._loaded = None
+        return learner
+
+    # --- the Controller interface -------------------------------------------------------------
+
+    def start(self) -> Action:
+        return self.algorithm.start()
+
+    def step(self, frame: Frame) -> Action:
+        self.exchanges += 1
+        action = self.algorithm.step(frame)
+        limit = self.config.train_iterations
+        if self._training and limit is not None and self.exchanges >= limit:
+            self._training = False
+        return action
+
+    @property
+    def phase(self) -> str:
+        return "train" if self._training or self.step_training else "inference"
+
+    @property
+    def training(self) -> bool:
+        """Whether new steps train (perturb and update the weights)."""
+        return self._training
+
+    def set_training(self, on: bool) -> None:
+        """Switch training on or off from the next step on (a step in progress finishes as it began)."""
+        if on and not self._training:
+            self._resumed = True
+        self._training = bool(on)
+
+    # --- used by the algorithms -------------------------------------------------------------------
+
+    def begin_step(self) -> bool:
+        """Start a step; True if it trains."""
+        if self._training and self._resumed:
+            self.learner.restart_window()
+            self._resumed = False
+        self.step_training = self._training
+        self.learner.inference.observing = self._training
+        return self.step_training
+
+    def end_step(self) -> None:
+        self.step_training = False
+        self.updates = self.learner.updates
+
+    def update_weight(self, gamma: float, d_metric: float, sigma: float) -> float:
+        """(gamma_t / a_sigma) dJ_t of eq. (ts)/(os), or (gamma_t / sigma_t) dJ_t of eq. (08)."""
+        c = self.config
+        scale = c.a_sigma if c.normalize_by == "a_sigma" else sigma
+        return gamma * d_metric / scale
+
+    # --- reporting, persistence ------------------------------------------------------------------
+
+    def parameter_count(self) -> int:
+        """P, the number of trainable weights (after :meth:`reset`)."""
+        return parameter_count(self._network())
+
+    def topology(self) -> dict:
+        """Layer widths and parameter count (after :meth:`reset`)."""
+        return describe_topology(self._network())
+
+    def status(self) -> dict[str, float]:
+        out = {
+            "training": float(self._training),
+            "updates": float(self.updates),
+            "exchanges": float(self.exchanges),
+            "sigma": float(self.helper.sigma) if hasattr(self, "helper") else 0.0,
+        }
+        if self.learner is not None:
+            out["parameters"] = float(parameter_count(self.learner.network))
+            if self.learner.update.last_objective is not None:
+                out["objective"] = float(self.learner.update.last_objective)
+        if self.config.algorithm == "ai_spgd" and self.learner is not None:
+            out["spgd_updates"] = float(self.helper.updates)
+        return out
+
+    def _network(self):
+        if self.learner is None:
+            raise RuntimeError("the network is built at reset(description): reset the controller first")
+        return self.learner.network
+
+    def save(self, path: str | Path) -> None:
+        """One file with the network's state dict, its topology and the config that made it."""
+        network = self._network()
+        spec = _spec_dict(self.learner.spec.__dict__)
+        torch.save(
+            {
+                "format": SAVE_FORMAT,
+                "config": self.config.model_dump(mode="json"),
+                "spec": spec,
+                "state_dict": {k: v.detach().cpu() for k, v in network.state_dict().items()},
+            },
+            Path(path),
+        )
+
+    @classmethod
+    def load(cls, path: str | Path, **overrides) -> AIController:
+        """A controller with the saved config (``overrides`` replace settings, e.g. ``device``) and weights.
+
+        The weights are loaded at :meth:`reset`, which checks that the rig gives the same topology.
+        """
+        data = torch.load(Path(path), map_location="cpu", weights_only=True)
+        if data.get("format") != SAVE_FORMAT:
+            raise ValueError(f"{path} is not a saved AI controller ({SAVE_FORMAT})")
+        controller = cls(AIConfig.model_validate({**data["config"], **overrides}))
+        controller._loaded = (data["spec"], data["state_dict"])
+        return controller

@@ -1,0 +1,101 @@
+"""The AI controllers through the Zenoh services: phases, save/load, runtime control."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+from controller.launcher import RunSpec, launch
+from protocol.control import ask
+from protocol.session import TransportConfig, loopback
+from tests.helpers import descendants, service
+
+POWERBEAM = [sys.executable, "-m", "controller.cli"]
+
+
+def test_ai_train_then_inference_on_tracking(tmp_path) -> None:
+    net = tmp_path / "net.pt"
+    out = subprocess.run(POWERBEAM + ["run", "--controller", "ai", "--train-iterations", "6000", "--iterations",
+                                      "9000", "--seed", "1", "--no-record", "--save", str(net), "--json"],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    s = json.loads(out.stdout)
+    phases = {p["name"]: p for p in s["phases"]}
+    assert phases["train"]["iterations"] == 6000 and phases["inference"]["iterations"] == 3000
+    assert phases["inference"]["mean_metric"] > 0.6  # no control: 0.42
+    assert net.stat().st_size > 1000
+    # The saved network holds the spot again, inference only, without any training.
+    again = launch(RunSpec(controller="ai", iterations=1500, seed=1, record=False,
+                           controller_settings=["train_iterations=0"], extra_controller_args=["--load", str(net)]),
+                   workdir=str(tmp_path / "again"))
+    assert [p["name"] for p in again["phases"]] == ["inference"] and again["updates"] == 0
+    assert again["mean_metric"] > 0.6
+    assert not descendants()
+
+
+def test_ai_on_the_beam_plant(tmp_path) -> None:
+    s = launch(RunSpec(scenario="beam", preset="fast", controller="ai", iterations=300, seed=2, record=False,
+                       controller_settings=["train_iterations=200", "space=\"zernike\""], timeout_s=600),
+               workdir=str(tmp_path))
+    assert [p["name"] for p in s["phases"]] == ["train", "inference"]
+    assert s["phases"][0]["iterations"] == 200 and s["updates"] > 0
+
+
+def test_runtime_control_of_a_running_controller(tmp_path, free_ports) -> None:
+    plant_port, ctrl_port = free_ports(2)
+    plant = service("plant", tmp_path, "plant", "--listen", f"tcp/127.0.0.1:{plant_port}")
+    ctrl = service("controller", tmp_path, "controller", "--listen", f"tcp/127.0.0.1:{ctrl_port}", "--connect",
+                   f"tcp/127.0.0.1:{plant_port}", "--controller", "ai", "--iterations", "0", "--quiet")
+    transport = TransportConfig(connect=(loopback(ctrl_port),))
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                status = ask("sim", "controller", transport, "status", timeout_s=1.0)
+                if status.ok:
+                    break
+            except Exception:
+                pass
+            assert time.monotonic() < deadline, (tmp_path / "controller.log").read_text()
+            time.sleep(0.3)
+        assert status.controller == "ai" and status.phase == "train" and status.training
+        off = ask("sim", "controller", transport, "train", training=False)
+        assert off.ok and not off.training
+        time.sleep(0.5)
+        assert ask("sim", "controller", transport, "status").phase == "inference"
+        path = tmp_path / "live.pt"
+        assert ask("sim", "controller", transport, "save", path=str(path)).ok and path.stat().st_size > 1000
+        loaded = ask("sim", "controller", transport, "load", path=str(path))
+        assert loaded.ok, loaded.message
+        bad = ask("sim", "controller", transport, "load", path=str(tmp_path / "missing.pt"))
+        assert not bad.ok and "no saved controller" in bad.message
+        cli = subprocess.run(POWERBEAM + ["control", "--connect", loopback(ctrl_port), "train", "on"],
+                             capture_output=True, text=True, timeout=60)
+        assert cli.returncode == 0 and "training on" in cli.stdout
+        assert ctrl.poll() is None
+    finally:
+        ctrl.stop()
+        plant.stop()
+    assert not descendants()
+
+
+def test_control_of_a_controller_that_does_not_learn(tmp_path, free_ports) -> None:
+    plant_port, ctrl_port = free_ports(2)
+    plant = service("plant", tmp_path, "plant", "--listen", f"tcp/127.0.0.1:{plant_port}")
+    ctrl = service("controller", tmp_path, "controller", "--listen", f"tcp/127.0.0.1:{ctrl_port}", "--connect",
+                   f"tcp/127.0.0.1:{plant_port}", "--controller", "spgd", "--iterations", "0", "--quiet")
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            out = subprocess.run(POWERBEAM + ["control", "--connect", loopback(ctrl_port), "--timeout", "1",
+                                              "train", "off"], capture_output=True, text=True, timeout=60)
+            if "does not" in out.stdout + out.stderr or "no weights" in out.stdout:
+                break
+            assert time.monotonic() < deadline, out.stdout + out.stderr
+            time.sleep(0.3)
+        assert out.returncode == 1 and "Traceback" not in out.stderr
+    finally:
+        ctrl.stop()
+        plant.stop()
