@@ -114,10 +114,13 @@ def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_ra
         cases["raw"] = {k: raw[k] for k in CASE_KEYS}
         for name, controller in (("loop_null", "none"), ("loop_spgd", "spgd")):
             say(f"{name}: lockstep tracking loop, controller {controller}, {duration_s:g} s")
-            summary, samples[name], _ = _loop_case(tmp, name, controller, duration_s, rig, budget_us)
+            summary, samples[name], plant = _loop_case(tmp, name, controller, duration_s, rig, budget_us)
             cases[name] = {k: summary[k] for k in CASE_KEYS}
             cases[name]["compute_p50_us"] = summary["compute_p50_us"]
             cases[name]["compute_p99_us"] = summary["compute_p99_us"]
+            # Where the time goes: the plant's own work per exchange (decode, measure, encode).
+            cases[name]["plant_compute_p50_us"] = plant.get("plant_compute_p50_us")
+            cases[name]["plant_compute_p99_us"] = plant.get("plant_compute_p99_us")
         say(f"freerun: plant at {freerun_rate_hz:g} Hz, SPGD, {duration_s:g} s")
         summary, samples["freerun"], plant = _loop_case(tmp, "freerun", "spgd", duration_s, rig, budget_us,
                                                         mode="freerun", frame_rate=freerun_rate_hz)

@@ -50,6 +50,12 @@ def format_latency(r: dict) -> str:
         lines.append(f"{name:10s} {c['rtt_p50_us']:7.0f} {c['rtt_p90_us']:7.0f} {c['rtt_p99_us']:7.0f} "
                      f"{c['rtt_p999_us']:7.0f} {c['rtt_max_us']:8.0f} {c['rtt_mean_us']:7.0f} {c['jitter_us']:7.0f} "
                      f"{c['iterations_per_s']:7.0f} {c['overruns']:8d}")
+    for name in ("loop_null", "loop_spgd"):
+        c = r["cases"][name]
+        if c.get("plant_compute_p50_us") is not None:
+            lines.append(f"{name}: plant compute p50 {c['plant_compute_p50_us']:.0f} us (command in -> frame encoded), "
+                         f"controller compute p50 {c['compute_p50_us']:.0f} us (frame in -> command encoded), "
+                         f"raw transport p50 {r['cases']['raw']['rtt_p50_us']:.0f} us")
     ra, goals, met = r["ratios"], r["goals"], r["goals_met"]
     lines.append(f"loop_spgd / raw: p50 {ra['p50']:.2f}x (goal <= {goals['p50']}) {'ok' if met['p50'] else 'MISSED'}, "
                  f"p99 {ra['p99']:.2f}x (goal <= {goals['p99']}) {'ok' if met['p99'] else 'MISSED'}, "

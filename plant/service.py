@@ -63,6 +63,8 @@ class PlantService(Node):
         self._rate_mark = (time.monotonic(), 0)
         self._frame_rate = 0.0
         self.command_age = LatencyHistogram()
+        self.compute = LatencyHistogram()
+        """Lockstep: command bytes received -> frame handed to Zenoh (decode, guard, apply, measure, encode)."""
         self.command_age_frames_total = 0
         self.command_age_frames_max = 0
         self._publish_times: dict[int, int] = {}
@@ -155,6 +157,8 @@ class PlantService(Node):
         """Counters, and in free-run the command age at application and the fraction answered in time."""
         counters, _ = self.status_snapshot()
         out: dict = {"counters": counters, "mode": self.config.mode.value, "frames": self.frames_published}
+        if self.compute.count:
+            out.update({k.replace("compute", "plant_compute"): v for k, v in self.compute.summary("compute").items()})
         if self.command_age.count:
             ages = self.command_age
             out.update(
@@ -175,7 +179,10 @@ class PlantService(Node):
             return None
 
     def _publish(self, frame) -> None:
-        self._frames.put(encode_frame(frame))
+        self._put(frame, encode_frame(frame))
+
+    def _put(self, frame, payload: bytes) -> None:
+        self._frames.put(payload)
         self.frames_published += 1
         if self.config.mode is TimingMode.FREERUN:
             self._publish_times[frame.seq] = frame.publish_time_ns
@@ -185,6 +192,7 @@ class PlantService(Node):
         core = self.core
         while not self.stop_event.is_set():
             sample = self._commands.recv()
+            t_recv = time.perf_counter_ns()
             payload = sample.payload.to_bytes()
             if payload == self.wake_token:
                 continue
@@ -195,7 +203,9 @@ class PlantService(Node):
             self._last_command_time = time.monotonic()
             frame = core.handle(command)
             if frame is not None:
-                self._publish(frame)
+                payload = encode_frame(frame)
+                self.compute.add(time.perf_counter_ns() - t_recv)
+                self._put(frame, payload)
 
     def _account_age(self, command) -> None:
         now = time.time_ns()
