@@ -184,6 +184,8 @@ def control_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, 
               help="give up after this many seconds")
 @click.option("--out", "-o", default="run.mcap", show_default=True, help="MCAP recording of the run")
 @click.option("--no-record", is_flag=True, help="do not start the recorder")
+@click.option("--compression", type=click.Choice(["none", "lz4", "zstd"]), default="none", show_default=True,
+              help="recording compression (none keeps up with the fastest loop)")
 @click.option("--train-iterations", type=click.IntRange(min=0), default=None,
               help="AI controllers: train for this many iterations, then inference only")
 @click.option("--load", "load_path", type=click.Path(dir_okay=False, exists=True), default=None,
@@ -192,7 +194,7 @@ def control_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, 
               help="AI controllers: save the network when the run ends")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
 def run_command(scenario, preset, name, iterations, seed, mode, frame_rate, budget_us, rig, settings, zenoh_config,
-                timeout, out, no_record, train_iterations, load_path, save_path, as_json):
+                timeout, out, no_record, compression, train_iterations, load_path, save_path, as_json):
     """Run plant and controller as separate processes over Zenoh on loopback, then print a summary."""
     plant_settings, controller_settings = [], []
     for item in settings:
@@ -212,7 +214,7 @@ def run_command(scenario, preset, name, iterations, seed, mode, frame_rate, budg
     spec = RunSpec(scenario=scenario, preset=preset, controller=name, iterations=iterations, seed=seed, mode=mode,
                    frame_rate_hz=frame_rate, budget_us=budget_us, rig=rig, plant_settings=plant_settings,
                    controller_settings=controller_settings, zenoh_config=zenoh_config, timeout_s=timeout,
-                   record=not no_record, out=out,
+                   record=not no_record, out=out, compression=compression,
                    extra_controller_args=(["--load", str(Path(load_path).resolve())] if load_path else [])
                    + (["--save", str(Path(save_path).resolve())] if save_path else []))
     summary = launch(spec)

@@ -88,7 +88,8 @@ class RunSpec:
     timeout_s: float = 600.0
     record: bool = True
     out: str = "run.mcap"
-    compression: str = "zstd"
+    compression: str = "none"
+    """Chunk compression of the recording; ``none`` keeps up with the fastest loop (docs/benchmarks.md)."""
     rotate_mb: float | None = None
     extra_controller_args: list[str] = field(default_factory=list)
 

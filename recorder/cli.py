@@ -15,7 +15,9 @@ from recorder.writer import COMPRESSIONS, WriterConfig
 @transport_options(default_connect=("tcp/127.0.0.1:7447",))
 @click.option("--out", "-o", "path", default="run.mcap", show_default=True,
               help="MCAP file to write (an existing file is never overwritten: run.1.mcap, ...)")
-@click.option("--compression", type=click.Choice(sorted(COMPRESSIONS)), default="zstd", show_default=True)
+@click.option("--compression", type=click.Choice(sorted(COMPRESSIONS)), default="none", show_default=True,
+              help="chunk compression: none keeps up with the fastest loop; zstd halves tracking files "
+                   "(PVA speckle barely compresses) at ~1000 frames/s")
 @click.option("--chunk-interval", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
               help="close a chunk at least this often, seconds (crash-safety horizon)")
 @click.option("--preview-hz", type=click.FloatRange(min=0), default=10.0, show_default=True,

@@ -35,7 +35,8 @@ COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none"
 
 @dataclass(frozen=True)
 class WriterConfig:
-    compression: str = "zstd"
+    compression: str = "none"
+    """``none`` sustains ~3000 frames/s (256 KiB), zstd ~1000, lz4 ~1600 on 2 cores (docs/benchmarks.md)."""
     chunk_size: int = 4 * 1024 * 1024
     """Bytes after which a chunk is closed (whichever comes first with the interval)."""
     chunk_interval_s: float = 1.0
