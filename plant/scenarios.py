@@ -31,7 +31,10 @@ def _beam(preset: str | None, overrides: dict, rig_name: str, seed: int) -> Emul
         raise ScenarioError(f"beam has no preset {name!r}; choose one of {', '.join(beam.PRESETS)}")
     config = _validate(beam.BeamConfig, {**beam.PRESETS[name], "seed": seed, "rig_name": rig_name, **overrides},
                        "beam")
-    return beam.BeamRig(config)
+    try:
+        return beam.BeamRig(config)
+    except ValueError as exc:  # SamplingError: a configuration the grid cannot sample
+        raise ScenarioError(f"beam: {exc}") from None
 
 
 SCENARIOS: dict[str, Callable[[str | None, dict, str, int], EmulatedRig]] = {
