@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel
 
 from controller.base import Controller, NullController
 from controller.spgd import SCENARIO_DEFAULTS, SPGD, SPGDConfig
 from protocol.messages import RigDescription
+from protocol.settings import validate_settings
 
 
 class ControllerConfigError(ValueError):
@@ -16,13 +17,8 @@ class ControllerConfigError(ValueError):
 
 
 def validate(model: type[BaseModel], values: dict, what: str) -> BaseModel:
-    """Validate settings into a pydantic model; the first problem as one clear line."""
-    try:
-        return model.model_validate(values)
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or what
-        raise ControllerConfigError(f"{what} setting {where}: {first['msg']}") from None
+    """Validate controller settings into a pydantic model; the first problem as a ControllerConfigError."""
+    return validate_settings(model, values, what, ControllerConfigError)
 
 
 def _none(description: RigDescription, overrides: dict, seed: int) -> Controller:

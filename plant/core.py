@@ -41,13 +41,10 @@ class PlantCore:
         Command 1 answering no frame (frame_seq 0) starts a new command stream: a new or
         restarted controller is accepted whatever came before.
         """
-        if command.seq == self.last_command_seq and self.last_frame is not None:
-            self.duplicates += 1
+        verdict = self.classify(command)
+        if verdict == "duplicate":
             return self.last_frame
-        if command.seq == 1 and command.frame_seq == 0:
-            self.last_command_seq = 0  # a new (or restarted) controller starts its own numbering
-        elif command.seq < self.last_command_seq:
-            self.stale += 1
+        if verdict == "stale":
             return None
         control, flags = self.guard.admit(command.control)
         self.rig.apply_command(control, command.kind)
@@ -55,6 +52,22 @@ class PlantCore:
         if command.kind is CommandKind.MEASURE:
             flags |= FrameFlag.PROBE
         return self.measure(flags, clock)
+
+    def classify(self, command: Command) -> str:
+        """``fresh``, ``duplicate`` (the last accepted seq again) or ``stale`` (older), counted.
+
+        Command 1 answering no frame starts a new stream (a new or restarted controller) and
+        is fresh whatever came before (docs/protocol.md, section 4).
+        """
+        if command.seq == self.last_command_seq and self.frame_seq:
+            self.duplicates += 1
+            return "duplicate"
+        if command.seq == 1 and command.frame_seq == 0:
+            self.last_command_seq = 0
+        elif command.seq < self.last_command_seq:
+            self.stale += 1
+            return "stale"
+        return "fresh"
 
     def hold(self, control: np.ndarray, flags: int, *, clock=time.time_ns) -> Frame:
         """Free-run tick: apply ``control`` (already admitted) as the next step and measure."""

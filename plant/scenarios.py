@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel
 
 from plant.rig import EmulatedRig
+from protocol.settings import validate_settings
 
 
 class ScenarioError(ValueError):
@@ -44,12 +45,7 @@ SCENARIOS: dict[str, Callable[[str | None, dict, str, int], EmulatedRig]] = {
 
 
 def _validate(model: type[BaseModel], values: dict, scenario: str) -> BaseModel:
-    try:
-        return model.model_validate(values)
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or scenario
-        raise ScenarioError(f"{scenario} setting {where}: {first['msg']}") from None
+    return validate_settings(model, values, scenario, ScenarioError)
 
 
 def make_rig(

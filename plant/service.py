@@ -228,12 +228,7 @@ class PlantService(Node):
             if payload == self.wake_token:
                 continue
             command = self._decode(payload)
-            if command is None:
-                continue
-            if command.seq == 1 and command.frame_seq == 0:
-                core.last_command_seq = 0  # a new controller's numbering
-            if command.seq <= core.last_command_seq:
-                core.stale += 1
+            if command is None or core.classify(command) != "fresh":
                 continue
             core.last_command_seq = command.seq
             latest = command
