@@ -271,6 +271,8 @@ class RecordingWriter:
     def _flush(self) -> None:
         self._writer.flush()
         self.chunks_flushed += 1
+        if self.chunks_flushed % 10 == 0:
+            _release_free_memory()
 
     def _maybe_rotate(self, now: float) -> None:
         cfg = self.config
@@ -323,6 +325,28 @@ class RecordingWriter:
             "errors": list(self.errors),
             "duration_s": time.monotonic() - self._started,
         }
+
+
+def _release_free_memory() -> None:
+    """Return freed heap pages to the OS (glibc ``malloc_trim``).
+
+    Payloads are allocated on Zenoh's receive thread and freed on the writer thread; glibc
+    keeps such freed memory in per-thread arenas, so without trimming the resident size
+    creeps up over a long recording although nothing is held.
+    """
+    global _libc
+    if _libc is None:
+        try:
+            import ctypes
+
+            _libc = ctypes.CDLL("libc.so.6")
+        except OSError:
+            _libc = False
+    if _libc:
+        _libc.malloc_trim(0)
+
+
+_libc = None
 
 
 def software_versions() -> dict[str, str]:
