@@ -319,6 +319,9 @@ def test_registry_names_and_invalid_settings() -> None:
         build_ai_controller("ai", desc, {"algorithm": "one_step"}, 0)
     with pytest.raises(ControllerConfigError, match="geometry"):
         build_ai_controller("ai", desc, {"space": "zernike"}, 0)
+    too_coarse = build_ai_controller("ai", desc, {"conv_strides": (64, 1, 1)}, 0)
+    with pytest.raises(ControllerConfigError, match="does not fit"):
+        too_coarse.reset(desc)
 
 
 def test_presets_fill_only_what_is_not_given() -> None:

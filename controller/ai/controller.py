@@ -89,7 +89,12 @@ class AIController(Controller):
         key = (spec, c.device, c.window, c.update_every, c.optimizer, c.learning_rate, c.momentum,
                c.smoothness_gain, c.l2_gain, c.image_norm, c.credit)
         if self.learner is None or self.learner.spec != spec:
-            self.learner = self._build_learner(spec)
+            from controller.registry import ControllerConfigError
+
+            try:
+                self.learner = self._build_learner(spec)
+            except ValueError as exc:  # a topology that does not fit this rig's image: a settings error
+                raise ControllerConfigError(f"{self.name}: {exc}") from None
         elif key != self._learner_key:
             # Same topology, new training settings: keep the learned weights, rebuild the rest.
             self.learner = self._build_learner(spec, self.learner.network)

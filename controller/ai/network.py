@@ -134,8 +134,12 @@ class ControlNetwork(nn.Module):
         super().__init__()
         self.spec = spec
         self.features = _feature_extractor(spec)
-        with torch.no_grad():
-            self.num_features = int(self.features(torch.zeros(1, 1, *spec.image_shape)).shape[1])
+        try:
+            with torch.no_grad():
+                self.num_features = int(self.features(torch.zeros(1, 1, *spec.image_shape)).shape[1])
+        except RuntimeError as exc:  # torch's "Output size is too small" for a kernel or pool larger than its input
+            raise ValueError(f"the convolution stack (kernels {spec.conv_kernels}, strides {spec.conv_strides}, "
+                             f"pools {spec.pool_sizes}) does not fit a {spec.image_shape} image") from exc
         if self.num_features < 1:
             raise ValueError(f"the convolution stack leaves no features of a {spec.image_shape} image")
         self.standardizer = (
