@@ -15,6 +15,7 @@ from pathlib import Path
 import click
 
 from controller.bench_cli import bench_group
+from controller.experiments.cli import experiment_command
 from controller.launcher import LaunchError, RunSpec, launch
 from controller.registry import CONTROLLERS, ControllerConfigError, build_controller
 from controller.service import ControllerService, ControllerServiceConfig
@@ -47,7 +48,7 @@ def cli() -> None:
 
 cli.add_command(plant_command)
 for command in (record_command, replay_command, report_command, recover_command, bench_group, conformance_command,
-                router_command, security_group):
+                router_command, security_group, experiment_command):
     cli.add_command(command)
 
 

@@ -81,4 +81,17 @@ def wait_exit(child: Child, timeout_s: float = 60.0) -> int:
 
 
 def descendants() -> list[psutil.Process]:
-    return psutil.Process().children(recursive=True)
+    """Live child processes of the test process, except multiprocessing's resource tracker.
+
+    The tracker is started once by the first spawn-context pool (the experiment sweep's) and lives,
+    by design, until the interpreter exits: it is not a leaked service.
+    """
+    out = []
+    for child in psutil.Process().children(recursive=True):
+        try:
+            if "multiprocessing.resource_tracker" in " ".join(child.cmdline()):
+                continue
+        except psutil.Error:
+            continue
+        out.append(child)
+    return out

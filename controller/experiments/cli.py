@@ -1,0 +1,102 @@
+"""``powerbeam experiment NAME``: the paper's figures 6, 8-11 (section 3) run in process, recorded and plotted.
+
+Registered in controller/cli.py with ``cli.add_command(experiment_command)``. User errors
+(unknown experiment or preset, no CUDA, bad settings) print one line and exit 1.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from controller.experiments.definitions import EXPERIMENTS, PRESETS
+from controller.experiments.spec import ExperimentError
+
+NAMES = (*EXPERIMENTS, "all")
+
+
+def _user_errors() -> tuple[type[Exception], ...]:
+    from controller.registry import ControllerConfigError
+    from plant.scenarios import ScenarioError
+    from recorder.reading import RecordingError
+
+    return ExperimentError, ScenarioError, ControllerConfigError, RecordingError
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k}: {_fmt(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_fmt(v) for v in value) + "]"
+    return str(value)
+
+
+def format_numbers(summary: dict) -> str:
+    """A few lines: the experiment's numbers next to the paper's statements."""
+    lines = [f"{summary['experiment']} ({summary['preset']}): {summary['title']}",
+             f"  runs {len(summary['runs'])} ({summary['resumed_runs']} resumed), {summary['runs_wall_s']:.0f} s of "
+             f"runs, {summary['elapsed_s']:.0f} s elapsed; figures {', '.join(summary['figures'])}"]
+    numbers = summary["numbers"]
+    if summary["experiment"] == "fig11":
+        for p in numbers["points"]:
+            lines.append(f"  Cn2 {p['cn2']:.1e} wind {p['wind_m_s']:g}: none {_fmt(p['none'])}, SPGD {_fmt(p['spgd'])}"
+                         f", AI train {_fmt(p['ai_train'])}, AI inference {_fmt(p['ai_inference'])}")
+    elif summary["experiment"] == "fig6":
+        for group, g in numbers["groups"].items():
+            lines.append(f"  {group}: training {_fmt(g['train'])}, inference {_fmt(g['inference'])}")
+    else:
+        for key, value in numbers.items():
+            if not isinstance(value, dict | list):
+                lines.append(f"  {key}: {_fmt(value)}")
+    for key, value in summary["paper"].items():
+        lines.append(f"  paper {key}: {value}")
+    return "\n".join(lines)
+
+
+@click.command("experiment")
+@click.argument("name", metavar="NAME")
+@click.option("--preset", default="fast", show_default=True, help=f"{' | '.join(PRESETS)}")
+@click.option("--device", default="cpu", show_default=True, help="cpu | cuda (plant FFTs and AI network)")
+@click.option("--seed", type=int, default=1, show_default=True, help="first seed (screens, perturbations, weights)")
+@click.option("--out", "out", type=click.Path(file_okay=False), default="experiment_results", show_default=True,
+              help="results directory (<out>/<preset>/<experiment>/)")
+@click.option("--workers", type=int, default=None,
+              help="runs in parallel (processes, 1 core each) [default: 2 for fig11, else 1]")
+@click.option("--estimate", "only_estimate", is_flag=True,
+              help="time a few exchanges of each kind of run and print the estimated run time instead of running")
+@click.option("--progress/--no-progress", default=True, show_default=True, help="progress bars on stderr")
+@click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
+def experiment_command(name, preset, device, seed, out, workers, only_estimate, progress, as_json):
+    """Run the paper's experiment NAME (fig6, fig8, fig9, fig10, fig11 or all) and write recordings, figures and
+    summary.json under --out. Finished runs are kept: rerunning resumes where an interrupted run stopped."""
+    try:
+        if name not in NAMES:
+            raise ExperimentError(f"unknown experiment {name!r}; choose one of {', '.join(NAMES)}")
+        if preset not in PRESETS:
+            raise ExperimentError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        names = list(EXPERIMENTS) if name == "all" else [name]
+        say = (lambda m: click.echo(m, err=True)) if progress else None
+        for one in names:
+            if only_estimate:
+                from controller.experiments.estimate import estimate, write_estimate
+                from controller.experiments.experiment import check_device, experiment_directory
+
+                check_device(device)
+                result = estimate(one, preset, seed, device, say=say)
+                write_estimate(experiment_directory(Path(out), one, preset), result)
+                click.echo(json.dumps(result, indent=2) if as_json else
+                           f"{one} ({preset}): {result['runs']} runs, {result['exchanges']} exchanges, estimated "
+                           f"{result['total_s']:.0f} s = {result['total_h']:.2f} h = {result['total_days']:.2f} days "
+                           f"one run after another on this machine")
+                continue
+            from controller.experiments.experiment import run_experiment
+
+            summary = run_experiment(one, preset=preset, seed=seed, out=Path(out), device=device, workers=workers,
+                                     progress=progress, say=say)
+            click.echo(json.dumps(summary, indent=2) if as_json else format_numbers(summary))
+    except _user_errors() as exc:
+        raise click.ClickException(str(exc)) from None

@@ -1,0 +1,225 @@
+"""The paper's numerical experiments (section 3, figures 6 and 8-11) as lists of runs, per preset.
+
+Presets:
+
+- ``paper``: the paper's numbers: beam preset ``paper`` (1024 x 1024 over 0.8 m, 256 x 256 PVA
+  image), full durations, winds 1..6 m/s in the sweep, more seeds for figure 6;
+- ``fast``: the beam preset ``fast`` (256 x 256, 64 x 64 PVA image), the paper's durations for
+  figures 8-10, a shorter figure 11 sweep on winds {1, 3.5, 6} m/s (docs/results.md says what each gives up);
+- ``tiny``: a few dozen steps of everything (seconds), for the tests.
+
+Settings the paper leaves open are named here (docs/results.md lists them with their reasons).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from controller.experiments.spec import ExperimentError, RunSpec
+
+PRESETS = ("tiny", "fast", "paper")
+BEAM_PRESET = {"tiny": "fast", "fast": "fast", "paper": "paper"}
+"""plant.beam preset of each experiment preset."""
+
+STEP_S = 5e-5
+"""Beam time step (section 3.2): one APPLY; an SPGD iteration or a two-step training step is one step."""
+
+
+def ms(milliseconds: float) -> int:
+    """Beam time steps in ``milliseconds`` of simulated time."""
+    return round(milliseconds * 1e-3 / STEP_S)
+
+
+# --- controller settings --------------------------------------------------------------------------
+
+AI_ZERNIKE = dict(space="zernike", zernike_order=4, a_sigma=0.3, b_sigma=0.05)
+"""Figures 8, 9: Q = 14 Zernike coefficients (N_Z = 4, section 2.6), perturbations as the beam AI defaults."""
+AI_CHANNELS = dict(space="channels", channel_scale="aperture", a_sigma=0.2, b_sigma=0.05)
+"""Figures 10, 11: piston/tip-tilt (K = 57) with SPGD's beam amplitudes and its 2/d tilt scale."""
+SOFT_BEAM_RATE = 0.1
+"""Soft learning rate in Zernike space (Q = 14), tuned on the fast beam (docs/results.md): the paper's 1e-3
+does not move the output measurably in 800 ms with this objective's scaling."""
+SOFT_CHANNELS_RATE = 0.05
+"""Soft learning rate on the K = 57 channels: the dense layers are 6K = 342 wide instead of 84, so one
+update moves the output more; at 0.1 the soft AI of figure 10 collapsed (mean J 0.07 in training)."""
+AGGRESSIVE_CHANNELS_RATE = 0.3
+"""Aggressive rate (plain SGD, mu = 0.5, no L2) on the channels: the paper's ratio 1e-2 / 1e-3 = 10 over
+the soft rate diverges here (0.5: J fell to 0.005 within 100 ms; 1.0: 0.006 over the run); 0.3 is the
+largest tried that stays stable."""
+
+
+def l2_for(rate: float) -> float:
+    """The L2 gain scaled with a raised learning rate, so the weight decay per update stays the paper's
+    (gamma_L = 1e-3 at rate 1e-3, section 3.2). At gamma_L = 1e-3 and rate 0.1 the decay outweighed the
+    SPGD term on every layer but the output's: the convolution, GRU and dense weights shrank ~100x within
+    800 ms and the trained network's output no longer depended on its input (docs/results.md)."""
+    return 1e-3 * 1e-3 / rate
+
+
+AI_ZERNIKE_SOFT = dict(AI_ZERNIKE, strategy="soft", learning_rate=SOFT_BEAM_RATE, l2_gain=l2_for(SOFT_BEAM_RATE))
+AI_CHANNELS_SOFT = dict(AI_CHANNELS, strategy="soft", learning_rate=SOFT_CHANNELS_RATE,
+                        l2_gain=l2_for(SOFT_CHANNELS_RATE))
+AI_CHANNELS_AGGRESSIVE = dict(AI_CHANNELS, strategy="aggressive", learning_rate=AGGRESSIVE_CHANNELS_RATE)
+
+LITERAL_TRACKING_NETWORK = dict(
+    # The network of section 2.2 as written (controller/ai/README.md): absolute output with bias,
+    # J and u_{t-1} into the GRU, raw max-pooled features, PyTorch's GRU initialization.
+    topology="paper", output="absolute", output_bias=True, control_input=True, metric_input=True,
+    feature_norm_steps=0, head_norm_steps=0, update_gate_bias=None,
+)
+
+# --- durations (time steps) --------------------------------------------------------------------------
+
+TRACKING_STEPS = {"tiny": (100, 150), "fast": (6000, 9000), "paper": (6000, 9000)}
+"""Figure 6 (train, total): 12 000 training exchanges = 6000 steps = 2 revolutions, then 1 revolution inferring."""
+FIG6_SEEDS = {"tiny": (1, 1), "fast": (3, 1), "paper": (8, 3)}
+"""Figure 6 seeds (tuned network, literal network), counted from --seed."""
+FIG8_STEPS = {"tiny": (40, 80), "fast": (ms(800), ms(1600)), "paper": (ms(800), ms(1600))}
+FIG9_STEPS = {"tiny": (40, 80), "fast": (ms(1000), ms(1600)), "paper": (ms(1000), ms(1600))}
+FIG10_STEPS = {"tiny": (40, 80), "fast": (ms(1200), ms(1600)), "paper": (ms(1200), ms(1600))}
+FIG11_STEPS = {"tiny": (30, 50), "fast": (ms(200), ms(300)), "paper": (ms(5000), ms(10000))}
+"""Figure 11 (train, total): SPGD runs the training window; the AI trains, then infers to the total."""
+FIG11_CN2 = {"tiny": (5e-16, 1.5e-15), "fast": (5e-16, 1e-15, 1.5e-15), "paper": (5e-16, 1e-15, 1.5e-15)}
+FIG11_WIND = {"tiny": (3.5,), "fast": (1.0, 3.5, 6.0), "paper": (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)}
+
+# --- recording (frames recorded every n-th; commands always all) ----------------------------------------
+RECORD_BEAM = {"tiny": 1, "fast": 1, "paper": 10}
+"""The paper preset's frames are 256 KiB (256 x 256 float32): every 10th keeps figure 8 near 2 GB."""
+RECORD_SWEEP = {"tiny": 1, "fast": 1, "paper": 500}
+"""Figure 11 on the paper preset is 12.6 million exchanges: every 500th frame is ~6 GB."""
+RECORD_TRACKING = {"tiny": 1, "fast": 10, "paper": 10}
+"""Tracking frames are 256 KiB too (the 256 x 256 scene): every 10th frame is ~1 GB for figure 6."""
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One figure of section 3: its runs per preset and what the paper reports."""
+
+    name: str
+    title: str
+    paper: dict[str, str]
+    """The paper's statements and numbers, keyed like the experiment's summary numbers."""
+    build: Callable[[str, int], list[RunSpec]]
+    default_workers: int = 1
+
+
+def _fig6(preset: str, seed: int) -> list[RunSpec]:
+    train, total = TRACKING_STEPS[preset]
+    tuned_seeds, literal_seeds = FIG6_SEEDS[preset]
+    runs = [RunSpec(experiment="fig6", name=f"none-s{seed}", label="no control", scenario="tracking",
+                    controller="none", seed=seed, steps=total, record_every=RECORD_TRACKING[preset])]
+    for network, count, extra in (("tuned", tuned_seeds, {}), ("literal", literal_seeds, LITERAL_TRACKING_NETWORK)):
+        for strategy in ("soft", "aggressive"):
+            for s in range(seed, seed + count):
+                runs.append(RunSpec(
+                    experiment="fig6", name=f"ai-{strategy}-{network}-s{s}", label=f"AI {strategy} ({network} network)",
+                    scenario="tracking", controller="ai", seed=s, steps=total, train_steps=train,
+                    settings={"strategy": strategy, **extra}, group=f"{strategy}-{network}",
+                    record_every=RECORD_TRACKING[preset],
+                ))
+    return runs
+
+
+def _beam_pair(experiment: str, preset: str, seed: int, plant: dict, steps: tuple[int, int]) -> list[RunSpec]:
+    train, total = steps
+    common = dict(experiment=experiment, scenario="beam", seed=seed, steps=total, preset=BEAM_PRESET[preset],
+                  plant=plant, record_every=RECORD_BEAM[preset])
+    return [
+        RunSpec(name=f"none-s{seed}", label="no compensation", controller="none", **common),
+        RunSpec(name=f"ai-soft-zernike-s{seed}", label="AI (soft, Zernike Q = 14)", controller="ai",
+                train_steps=train, settings=AI_ZERNIKE_SOFT, **common),
+    ]
+
+
+def _fig8(preset: str, seed: int) -> list[RunSpec]:
+    grid = 1024 if BEAM_PRESET[preset] == "paper" else 256
+    # The paper's periodic screens are grid-sized (0.8 m: "10 complete cycles" in 1600 ms at 5 m/s), so
+    # the turbulence repeats every 160 ms; plant.beam's default sizes them not to repeat at all.
+    plant = dict(screens="periodic", screen_cells=grid, subharmonics=0, num_screens=5, wind_speed_m_s=5.0, cn2=1e-15)
+    return _beam_pair("fig8", preset, seed, plant, FIG8_STEPS[preset])
+
+
+def _fig9(preset: str, seed: int) -> list[RunSpec]:
+    plant = dict(screens="infinite", num_screens=6, wind_speed_m_s=6.0, cn2=1e-15)
+    return _beam_pair("fig9", preset, seed, plant, FIG9_STEPS[preset])
+
+
+def _fig10(preset: str, seed: int) -> list[RunSpec]:
+    train, total = FIG10_STEPS[preset]
+    beam = BEAM_PRESET[preset]
+    plant = dict(screens="infinite", wind_speed_m_s=4.0, cn2=1e-15)
+    common = dict(experiment="fig10", scenario="beam", seed=seed, steps=total, preset=beam, plant=plant,
+                  record_every=RECORD_BEAM[preset])
+    return [
+        RunSpec(name=f"none-s{seed}", label="no compensation", controller="none", **common),
+        RunSpec(name=f"spgd-s{seed}", label="SPGD", controller="spgd", train_steps=train, **common),
+        RunSpec(name=f"ai-soft-s{seed}", label="AI soft", controller="ai", train_steps=train,
+                settings=AI_CHANNELS_SOFT, group="a", **common),
+        RunSpec(name=f"ai-aggressive-s{seed}", label="AI aggressive", controller="ai", train_steps=train,
+                settings=AI_CHANNELS_AGGRESSIVE, group="b", **common),
+    ]
+
+
+def fig11_group(cn2: float, wind: float) -> str:
+    return f"cn2_{cn2:.1e}-w{wind:g}"
+
+
+def _fig11(preset: str, seed: int) -> list[RunSpec]:
+    train, total = FIG11_STEPS[preset]
+    beam = BEAM_PRESET[preset]
+    runs = []
+    for cn2 in FIG11_CN2[preset]:
+        for wind in FIG11_WIND[preset]:
+            group = fig11_group(cn2, wind)
+            common = dict(experiment="fig11", scenario="beam", seed=seed, preset=beam, group=group,
+                          plant=dict(screens="infinite", wind_speed_m_s=wind, cn2=cn2),
+                          record_every=RECORD_SWEEP[preset])
+            runs += [
+                RunSpec(name=f"none-{group}", label="no compensation", controller="none", steps=total, **common),
+                RunSpec(name=f"spgd-{group}", label="SPGD", controller="spgd", steps=train, **common),
+                RunSpec(name=f"ai-{group}", label="AI soft", controller="ai", steps=total, train_steps=train,
+                        settings=AI_CHANNELS_SOFT, **common),
+            ]
+    return runs
+
+
+EXPERIMENTS: dict[str, Experiment] = {
+    "fig6": Experiment(
+        "fig6", "Tracking task (section 3.1, figure 6): AI two-step, soft vs aggressive, training then inference",
+        {"soft": "learns the tracking principle: keeps the spot with training off",
+         "aggressive": "fails to learn: turning training off loses the spot; 'saw'-type control"},
+        _fig6),
+    "fig8": Experiment(
+        "fig8", "Beam, 5 periodic screens, w = 5 m/s, Cn2 = 1e-15, AI in Zernike space (figure 8)",
+        {"ai_train": "0.8", "ai_inference": "0.8 (about the same as training)"}, _fig8),
+    "fig9": Experiment(
+        "fig9", "Beam, 6 infinite screens, w = 6 m/s, Cn2 = 1e-15, AI in Zernike space (figure 9)",
+        {"ai_train": "0.7", "ai_inference": "0.5"}, _fig9),
+    "fig10": Experiment(
+        "fig10", "Beam, piston/tip-tilt (K = 57), infinite screens, w = 4 m/s: SPGD vs AI, off after 1200 ms "
+        "(figure 10)",
+        {"a": "training: SPGD and AI soft about equal; off: SPGD falls towards no compensation, AI keeps part",
+         "b": "training: AI aggressive a little above SPGD; off: much worse than soft"},
+        _fig10),
+    "fig11": Experiment(
+        "fig11", "Sweep over Cn2 and wind (figure 11): no compensation, SPGD, AI training, AI inference",
+        {"ai_train_vs_spgd": "+5..7 %", "ai_inference_vs_spgd": "down to -10 % (worse at 1 m/s)"},
+        _fig11, default_workers=2),
+}
+
+
+def experiment(name: str) -> Experiment:
+    """The experiment called ``name``; ExperimentError (one line) otherwise."""
+    if name not in EXPERIMENTS:
+        raise ExperimentError(f"unknown experiment {name!r}; choose one of {', '.join(EXPERIMENTS)} or all")
+    return EXPERIMENTS[name]
+
+
+def runs(name: str, preset: str, seed: int) -> list[RunSpec]:
+    """The runs of experiment ``name`` on ``preset`` from ``seed``."""
+    if preset not in PRESETS:
+        raise ExperimentError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    if seed < 0:
+        raise ExperimentError(f"seed must be >= 0, got {seed}")
+    return experiment(name).build(preset, seed)

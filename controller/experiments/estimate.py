@@ -1,0 +1,94 @@
+"""How long an experiment would take here, from per-exchange costs measured on this machine.
+
+Running the ``paper`` preset on a 2-core CPU takes hours (figure 8) to weeks (figure 11),
+so before (or instead of) running it, :func:`estimate` builds each distinct kind of run of
+the experiment (rig configuration x controller), times a few dozen exchanges in each mode
+(iterating/training: APPLY + MEASURE with the controller's update; inference/hold: APPLY
+only), and multiplies by the exchanges of every run. The set-up (FFT plans, screens,
+J_vac when not cached) is timed too and counted once per run.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from controller.experiments.definitions import runs
+from controller.experiments.runner import machine, plant_settings, resolve_settings
+from controller.experiments.spec import RunSpec
+
+WARMUP = 8
+MEASURED = 24
+"""Exchanges timed per mode: three AI weight updates (every N_ws = 4 steps, 8 exchanges) when training."""
+
+
+def _cost_key(spec: RunSpec) -> str:
+    """Runs with the same key cost the same per exchange (Cn2, wind speed, seed and rates do not matter)."""
+    plant = {k: v for k, v in spec.plant.items() if k not in ("cn2", "wind_speed_m_s")}
+    settings = {k: v for k, v in spec.settings.items() if k in ("space", "topology", "zernike_order")}
+    return json.dumps([spec.scenario, spec.preset, plant, spec.controller, settings], sort_keys=True)
+
+
+def _time_mode(spec: RunSpec, device: str, training: bool) -> tuple[float, float]:
+    """(set-up seconds, seconds per exchange) of ``spec``'s rig and controller, training/iterating or not."""
+    from controller.loop import run_inprocess
+    from controller.registry import build_controller
+    from plant.scenarios import make_rig
+
+    rig = make_rig(spec.scenario, preset=spec.preset, overrides=plant_settings(spec, device, None),
+                   rig_name=spec.scenario, seed=spec.seed)
+    t0 = time.perf_counter()
+    rig.configure()
+    setup = time.perf_counter() - t0
+    description = rig.describe()
+    name = spec.controller if training or spec.controller.startswith("ai") else "none"
+    settings = resolve_settings(spec, description, device) if name == spec.controller else {}
+    settings.pop("train_iterations", None)
+    if name.startswith("ai") and not training:
+        settings["train_iterations"] = 0
+    controller = build_controller(name, description, settings, seed=spec.seed)
+    marks: list[float] = []
+
+    def on_frame(_frame, _command) -> None:
+        marks.append(time.perf_counter())
+
+    run_inprocess(rig, controller, WARMUP + MEASURED, on_frame=on_frame)
+    return setup, (marks[-1] - marks[WARMUP - 1]) / MEASURED
+
+
+def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=None) -> dict:
+    """Estimated wall time of experiment ``name`` on ``preset`` run one run after another on this machine."""
+    say = say or (lambda _m: None)
+    specs = runs(name, preset, seed)
+    costs: dict[str, dict] = {}
+    for spec in specs:
+        key = _cost_key(spec)
+        if key in costs:
+            continue
+        say(f"timing {spec.controller} on {spec.scenario}/{spec.preset} {spec.plant}")
+        setup, iterate = _time_mode(spec, device, training=True)
+        apply = iterate if not spec.two_step else _time_mode(spec, device, training=False)[1]
+        costs[key] = {"example_run": spec.name, "setup_s": setup, "iterate_s_per_exchange": iterate,
+                      "apply_s_per_exchange": apply}
+    per_run = {}
+    for spec in specs:
+        c = costs[_cost_key(spec)]
+        iterating = spec.train_exchanges if spec.two_step else spec.exchanges
+        per_run[spec.name] = (c["setup_s"] + iterating * c["iterate_s_per_exchange"]
+                              + (spec.exchanges - iterating) * c["apply_s_per_exchange"])
+    total = sum(per_run.values())
+    return {
+        "experiment": name, "preset": preset, "device": device,
+        "runs": len(specs), "exchanges": sum(s.exchanges for s in specs),
+        "costs": list(costs.values()), "per_run_s": per_run,
+        "total_s": total, "total_h": total / 3600, "total_days": total / 86400,
+        "machine": machine(),
+    }
+
+
+def write_estimate(directory: Path, result: dict) -> Path:
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / "estimate.json"
+    path.write_text(json.dumps(result, indent=2))
+    return path

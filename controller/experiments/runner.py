@@ -1,0 +1,254 @@
+"""Running one configured experiment run in process: lockstep loop, MCAP recording, progress, resume.
+
+The rig and controller come from the project's registries (``plant.scenarios.make_rig``,
+``controller.registry.build_controller``) and run through ``controller.loop.run_inprocess``,
+which gives exactly the frame stream of a two-process lockstep run (docs/api.md).
+Each run has its own directory with
+
+- ``recording.mcap``: every frame and command, the rig description on ``powerbeam/<rig>/info``,
+  phase switches on ``powerbeam/<rig>/phase``, run metadata (controller.experiments.recording);
+- ``trace.npz``: the APPLY-frame series the figures use (controller.experiments.trace);
+- ``summary.json``: written last, atomically. A run whose summary exists and holds the same
+  spec is finished and is skipped (resume after an interruption); any other content of the
+  directory is a run that did not finish and is redone from the start.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from controller.experiments.control import ExperimentController
+from controller.experiments.recording import RunRecording
+from controller.experiments.spec import RunSpec
+from controller.experiments.trace import Trace, TraceBuilder
+from protocol.messages import Command, FrameFlag, RigDescription
+
+SUMMARY = "summary.json"
+TRACE = "trace.npz"
+RECORDING = "recording.mcap"
+PROGRESS_EVERY = 200
+"""Exchanges between progress-bar refreshes (a refresh costs ~50 us; an exchange 0.1-150 ms)."""
+
+
+@dataclass
+class RunResult:
+    """A finished run: its spec, its summary and where its files are."""
+
+    spec: RunSpec
+    summary: dict
+    directory: Path
+    skipped: bool = False
+    """True if the run was finished before (resumed experiment) and not run again."""
+
+    def trace(self) -> Trace:
+        return Trace.load(self.directory / TRACE)
+
+
+def finished(directory: Path, spec: RunSpec) -> dict | None:
+    """The summary of a finished run of ``spec`` in ``directory``, else None."""
+    path = directory / SUMMARY
+    if not (path.is_file() and (directory / TRACE).is_file()):
+        return None
+    try:
+        summary = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return summary if summary.get("spec") == spec.to_json() else None
+
+
+def resolve_settings(spec: RunSpec, description: RigDescription, device: str) -> dict:
+    """The controller settings of a spec for its rig.
+
+    ``channel_scale="aperture"`` gives the AI controller's channels the scale SPGD uses
+    (controller.spgd, ``tilt_scale="aperture"``): 1 for pistons (rad) and 2/d for tilts
+    (rad/m), so one perturbation amplitude moves a subaperture's edge phase equally
+    through its piston and its tilts.
+    """
+    settings = dict(spec.settings)
+    if settings.get("channel_scale") == "aperture":
+        d = description.geometry.subaperture_diameter_m
+        settings["channel_scale"] = [2.0 / d if c.unit == "rad/m" else 1.0 for c in description.channels]
+    if spec.controller.startswith("ai"):
+        if spec.train_steps is not None:
+            settings["train_iterations"] = spec.train_exchanges
+        settings.setdefault("device", device)
+    return settings
+
+
+def plant_settings(spec: RunSpec, device: str, threads: int | None) -> dict:
+    """The rig settings of a spec on this machine: FFT backend for the device, FFT threads."""
+    plant = dict(spec.plant)
+    if spec.scenario == "beam":
+        if device == "cuda":
+            plant.setdefault("backend", "torch-cuda")
+        if threads is not None:
+            plant["fft_threads"] = threads
+    return plant
+
+
+def machine() -> dict:
+    """Where a run ran (for the results table)."""
+    import torch
+
+    return {
+        "host": platform.node(),
+        "cpu_count": os.cpu_count(),
+        "processor": platform.processor() or platform.machine(),
+        "python": platform.python_version(),
+        "torch_threads": torch.get_num_threads(),
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+    }
+
+
+def phase_windows(trace: Trace, time_step_s: float) -> list[dict]:
+    """Consecutive phases of a trace: name, [start_s, end_s), frames and mean J."""
+    out: list[dict] = []
+    if trace.metric.size == 0:
+        return out
+    change = np.flatnonzero(np.diff(trace.phase.astype(np.int64))) + 1
+    bounds = [0, *change.tolist(), trace.metric.size]
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        out.append({
+            "name": trace.phase_names[int(trace.phase[a])],
+            "start_s": float(trace.time_s[a]),
+            "end_s": float(trace.time_s[b - 1] + time_step_s),
+            "frames": int(b - a),
+            "mean_metric": float(np.mean(trace.metric[a:b], dtype=np.float64)),
+        })
+    return out
+
+
+def _write_json(path: Path, values: dict) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(json.dumps(values, indent=2))
+    tmp.replace(path)
+
+
+def _time_text(t: float, step: float) -> str:
+    return f"t={t:.1f} s" if step >= 0.01 else f"t={t * 1e3:.1f} ms"
+
+
+def run_spec(
+    spec: RunSpec,
+    runs_dir: Path,
+    *,
+    device: str = "cpu",
+    threads: int | None = None,
+    progress: bool = True,
+    position: int = 0,
+) -> RunResult:
+    """Run ``spec`` (or load it, if finished before) into ``runs_dir / spec.name``.
+
+    ``threads``: torch threads (default 1) and, when given, the beam's FFT threads (default: its config's 2).
+    """
+    from tqdm import tqdm
+
+    from controller.loop import run_inprocess
+    from controller.registry import build_controller
+    from plant.scenarios import make_rig
+
+    directory = Path(runs_dir) / spec.name
+    done = finished(directory, spec)
+    if done is not None:
+        return RunResult(spec, done, directory, skipped=True)
+    directory.mkdir(parents=True, exist_ok=True)
+    for stale in (SUMMARY, TRACE, RECORDING):
+        (directory / stale).unlink(missing_ok=True)
+    import torch
+
+    # One torch thread unless asked: the AI networks are small, and intra-op threads spinning beside the
+    # FFTW threads and the recorder's writer made a fast-beam AI exchange 4x slower on 2 cores.
+    torch.set_num_threads(threads or 1)
+
+    rig = make_rig(spec.scenario, preset=spec.preset, overrides=plant_settings(spec, device, threads),
+                   rig_name=spec.scenario, seed=spec.seed)
+    description = rig.describe()
+    settings = resolve_settings(spec, description, device)
+    inner = build_controller(spec.controller, description, settings, seed=spec.seed)
+    off_after = spec.train_exchanges if spec.controller == "spgd" and spec.train_steps is not None else None
+    controller = ExperimentController(inner, off_after)
+    run_config = {"spec": spec.to_json(), "controller_settings": settings, "device": device, "threads": threads}
+    recording = RunRecording(directory / RECORDING, description, run_config)
+    builder = TraceBuilder(description, spec.steps)
+    step_s = description.time_step_s
+    bar = tqdm(total=spec.exchanges, unit="exch", desc=f"{spec.experiment}/{spec.name}", position=position,
+               leave=True, dynamic_ncols=True, mininterval=1.0, disable=not progress)
+    state = {"phase": controller.phase, "recorded": None, "since": 0, "first": True}
+
+    def on_frame(frame, command) -> None:
+        if state["first"]:
+            first = controller.first_action
+            recording.command(Command(seq=1, frame_seq=0, control=first.control, kind=first.kind,
+                                      publish_time_ns=controller.first_action_ns))
+            state["first"] = False
+        phase = state["phase"]
+        switched = phase != state["recorded"]
+        if frame.seq % spec.record_every == 0 or frame.seq == 1 or switched or frame.seq == spec.exchanges:
+            recording.frame(frame)
+        recording.command(command)
+        if not frame.flags & FrameFlag.PROBE:
+            builder.add(frame, phase)
+        if switched:
+            recording.phase(frame.sim_time_s, phase, frame.seq)
+            state["recorded"] = phase
+        # The phase a frame belongs to is the controller's phase when it arrives (as ControllerCore counts it).
+        state["phase"] = controller.phase
+        state["since"] += 1
+        if state["since"] >= PROGRESS_EVERY:
+            bar.update(state["since"])
+            state["since"] = 0
+            recent = builder.metric[max(builder.count - PROGRESS_EVERY, 0):builder.count]
+            bar.set_postfix_str(f"{_time_text(frame.sim_time_s, step_s)} J={float(np.mean(recent)):.3f} "
+                                f"{state['phase']}", refresh=False)
+
+    started = datetime.now(UTC).isoformat(timespec="seconds")
+    t0 = time.perf_counter()
+    try:
+        loop = run_inprocess(rig, controller, spec.exchanges, on_frame=on_frame)
+    finally:
+        bar.update(state["since"])
+        bar.close()
+        recorded = recording.close()
+    wall = time.perf_counter() - t0
+    trace = builder.build()
+    trace.save(directory / TRACE)
+    phases = phase_windows(trace, step_s)
+    status = {k: float(v) for k, v in controller.status().items()}
+    if hasattr(inner, "parameter_count"):
+        status["parameters"] = float(inner.parameter_count())
+    summary = {
+        "spec": spec.to_json(),
+        "controller_settings": settings,
+        "exchanges": loop.summary["iterations"],
+        "steps": int(trace.metric.size),
+        "time_step_s": step_s,
+        "simulated_s": float(trace.time_s[-1] + step_s) if trace.metric.size else 0.0,
+        "mean_metric": float(np.mean(trace.metric, dtype=np.float64)) if trace.metric.size else float("nan"),
+        "final_metric": float(trace.metric[-1]) if trace.metric.size else float("nan"),
+        "phases": phases,
+        "switch_s": phases[1]["start_s"] if len(phases) > 1 else None,
+        "updates": loop.summary["updates"],
+        "controller_status": status,
+        "wall_s": wall,
+        "loop_wall_s": loop.summary["wall_s"],
+        "exchanges_per_s": loop.summary["iterations_per_s"],
+        "seconds_per_exchange": loop.summary["wall_s"] / max(loop.summary["iterations"], 1),
+        "device": device,
+        "fft_threads": getattr(getattr(rig, "config", None), "fft_threads", None),
+        "machine": machine(),
+        "started": started,
+        "recording": {"file": RECORDING, "messages": recorded["messages"], "bytes": recorded["bytes"],
+                      "dropped": recorded["dropped"], "errors": recorded["errors"],
+                      "frames_every": spec.record_every},
+        "files": {"recording": RECORDING, "trace": TRACE},
+    }
+    _write_json(directory / SUMMARY, summary)
+    return RunResult(spec, summary, directory)

@@ -1,0 +1,89 @@
+"""One configured run of an experiment (paper section 3): rig, controller, seed and schedule.
+
+A :class:`RunSpec` is plain data (JSON-able): the runner builds the rig with
+``plant.scenarios.make_rig`` and the controller with ``controller.registry.build_controller``
+from it, so a spec is all a worker process needs. Durations are counted in the rig's
+time steps (5e-5 s for the beam, 0.1 s for the tracking rig): a two-step controller
+(SPGD, ``ai`` in training) spends two command/frame exchanges per step (APPLY, then the
+MEASURE probe at t + 1/2), every other step is one APPLY (sections 2.1, 2.3).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+
+class ExperimentError(ValueError):
+    """Unknown experiment or preset, or an invalid experiment option (one line, user-facing)."""
+
+
+TWO_STEP_CONTROLLERS = ("spgd", "ai", "ai-spgd")
+"""Controllers whose iterations (SPGD) or training steps (AI, eq. (ts)) take an APPLY and a MEASURE."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """A run of one controller on one rig for ``steps`` time steps, iterating/training for ``train_steps``."""
+
+    experiment: str
+    name: str
+    """Unique within the experiment and preset: the run's directory name."""
+    label: str
+    """Legend text in the figures."""
+    scenario: str
+    controller: str
+    seed: int
+    steps: int
+    """Time steps in total (APPLY frames)."""
+    train_steps: int | None = None
+    """Steps with SPGD iterations or AI training on, then SPGD holds / the AI infers (None: all steps)."""
+    preset: str | None = None
+    """The scenario's preset (beam: ``fast`` | ``paper``)."""
+    plant: dict = field(default_factory=dict)
+    """Rig settings over the preset (plant.beam.BeamConfig / plant.tracking.TrackingConfig fields)."""
+    settings: dict = field(default_factory=dict)
+    """Controller settings (controller.registry.build_controller overrides)."""
+    group: str = ""
+    """Condition key shared by the runs compared with each other (the sweep's Cn2/wind point)."""
+    record_every: int = 1
+    """Record every frame (1) or every n-th (by sequence number; the first and each phase's first too): the
+    paper preset's 256 x 256 frames are 256 KiB each, 20 GB for figure 8 alone. Commands are always all recorded."""
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ExperimentError(f"run {self.name}: steps must be >= 1, got {self.steps}")
+        if self.train_steps is not None and not 0 <= self.train_steps <= self.steps:
+            raise ExperimentError(f"run {self.name}: train_steps {self.train_steps} outside 0..{self.steps}")
+        if self.record_every < 1:
+            raise ExperimentError(f"run {self.name}: record_every must be >= 1, got {self.record_every}")
+
+    @property
+    def iterating_steps(self) -> int:
+        """Steps with SPGD iterations / AI training on."""
+        return self.steps if self.train_steps is None else self.train_steps
+
+    @property
+    def two_step(self) -> bool:
+        """Whether an iterating step takes two exchanges (APPLY + MEASURE)."""
+        return self.controller in TWO_STEP_CONTROLLERS
+
+    @property
+    def exchanges(self) -> int:
+        """Command/frame exchanges of the whole run (what ``run_inprocess`` iterates)."""
+        if not self.two_step:
+            return self.steps
+        return 2 * self.iterating_steps + (self.steps - self.iterating_steps)
+
+    @property
+    def train_exchanges(self) -> int:
+        """Exchanges until iterations/training switch off (the AI's ``train_iterations``)."""
+        return (2 if self.two_step else 1) * self.iterating_steps
+
+    def to_json(self) -> dict:
+        """The spec as JSON values (tuples become lists), as stored in the run's summary."""
+        return json.loads(json.dumps(asdict(self)))
+
+    @classmethod
+    def from_json(cls, values: dict) -> RunSpec:
+        return cls(**values)

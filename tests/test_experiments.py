@@ -1,0 +1,150 @@
+"""The paper's experiments (controller.experiments, `powerbeam experiment`) on the tiny preset.
+
+Each experiment runs end to end in a temporary directory: MCAP recordings readable with
+recorder.reading.RecordingScan (frames, commands, rig description, phase switches, run
+metadata), PNG figures, summary.json with its numbers; a second invocation resumes
+(finished runs skipped, an unfinished one redone); bad input gives one line and exit 1.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from controller.experiments import EXPERIMENTS, ExperimentError, RunSpec, runs
+from controller.experiments.cli import experiment_command
+from controller.experiments.trace import Trace
+from protocol.codec import decode_command, decode_frame, decode_rig_description
+from recorder.reading import RecordingScan
+
+
+def invoke(*args: str):
+    return CliRunner().invoke(experiment_command, list(args), catch_exceptions=False)
+
+
+@pytest.fixture(scope="module")
+def out(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("experiments")
+
+
+def _ensure(out: Path, name: str) -> Path:
+    """The tiny experiment's directory, run first if this test runs alone."""
+    directory = out / "tiny" / name
+    if not (directory / "summary.json").exists():
+        assert invoke(name, "--preset", "tiny", "--out", str(out), "--no-progress").exit_code == 0
+    return directory
+
+
+def _check_recording(run_dir: Path, run: dict) -> None:
+    scan = RecordingScan(run_dir / "recording.mcap")
+    counts: dict[str, int] = {}
+    description = None
+    phases = []
+    for msg in scan.messages():
+        leaf = msg.topic.rsplit("/", 1)[-1]
+        counts[leaf] = counts.get(leaf, 0) + 1
+        if leaf == "info":
+            description = decode_rig_description(msg.data)
+        elif leaf == "frame":
+            decode_frame(msg.data, channels=description.num_channels)
+        elif leaf == "command":
+            decode_command(msg.data, channels=description.num_channels)
+        elif leaf == "phase":
+            phases.append(json.loads(msg.data)["phase"])
+    assert scan.complete and scan.stop_reason is None
+    assert description is not None and counts["info"] == 1
+    # Tiny records every frame; every exchange has its command, plus the answer to the last frame.
+    assert counts["frame"] == run["exchanges"]
+    assert counts["command"] == run["exchanges"] + 1
+    assert phases == [p["name"] for p in run["phases"]]
+    assert {"software", "run_config", "rig_description", "recorder_summary"} <= set(scan.metadata)
+    assert json.loads(scan.metadata["recorder_summary"]["dropped"]) == 0
+
+
+@pytest.mark.parametrize("name", list(EXPERIMENTS))
+def test_tiny_experiment_writes_recordings_figures_and_summary(out: Path, name: str) -> None:
+    result = invoke(name, "--preset", "tiny", "--out", str(out), "--no-progress")
+    assert result.exit_code == 0, result.output
+    directory = out / "tiny" / name
+    summary = json.loads((directory / "summary.json").read_text())
+    specs = runs(name, "tiny", 1)
+    assert set(summary["runs"]) == {s.name for s in specs}
+    assert summary["numbers"] and summary["paper"] == EXPERIMENTS[name].paper
+    for figure in summary["figures"]:
+        assert (directory / figure).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for spec in specs:
+        run = summary["runs"][spec.name]
+        assert run["exchanges"] == spec.exchanges and not run["skipped"]
+        _check_recording(directory / run["directory"], run)
+        trace = Trace.load(directory / run["directory"] / "trace.npz")
+        assert trace.metric.size == spec.steps and np.all((trace.metric >= 0) & (trace.metric <= 1.0 + 1e-6))
+        if spec.train_steps is not None and spec.controller != "none":
+            assert int(np.sum(trace.phase == 0)) == spec.train_steps
+
+
+def test_numbers_are_the_runs_means(out: Path) -> None:
+    """fig10: SPGD switched off holds its last control; the numbers are phase means of the traces."""
+    directory = _ensure(out, "fig10")
+    summary = json.loads((directory / "summary.json").read_text())
+    spgd = Trace.load(directory / summary["runs"]["spgd-s1"]["directory"] / "trace.npz")
+    held = spgd.phase_mask("hold")
+    assert held.any() and np.all(spgd.control[held] == spgd.control[held][0])
+    assert summary["numbers"]["spgd_on"] == pytest.approx(float(np.mean(spgd.metric[spgd.phase_mask("iterate")])))
+    ai = Trace.load(directory / summary["runs"]["ai-soft-s1"]["directory"] / "trace.npz")
+    inference = float(np.mean(ai.metric[ai.phase_mask("inference")]))
+    assert summary["numbers"]["ai_soft_inference"] == pytest.approx(inference)
+
+
+def test_resume_skips_finished_runs_and_redoes_unfinished(out: Path) -> None:
+    directory = _ensure(out, "fig8")
+    first = json.loads((directory / "summary.json").read_text())
+    keep, redo = list(first["runs"])
+    kept_recording = directory / first["runs"][keep]["directory"] / "recording.mcap"
+    stamp = kept_recording.stat().st_mtime_ns
+    # An interrupted run: its summary was never written.
+    (directory / first["runs"][redo]["directory"] / "summary.json").unlink()
+    result = invoke("fig8", "--preset", "tiny", "--out", str(out), "--no-progress", "--json")
+    assert result.exit_code == 0, result.output
+    second = json.loads((directory / "summary.json").read_text())
+    assert second["runs"][keep]["skipped"] and not second["runs"][redo]["skipped"]
+    assert second["resumed_runs"] == 1
+    assert kept_recording.stat().st_mtime_ns == stamp
+    assert second["numbers"] == first["numbers"]  # fixed seeds: the redone run is the same run
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["fig7"], "unknown experiment 'fig7'"),
+        (["fig8", "--preset", "huge"], "unknown preset 'huge'"),
+        (["fig8", "--seed", "-1", "--preset", "tiny"], "seed must be >= 0"),
+    ],
+)
+def test_bad_input_is_one_line(tmp_path: Path, args: list[str], message: str) -> None:
+    result = invoke(*args, "--out", str(tmp_path))
+    assert result.exit_code == 1
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and "Traceback" not in result.output
+
+
+def test_cuda_without_a_gpu_is_one_line(tmp_path: Path) -> None:
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("a CUDA device is present")
+    result = invoke("fig8", "--preset", "tiny", "--device", "cuda", "--out", str(tmp_path))
+    assert result.exit_code == 1 and len(result.output.strip().splitlines()) == 1
+
+
+def test_spec_counts_exchanges() -> None:
+    spgd = RunSpec(experiment="x", name="s", label="s", scenario="beam", controller="spgd", seed=0, steps=10,
+                   train_steps=6)
+    assert (spgd.exchanges, spgd.train_exchanges) == (16, 12)
+    none = RunSpec(experiment="x", name="n", label="n", scenario="beam", controller="none", seed=0, steps=10)
+    assert none.exchanges == 10
+    with pytest.raises(ExperimentError):
+        RunSpec(experiment="x", name="b", label="b", scenario="beam", controller="ai", seed=0, steps=5, train_steps=6)
