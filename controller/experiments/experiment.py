@@ -9,7 +9,6 @@ Output layout under ``out``::
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from datetime import UTC, datetime
@@ -18,7 +17,7 @@ from pathlib import Path
 from controller.experiments.analysis import ANALYSES
 from controller.experiments.definitions import experiment, runs
 from controller.experiments.figures import FIGURES
-from controller.experiments.runner import machine
+from controller.experiments.runner import machine, write_json
 from controller.experiments.spec import ExperimentError
 from controller.experiments.sweep import run_all
 
@@ -105,8 +104,5 @@ def run_experiment(
         "machine": machine(),
         "finished": datetime.now(UTC).isoformat(timespec="seconds"),
     }
-    path = directory / SUMMARY
-    tmp = path.with_name(SUMMARY + ".partial")
-    tmp.write_text(json.dumps(summary, indent=2))
-    tmp.replace(path)
+    write_json(directory / SUMMARY, summary)
     return summary

@@ -126,7 +126,8 @@ def phase_windows(trace: Trace, time_step_s: float) -> list[dict]:
     return out
 
 
-def _write_json(path: Path, values: dict) -> None:
+def write_json(path: Path, values: dict) -> None:
+    """Write ``values`` as JSON atomically (a reader sees the old file or the new one, never half)."""
     tmp = path.with_name(path.name + ".partial")
     tmp.write_text(json.dumps(values, indent=2))
     tmp.replace(path)
@@ -250,5 +251,5 @@ def run_spec(
                       "frames_every": spec.record_every},
         "files": {"recording": RECORDING, "trace": TRACE},
     }
-    _write_json(directory / SUMMARY, summary)
+    write_json(directory / SUMMARY, summary)
     return RunResult(spec, summary, directory)
