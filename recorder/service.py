@@ -25,7 +25,7 @@ from protocol.errors import ProtocolError
 from protocol.node import Node
 from protocol.session import TransportConfig
 from recorder.channels import RIG_DESCRIPTION
-from recorder.writer import RecordingWriter, WriterConfig, software_versions
+from recorder.writer import RecordingWriter, WriterConfig, metadata_strings, software_versions
 
 
 @dataclass(frozen=True)
@@ -135,7 +135,7 @@ class RecorderService(Node):
         cfg = self.config
         metadata = {
             "software": software_versions(),
-            "run_config": {k: json.dumps(v) if not isinstance(v, str) else v for k, v in cfg.run_config.items()},
+            "run_config": metadata_strings(cfg.run_config),
             "recorder": {"rig": self.rig_name, "node": self.name, "compression": cfg.writer.compression,
                          "chunk_interval_s": repr(cfg.writer.chunk_interval_s)},
         }

@@ -349,6 +349,13 @@ def _release_free_memory() -> None:
 _libc = None
 
 
+def metadata_strings(values: dict) -> dict[str, str]:
+    """An MCAP metadata record's values (strings only): strings as they are, anything else as JSON.
+
+    ``RecordingScan.run_config`` decodes them back."""
+    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in values.items()}
+
+
 def software_versions() -> dict[str, str]:
     """Versions of powerbeam and its core libraries, for the recording's metadata."""
     import platform

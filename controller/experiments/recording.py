@@ -18,7 +18,7 @@ from protocol import keys
 from protocol.codec import encode_command, encode_frame, encode_rig_description
 from protocol.messages import Command, Frame, RigDescription
 from recorder.channels import RIG_DESCRIPTION, ChannelKind
-from recorder.writer import RecordingWriter, WriterConfig, software_versions
+from recorder.writer import RecordingWriter, WriterConfig, metadata_strings, software_versions
 
 PHASE = ChannelKind(
     "powerbeam.PhaseChange",
@@ -40,10 +40,6 @@ PHASE = ChannelKind(
 )
 
 
-def _strings(values: dict) -> dict[str, str]:
-    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in values.items()}
-
-
 class RunRecording:
     """Writes one run's frames, commands, rig description and phase switches to ``path``."""
 
@@ -56,7 +52,7 @@ class RunRecording:
         self.phase_topic = f"{keys.prefix(self.rig)}/phase"
         metadata = {
             "software": software_versions(),
-            "run_config": _strings(run_config),
+            "run_config": metadata_strings(run_config),
             "rig_description": describe_for_metadata(description),
         }
         # Block, never drop: an experiment's recording must be complete (the loop waits for the disk instead).
