@@ -73,13 +73,18 @@ def bench_case(preset: str, backend: str, repeats: int = 5, frames: int = 20, **
     def copy_only() -> None:
         be.copy_into(ws.space, u0)
 
-    propagate()
-    bounded_floor()
+    # Warm-up: the first calls on a fresh machine pay for planning, page faults and cold caches
+    # (one fresh-clone run measured a 57 ms floor against a 6 ms propagation after a single warm call).
+    for _ in range(3):
+        propagate()
+        bounded_floor()
+        copy_only()
     floor_copy_s, prop_copy_s, copy_s = _best_interleaved([bounded_floor, propagate, copy_only], repeats, sync)
     floor_s, prop_s = floor_copy_s - copy_s, prop_copy_s - copy_s
 
     dt = rig.config.time_step_s
-    rig.measure(u, 0.0)
+    for i in range(3):
+        rig.measure(u, 0.0)
     per_frame = []
     for i in range(frames):
         t0 = time.perf_counter()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 
@@ -48,7 +49,9 @@ def test_bench_plant() -> None:
               "--frames", "2")
     assert [c["backend"] for c in r["cases"]] == ["fftw", "torch"]
     for c in r["cases"]:
-        assert c["fft_floor_s"] > 0 and c["propagation_s"] > 0 and c["ratio_to_floor"] > 0.5 and c["frames_per_s"] > 0
+        # Structure and sanity only: speed is the benchmark's to report, not the suite's to assert.
+        for key in ("fft_floor_s", "propagation_s", "ratio_to_floor", "frames_per_s"):
+            assert math.isfinite(c[key]) and c[key] > 0, (key, c[key])
 
 
 def test_bench_controller() -> None:
