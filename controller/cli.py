@@ -246,6 +246,15 @@ def format_summary(s: dict) -> str:
         f"  compute      p50 {_fmt(s.get('compute_p50_us'), 0)} us, p99 {_fmt(s.get('compute_p99_us'), 0)} us; "
         f"overruns {s.get('overruns', 0)} (budget {_fmt(s.get('budget_us'), 0)} us)"
     )
+    diag = s.get("diagnostics") or {}
+    for phase in ("train", "inference"):
+        d = diag.get(phase)
+        if d:
+            lines.append(
+                f"  AI {phase:9}  image sensitivity {_fmt(d['image_sensitivity'], 4)} rad/px (tilt gain "
+                f"{_fmt(d['tilt_gain_ratio'], 2)} x {_fmt(diag.get('reference_tilt_gain'), 3)}), image share "
+                f"{_fmt(d['image_share'], 2)}, dead features {_fmt(d['dead_features'], 1)} of {d['features']}"
+                + (f", bias share {_fmt(d['bias_share'], 2)}" if "bias_share" in d else ""))
     extra = {k: s[k] for k in ("stale_frames", "protocol_errors", "resends") if s.get(k)}
     if extra:
         lines.append("  anomalies    " + ", ".join(f"{k} {v}" for k, v in extra.items()))

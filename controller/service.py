@@ -281,6 +281,9 @@ class ControllerService(Node):
             loop_breaks=self.loop_breaks,
             updates=core.controller.updates,
         )
+        report = getattr(core.controller, "diagnostics_report", lambda: None)()
+        if report is not None:
+            summary["diagnostics"] = report["summary"]
         if cfg.summary_path:
             Path(cfg.summary_path).write_text(json.dumps(summary, indent=2))
         return summary

@@ -184,6 +184,36 @@ def zernike_matrix(
     return r
 
 
+def focus_command(description: RigDescription) -> np.ndarray:
+    """The geometric focus on the target: each beamlet tilted to the target's centre and pistoned
+    onto the focusing wavefront, p_n = -k |r_n|^2 / (2L), t_n = -k r_n / L (the piecewise-linear
+    thin lens of section 2.6), clamped to the rig's limits.
+
+    On the fast beam rig it reaches the vacuum optimum J_vac to 1e-5 (the plant's own lens start,
+    plant.fiber_array.FiberArray.focus_control, is the same formula). Raises :class:`GeometryError`
+    for a rig without a fiber-array geometry.
+    """
+    g = description.geometry
+    x = np.asarray(g.subaperture_x_m, dtype=np.float64)
+    y = np.asarray(g.subaperture_y_m, dtype=np.float64)
+    if x.size == 0 or g.wavelength_m <= 0 or g.distance_m <= 0:
+        raise GeometryError(f"rig {description.rig!r} has no transmitter geometry (subaperture centres, "
+                            "wavelength, distance): a focus needs a fiber array")
+    k = 2.0 * math.pi / g.wavelength_m
+    piston = -k * (x * x + y * y) / (2.0 * g.distance_m)
+    per = g.controls_per_subaperture or 1
+    if per == 1:
+        u = piston
+    elif per == 3:
+        u = np.concatenate([piston, -k * x / g.distance_m, -k * y / g.distance_m])
+    else:
+        raise GeometryError(f"rig {description.rig!r} has {per} controls per subaperture; a focus needs 1 or 3")
+    if u.size != description.num_channels:
+        raise GeometryError(f"rig {description.rig!r}: its geometry gives {u.size} channels, it has "
+                            f"{description.num_channels}")
+    return np.clip(u, description.lower_limits, description.upper_limits)
+
+
 @dataclass(frozen=True)
 class ZernikeBasis:
     """Zernike control space of a rig (section 2.6): R once from the geometry, then u = u_Z R per step."""

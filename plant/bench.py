@@ -83,7 +83,7 @@ def bench_case(preset: str, backend: str, repeats: int = 5, frames: int = 20, **
     floor_s, prop_s = floor_copy_s - copy_s, prop_copy_s - copy_s
 
     dt = rig.config.time_step_s
-    for i in range(3):
+    for _ in range(3):
         rig.measure(u, 0.0)
     per_frame = []
     for i in range(frames):

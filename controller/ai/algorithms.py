@@ -53,9 +53,12 @@ class TwoStep:
             self._awaiting_probe = False
             d_metric = frame.metric - self.metric
             gamma = ctl.helper.gain(self.metric)
-            ctl.learner.record(ctl.helper.du, ctl.update_weight(gamma, d_metric, ctl.helper.sigma))
+            ctl.learner.record(ctl.helper.du, ctl.update_weight(gamma, d_metric, ctl.helper.sigma, self.metric))
             return self._advance()
         self.metric = frame.metric
+        if ctl.config.feedback == "applied":
+            # The control the rig applied (clamped): probes and the next output start from it.
+            self.x = ctl.space.from_rig(frame.control)
         ctl.learner.load_image(frame.image)
         ctl.learner.set_extra(self.metric, self.x)
         if ctl.begin_step():
@@ -66,7 +69,7 @@ class TwoStep:
         return self._advance()
 
     def _advance(self) -> Action:
-        self.x = self.ctl.learner.infer()
+        self.x = self.ctl.infer()
         self.ctl.end_step()
         return Action(self.ctl.space.to_rig(self.x), CommandKind.APPLY)
 
@@ -92,11 +95,14 @@ class OneStep:
 
     def step(self, frame: Frame) -> Action:
         ctl = self.ctl
+        if ctl.config.feedback == "applied":
+            # The frame holds x + du; the network's own part, clamped as the rig would clamp it.
+            self.x = ctl.applied(self.x)
         ctl.learner.load_image(frame.image)
         ctl.learner.set_extra(frame.metric, self.x)
         if ctl.step_training and not self._first:
             gamma = ctl.helper.gain(frame.metric)
-            weight = ctl.update_weight(gamma, frame.metric - self.metric, ctl.helper.sigma)
+            weight = ctl.update_weight(gamma, frame.metric - self.metric, ctl.helper.sigma, self.metric)
             ctl.learner.record(self.w - self.x_previous, weight)
         ctl.end_step()
         self._first = False
@@ -105,7 +111,7 @@ class OneStep:
 
     def _advance(self) -> Action:
         ctl = self.ctl
-        x_next = ctl.learner.infer()
+        x_next = ctl.infer()
         self.x_previous, self.x = self.x, x_next
         if ctl.begin_step():
             ctl.helper.sigma = ctl.helper.perturbation_amplitude(self.metric)
@@ -138,9 +144,11 @@ class CombinedSPGD:
             ctl.learner.set_extra(self.metric, self.v, w_next)
             if ctl.step_training:
                 d_metric = frame.metric - self.metric
-                ctl.learner.record(helper.du, ctl.update_weight(helper.gamma, d_metric, helper.sigma))
+                ctl.learner.record(helper.du, ctl.update_weight(helper.gamma, d_metric, helper.sigma, self.metric))
             return self._advance(w_next)
         self.metric = frame.metric
+        if ctl.config.feedback == "applied":
+            self.v = ctl.space.from_rig(frame.control) - helper.u
         ctl.learner.load_image(frame.image)
         training = ctl.begin_step()
         if training or ctl.config.ai_spgd_inference == "spgd":
@@ -151,7 +159,7 @@ class CombinedSPGD:
         return self._advance(helper.u.copy())
 
     def _advance(self, w: np.ndarray) -> Action:
-        self.v = self.ctl.learner.infer()
+        self.v = self.ctl.infer()
         self.ctl.end_step()
         return Action(self.ctl.space.to_rig(w + self.v), CommandKind.APPLY)
 

@@ -34,6 +34,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 Algorithm = Literal["two_step", "one_step", "ai_spgd"]
+Conditioning = Literal["image", "paper-literal"]
 
 STRATEGY_PRESETS: dict[str, dict[str, Any]] = {
     "soft": dict(learning_rate=1e-3, mu=1.0, smoothness_gain=1e-2, l2_gain=1e-3, optimizer="momentum"),
@@ -49,7 +50,28 @@ TOPOLOGY_PRESETS: dict[str, dict[str, Any]] = {
         conv_channels=(4, 8, 8), conv_kernels=(5, 3, 3), conv_strides=(4, 1, 1), pool_sizes=(4, 2, 2),
         gru_units=64, dense_units=64,
     ),
+    # The authors' tracking code's convolution stack (three 3 x 3 convolutions of 15 filters, each
+    # followed by max-pooling) with pools chosen for the image so the final map keeps its spatial
+    # layout (8 x 8 x 15 = 960 features on 64 x 64 and on 256 x 256), and section 2.2's 10K / 6K widths.
+    "spatial": dict(
+        conv_channels=(15, 15, 15), conv_kernels=(3, 3, 3), conv_strides=(1, 1, 1), pool_sizes="auto",
+        gru_units=None, dense_units=None,
+    ),
 }
+
+SPATIAL_MAP = 8
+"""Side of the final feature map that ``pool_sizes="auto"`` aims at."""
+
+
+def auto_pools(side: int, layers: int = 3, target: int = SPATIAL_MAP) -> tuple[int, ...]:
+    """Integer pool sizes whose product brings an image of ``side`` pixels to about ``target`` (>= 4)."""
+    pools = []
+    remaining = max(side / target, 1.0)
+    for i in range(layers):
+        p = max(1, round(remaining ** (1.0 / (layers - i))))
+        pools.append(p)
+        remaining /= p
+    return tuple(pools)
 
 
 class AIConfig(BaseModel):
@@ -59,13 +81,19 @@ class AIConfig(BaseModel):
 
     algorithm: Algorithm = Field("two_step", description="two_step (ts), one_step (os) or ai_spgd (section 2.4)")
     strategy: Literal["soft", "aggressive"] = "soft"
-    topology: Literal["paper", "compact"] = "paper"
+    topology: Literal["paper", "compact", "spatial"] = "paper"
+    conditioning: Conditioning = Field(
+        "image", description="which per-scenario defaults apply: 'image' (chosen by experiment to keep the "
+        "image path open) or 'paper-literal' (section 2.2 as written; controller/ai/README.md)")
 
     # --- control space (section 2.6) ---
     space: Literal["channels", "zernike"] = "channels"
     zernike_order: int = Field(4, ge=1, le=10, description="N_Z; Q = (N_Z + 1)(N_Z + 2)/2 - 1")
     tilt_scaling: Literal["least_squares", "paper"] = "least_squares"
-    channel_scale: list[float] | None = Field(None, description="s_k of x = (u - u_safe)/s (channels space)")
+    channel_scale: list[float] | None = Field(None, description="s_k of x = (u - u_0)/s (channels space)")
+    offset: Literal["safe", "focus"] = Field(
+        "safe", description="u_0, the command at x = 0: the rig's safe command (u_0 = 0 of section 2.3) or the "
+        "geometric focus on the target (controller.ai.space)")
 
     # --- training schedule ---
     train_iterations: int | None = Field(
@@ -104,13 +132,31 @@ class AIConfig(BaseModel):
     conv_channels: tuple[int, int, int] = (8, 16, 16)
     conv_kernels: tuple[int, int, int] = (8, 3, 3)
     conv_strides: tuple[int, int, int] = (8, 1, 1)
-    pool_sizes: tuple[int, int, int] = (2, 2, 2)
+    pool_sizes: tuple[int, int, int] | Literal["auto"] = Field(
+        (2, 2, 2), description="max-pool sizes, or 'auto': chosen from the image so the final map is ~8 x 8")
+    conv_activation: Literal["relu", "linear"] = "relu"
     gru_units: int | None = Field(None, ge=1, description="None: 10 K")
     dense_units: int | None = Field(None, ge=1, description="None: 6 K")
     zero_init_output: bool = Field(True, description="output layer starts at zero, so u_0 = 0 (section 2.3)")
+    init: Literal["torch", "keras"] = Field(
+        "torch", description="initial weights: PyTorch's defaults, or Keras' (glorot kernels, orthogonal "
+        "recurrent kernel, zero biases: the paper's TensorFlow 1.14)")
+    output_init_gain: float = Field(1.0, ge=0, description="scale of the random output layer (zero_init_output off)")
+    input_scaling: Literal["raw", "scaled"] = Field(
+        "raw", description="J and u_{t-1} into the GRU as they are, or scaled: J' = 2 J - 1, "
+        "u' = u / control_input_scale")
+    control_input_scale: float = Field(1.0, gt=0, description="divisor of u_{t-1} (and w) with input_scaling scaled")
+    feedback: Literal["output", "applied"] = Field(
+        "output", description="u_{t-1} fed back: the network's own output, or the control the rig applied "
+        "(clamped to its limits, read from the frame)")
+    output_bound: float | None = Field(
+        None, gt=0, description="U = b tanh(U / b) in controller coordinates (None: unbounded)")
     output: Literal["absolute", "increment"] = Field(
         "absolute", description="U = dense output (section 2.2) or u_{t-1} + dense output"
     )
+    increment_leak: float = Field(
+        0.0, ge=0, lt=1, description="increment output: U = (1 - leak) u_{t-1} + dense output, a pull towards "
+        "x = 0 (the offset) that bounds the drift of modes the image does not show")
     feature_norm_steps: int = Field(
         0, ge=0, description="horizon of the running CNN-feature standardization (0: off); see network.py"
     )
@@ -120,6 +166,11 @@ class AIConfig(BaseModel):
     metric_input: bool = Field(True, description="the GRU sees J_t (section 2.2)")
     update_gate_bias: float | None = Field(None, description="initial GRU update-gate bias (None: PyTorch's init)")
     image_norm: Literal["peak", "none"] = Field("peak", description="divide each image by its maximum, or not")
+
+    # --- diagnostics (controller.ai.diagnostics) ---
+    diagnostics_every: int = Field(
+        0, ge=0, description="steps between diagnostic samples (image sensitivity, image share, dead features, "
+        "bias share); 0: off. They never change the run's commands.")
 
     # --- execution ---
     device: str = "cpu"
@@ -144,7 +195,8 @@ class AIConfig(BaseModel):
             raise ValueError("a_sigma = 0 with normalize_by = a_sigma divides by zero; use normalize_by = sigma_t")
         if self.normalize_by == "sigma_t" and self.a_sigma == 0 and self.b_sigma == 0:
             raise ValueError("a_sigma = b_sigma = 0 gives no perturbations to learn from")
-        if min(self.conv_channels + self.conv_kernels + self.conv_strides + self.pool_sizes) < 1:
+        pools = () if self.pool_sizes == "auto" else self.pool_sizes
+        if min(self.conv_channels + self.conv_kernels + self.conv_strides + pools) < 1:
             raise ValueError("convolution channels, kernels, strides and pools must be >= 1")
         if self.update_every is not None and self.update_every > self.window:
             raise ValueError(f"update_every = {self.update_every} exceeds the window N_ws = {self.window}")

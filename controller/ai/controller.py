@@ -17,10 +17,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from controller.ai.algorithms import ALGORITHMS
-from controller.ai.config import AIConfig
+from controller.ai.config import AIConfig, auto_pools
+from controller.ai.diagnostics import Diagnostics
 from controller.ai.learner import Learner
 from controller.ai.network import TopologySpec, describe_topology, parameter_count
 from controller.ai.space import ControlSpace
@@ -40,14 +42,17 @@ def topology_for(config: AIConfig, description: RigDescription, space: ControlSp
     """The network widths of section 2.2 for a rig: K outputs in the controller's space, 10K / 6K by default."""
     d = space.dimension
     extra = 1 + d + (d if config.algorithm == "ai_spgd" else 0)
+    shape = (description.image.height, description.image.width)
+    pools = auto_pools(min(shape)) if config.pool_sizes == "auto" else tuple(config.pool_sizes)
+    scaled = config.input_scaling == "scaled"
     return TopologySpec(
-        image_shape=(description.image.height, description.image.width),
+        image_shape=shape,
         num_outputs=d,
         num_extra_inputs=extra,
         conv_channels=tuple(config.conv_channels),
         conv_kernels=tuple(config.conv_kernels),
         conv_strides=tuple(config.conv_strides),
-        pool_sizes=tuple(config.pool_sizes),
+        pool_sizes=pools,
         gru_units=config.gru_width(d),
         dense_units=config.dense_width(d),
         output=config.output,
@@ -57,6 +62,11 @@ def topology_for(config: AIConfig, description: RigDescription, space: ControlSp
         control_input=config.control_input,
         metric_input=config.metric_input,
         update_gate_bias=config.update_gate_bias,
+        conv_activation=config.conv_activation,
+        metric_scaling=(0.5, 0.5) if scaled else (0.0, 1.0),
+        control_scaling=config.control_input_scale if scaled else 1.0,
+        output_bound=config.output_bound,
+        increment_leak=config.increment_leak,
     )
 
 
@@ -84,10 +94,10 @@ class AIController(Controller):
         c = self.config
         if c.threads is not None:
             torch.set_num_threads(c.threads)
-        self.space = ControlSpace(description, c.space, c.channel_scale, c.zernike_order, c.tilt_scaling)
+        self.space = ControlSpace(description, c.space, c.channel_scale, c.zernike_order, c.tilt_scaling, c.offset)
         spec = topology_for(c, description, self.space)
         key = (spec, c.device, c.window, c.update_every, c.optimizer, c.learning_rate, c.momentum,
-               c.smoothness_gain, c.l2_gain, c.image_norm, c.credit)
+               c.smoothness_gain, c.l2_gain, c.image_norm, c.credit, c.init, c.zero_init_output, c.output_init_gain)
         if self.learner is None or self.learner.spec != spec:
             from controller.registry import ControllerConfigError
 
@@ -108,6 +118,12 @@ class AIController(Controller):
             )
         )
         self.helper.reset(self.space.description)
+        self.diagnostics: Diagnostics | None = None
+        self.learner.diagnostics = None
+        if c.diagnostics_every > 0:
+            self.diagnostics = Diagnostics(self.learner.network, self.space, description, c.diagnostics_every)
+            self.learner.diagnostics = self.diagnostics
+            self.learner.measure_every = max(1, c.diagnostics_every // (c.update_every or c.window))
         self.algorithm = ALGORITHMS[c.algorithm](self)
         self._training = c.train_iterations != 0
         self._resumed = False
@@ -129,6 +145,8 @@ class AIController(Controller):
             l2_gain=c.l2_gain,
             image_norm=c.image_norm,
             zero_init_output=c.zero_init_output,
+            init=c.init,
+            output_init_gain=c.output_init_gain,
             credit=c.credit,
             network=network,
         )
@@ -184,8 +202,23 @@ class AIController(Controller):
         self.step_training = False
         self.updates = self.learner.updates
 
-    def update_weight(self, gamma: float, d_metric: float, sigma: float) -> float:
+    def infer(self):
+        """The network's next output on the loaded inputs (diagnostics sampled first when due)."""
+        d = self.diagnostics
+        if d is not None and d.due():
+            learner = self.learner
+            d.sample(learner.image, learner.extra, learner.inference.state, self.phase == "train")
+        return self.learner.infer()
+
+    def applied(self, x):
+        """Coordinates of the command the rig applies for x: clamped to its limits."""
+        u = np.clip(self.space.to_rig(x), self.description.lower_limits, self.description.upper_limits)
+        return self.space.from_rig(u)
+
+    def update_weight(self, gamma: float, d_metric: float, sigma: float, metric: float = 0.0) -> float:
         """(gamma_t / a_sigma) dJ_t of eq. (ts)/(os), or (gamma_t / sigma_t) dJ_t of eq. (08)."""
+        if self.diagnostics is not None:
+            self.diagnostics.probe(metric, d_metric)
         c = self.config
         scale = c.a_sigma if c.normalize_by == "a_sigma" else sigma
         return gamma * d_metric / scale
@@ -213,7 +246,14 @@ class AIController(Controller):
                 out["objective"] = float(self.learner.update.last_objective)
         if self.config.algorithm == "ai_spgd" and self.learner is not None:
             out["spgd_updates"] = float(self.helper.updates)
+        if getattr(self, "diagnostics", None) is not None:
+            out.update(self.diagnostics.latest())
         return out
+
+    def diagnostics_report(self) -> dict | None:
+        """The run's diagnostics (controller.ai.diagnostics: summary and series), None when off."""
+        d = getattr(self, "diagnostics", None)
+        return d.report() if d is not None else None
 
     def _network(self):
         if self.learner is None:

@@ -53,7 +53,8 @@ def build_ai_controller(name: str, description: RigDescription, overrides: dict,
 
     config = ai_config(name, description, dict(overrides or {}), seed)
     try:
-        ControlSpace(description, config.space, config.channel_scale, config.zernike_order, config.tilt_scaling)
+        ControlSpace(description, config.space, config.channel_scale, config.zernike_order, config.tilt_scaling,
+                     config.offset)
     except ValueError as exc:
         raise ControllerConfigError(f"{name} setting space: {exc}") from None
     controller = AIController(config)

@@ -40,13 +40,16 @@ class Learner:
         l2_gain: float,
         image_norm: str = "peak",
         zero_init_output: bool = True,
+        init: str = "torch",
+        output_init_gain: float = 1.0,
         credit: str = "next",
         network: ControlNetwork | None = None,
         dtype: torch.dtype = torch.float32,
     ) -> None:
         self.device = torch.device(device)
         self.dtype = dtype
-        self.network = (network or build_network(spec, seed, zero_init_output)).to(device=self.device, dtype=dtype)
+        self.network = (network or build_network(spec, seed, zero_init_output, init=init,
+                                                output_gain=output_init_gain)).to(device=self.device, dtype=dtype)
         self.spec = spec
         self.inference = InferenceReplica(self.network, self.device)
         self.window = TrainingWindow(
@@ -75,6 +78,10 @@ class Learner:
         self._has_applied = False
         self._since_update = 0
         self.updates = 0
+        self.diagnostics = None
+        """A controller.ai.diagnostics.Diagnostics to report sampled updates to (None: off)."""
+        self.measure_every = 1
+        """Updates between those measured for the diagnostics."""
 
     def reset_state(self) -> None:
         """A fresh run: zero GRU state, empty window, zero inputs (the weights are kept)."""
@@ -135,7 +142,10 @@ class Learner:
         self.window.push(image, extra, self._perturbation, weight, state)
         self._since_update += 1
         if self.window.full and self._since_update >= self.update_every:
-            self.update(self.window)
+            measure = self.diagnostics is not None and self.updates % self.measure_every == 0
+            measured = self.update(self.window, measure)
+            if measured is not None:
+                self.diagnostics.update(*measured)
             self._since_update = 0
             self.updates += 1
             return True

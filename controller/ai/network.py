@@ -66,6 +66,16 @@ class TopologySpec:
     """Whether the GRU sees J_t (section 2.2: it does)."""
     update_gate_bias: float | None = None
     """Initial bias of the GRU's update gate z (h' = (1 - z) n + z h); None: PyTorch's default init."""
+    conv_activation: str = "relu"
+    """``relu`` after each convolution, or ``linear`` (the max-pool is then the only non-linearity)."""
+    metric_scaling: tuple[float, float] = (0.0, 1.0)
+    """(shift, scale) of J into the GRU: J' = (J - shift) / scale; (0.5, 0.5) maps [0, 1] to [-1, 1]."""
+    control_scaling: float = 1.0
+    """u_{t-1} (and w) into the GRU divided by this (controller coordinates)."""
+    output_bound: float | None = None
+    """U = b tanh(U_raw / b) elementwise (controller coordinates); None: unbounded."""
+    increment_leak: float = 0.0
+    """``increment`` output only: U = (1 - leak) u_{t-1} + dense output (0: a pure integrator)."""
 
     def __post_init__(self) -> None:
         n = len(self.conv_channels)
@@ -77,6 +87,14 @@ class TopologySpec:
             raise ValueError(f"output must be 'absolute' or 'increment', got {self.output!r}")
         if self.num_extra_inputs < 1 + self.num_outputs:
             raise ValueError("the extra inputs must hold J_t and u_{t-1}")
+        if self.conv_activation not in ("relu", "linear"):
+            raise ValueError(f"conv_activation must be 'relu' or 'linear', got {self.conv_activation!r}")
+        if self.metric_scaling[1] <= 0 or self.control_scaling <= 0:
+            raise ValueError("metric and control scalings must be > 0")
+        if not 0.0 <= self.increment_leak < 1.0:
+            raise ValueError(f"increment_leak must be in [0, 1), got {self.increment_leak}")
+        if self.output_bound is not None and self.output_bound <= 0:
+            raise ValueError(f"output_bound must be > 0, got {self.output_bound}")
 
 
 def _feature_extractor(spec: TopologySpec) -> nn.Sequential:
@@ -84,7 +102,8 @@ def _feature_extractor(spec: TopologySpec) -> nn.Sequential:
     in_ch = 1
     for ch, k, s, p in zip(spec.conv_channels, spec.conv_kernels, spec.conv_strides, spec.pool_sizes, strict=True):
         layers.append(nn.Conv2d(in_ch, ch, k, stride=s, padding=k // 2))
-        layers.append(nn.ReLU())
+        if spec.conv_activation == "relu":
+            layers.append(nn.ReLU())
         if p > 1:
             layers.append(nn.MaxPool2d(p))
         in_ch = ch
@@ -130,7 +149,7 @@ class FeatureStandardizer(nn.Module):
 class ControlNetwork(nn.Module):
     """CNN -> (features, J, u_prev[, w]) -> stateful GRU -> dense tanh x 2 -> linear K (section 2.2)."""
 
-    def __init__(self, spec: TopologySpec, zero_init_output: bool = True) -> None:
+    def __init__(self, spec: TopologySpec) -> None:
         super().__init__()
         self.spec = spec
         self.features = _feature_extractor(spec)
@@ -149,13 +168,13 @@ class ControlNetwork(nn.Module):
         first = 0 if spec.metric_input else 1
         last = spec.num_extra_inputs if spec.control_input else 1
         self._gru_extra = slice(first, max(first, last))
+        shift = torch.zeros(spec.num_extra_inputs)
+        scale = torch.full((spec.num_extra_inputs,), float(spec.control_scaling))
+        shift[0], scale[0] = spec.metric_scaling
+        self.register_buffer("extra_shift", shift[self._gru_extra].clone(), persistent=False)
+        self.register_buffer("extra_scale", scale[self._gru_extra].clone(), persistent=False)
+        self._scaled_extra = bool(torch.any(shift != 0) or torch.any(scale != 1))
         self.gru = nn.GRU(self.num_features + max(0, last - first), spec.gru_units)
-        if spec.update_gate_bias is not None:
-            h = spec.gru_units
-            with torch.no_grad():
-                # Gate order r, z, n: a negative z bias shortens the GRU's memory of past inputs.
-                self.gru.bias_ih_l0[h : 2 * h].fill_(spec.update_gate_bias)
-                self.gru.bias_hh_l0[h : 2 * h].zero_()
         dense: list[nn.Module] = []
         width = spec.gru_units
         for _ in range(spec.dense_layers):
@@ -164,12 +183,6 @@ class ControlNetwork(nn.Module):
         self.dense = nn.Sequential(*dense)
         self.head_standardizer = FeatureStandardizer(width, spec.head_norm_steps) if spec.head_norm_steps > 0 else None
         self.output = nn.Linear(width, spec.num_outputs, bias=spec.output_bias)
-        if zero_init_output:
-            # u_0 = 0 (sections 2.3, 2.4): the untrained network commands nothing, and the
-            # first updates move the output from zero instead of from a random offset.
-            nn.init.zeros_(self.output.weight)
-            if self.output.bias is not None:
-                nn.init.zeros_(self.output.bias)
 
     def initial_state(self, device: torch.device | str = "cpu") -> torch.Tensor:
         """GRU hidden state of a fresh run, shape (1, 1, gru_units), in the weights' dtype."""
@@ -189,8 +202,16 @@ class ControlNetwork(nn.Module):
             if observe:
                 self.standardizer.observe(features)
             features = self.standardizer(features)
-        sequence = torch.cat((features, extra[:, self._gru_extra]), dim=1)
-        hidden, final = gru_sequence(self.gru, sequence, state)
+        hidden, final = gru_sequence(self.gru, torch.cat((features, self._scalars(extra)), dim=1), state)
+        return self._head(hidden, extra, observe), final
+
+    def _scalars(self, extra: torch.Tensor) -> torch.Tensor:
+        scalars = extra[:, self._gru_extra]
+        if self._scaled_extra:
+            scalars = (scalars - self.extra_shift) / self.extra_scale
+        return scalars
+
+    def _head(self, hidden: torch.Tensor, extra: torch.Tensor, observe: bool = False) -> torch.Tensor:
         head = self.dense(hidden)
         if self.head_standardizer is not None:
             if observe:
@@ -198,8 +219,28 @@ class ControlNetwork(nn.Module):
             head = self.head_standardizer(head)
         out = self.output(head)
         if self.spec.output == "increment":
-            out = out + extra[:, 1 : 1 + self.spec.num_outputs]
-        return out, final
+            previous = extra[:, 1 : 1 + self.spec.num_outputs]
+            leak = self.spec.increment_leak
+            out = out + (previous if leak == 0 else (1.0 - leak) * previous)
+        if self.spec.output_bound is not None:
+            bound = self.spec.output_bound
+            out = bound * torch.tanh(out / bound)
+        return out
+
+    @torch.no_grad()
+    def variants(
+        self, images: torch.Tensor, extra: torch.Tensor, state: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """U of B independent variants of one step from the same GRU state, and their raw CNN features.
+
+        ``images`` (B, 1, Nx, Ny), ``extra`` (B, E), ``state`` (1, 1, H). Nothing is changed:
+        no GRU state is advanced, no running statistic observed (controller.ai.diagnostics).
+        """
+        raw = self.features(images)
+        features = self.standardizer(raw) if self.standardizer is not None else raw
+        sequence = torch.cat((features, self._scalars(extra)), dim=1).unsqueeze(0)
+        hidden, _ = self.gru(sequence, state.reshape(1, 1, -1).expand(1, images.shape[0], -1).contiguous())
+        return self._head(hidden[0], extra), raw
 
 
 def parameter_count(module: nn.Module) -> int:
@@ -241,11 +282,57 @@ class TrainingReplica:
         return out
 
 
-def build_network(spec: TopologySpec, seed: int, zero_init_output: bool = True) -> ControlNetwork:
+def initialize(network: ControlNetwork, scheme: str = "torch", zero_output: bool = True, output_gain: float = 1.0,
+               update_gate_bias: float | None = None) -> None:
+    """Initial weights alpha_0 (section 2.3: a "randomly initiated DNN"), drawn from torch's global RNG.
+
+    ``scheme="torch"`` keeps PyTorch's defaults (uniform +-1/sqrt(fan_in) weights *and biases*);
+    ``"keras"`` is what the paper's TensorFlow 1.14 code starts from: glorot-uniform kernels, an
+    orthogonal recurrent kernel, zero biases. Why it matters: PyTorch's random convolution biases
+    leave about half the ReLU features of a beam frame dead, and the live ones vary by ~5 %;
+    with zero biases none is dead (controller/ai/README.md). The output layer starts at zero
+    (``zero_output``: u_0 = 0, the network commands nothing) or random, scaled by ``output_gain``.
+    A zero output layer makes every hidden layer's gradient zero at first (it is the only path
+    from them to U), so early training moves the output layer only.
+    """
+    with torch.no_grad():
+        if scheme == "keras":
+            for module in network.modules():
+                if isinstance(module, nn.Conv2d | nn.Linear):
+                    nn.init.xavier_uniform_(module.weight)
+                    if module.bias is not None:
+                        nn.init.zeros_(module.bias)
+            # torch stores Keras' (in, 3H) kernel as (3H, in): the same glorot fans; the recurrent
+            # (3H, H) with orthonormal columns is Keras' orthogonal (H, 3H) transposed.
+            nn.init.xavier_uniform_(network.gru.weight_ih_l0)
+            nn.init.orthogonal_(network.gru.weight_hh_l0)
+            network.gru.bias_ih_l0.zero_()
+            network.gru.bias_hh_l0.zero_()
+        elif scheme != "torch":
+            raise ValueError(f"unknown initialization {scheme!r}; choose torch or keras")
+        if update_gate_bias is not None:
+            h = network.spec.gru_units
+            # Gate order r, z, n: a negative z bias shortens the GRU's memory of past inputs.
+            network.gru.bias_ih_l0[h : 2 * h].fill_(update_gate_bias)
+            network.gru.bias_hh_l0[h : 2 * h].zero_()
+        if zero_output:
+            nn.init.zeros_(network.output.weight)
+            if network.output.bias is not None:
+                nn.init.zeros_(network.output.bias)
+        else:
+            network.output.weight.mul_(output_gain)
+            if network.output.bias is not None:
+                network.output.bias.mul_(output_gain)
+
+
+def build_network(spec: TopologySpec, seed: int, zero_init_output: bool = True, *, init: str = "torch",
+                  output_gain: float = 1.0) -> ControlNetwork:
     """A network initialized from ``seed`` alone (on CPU, so every device starts from the same weights)."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return ControlNetwork(spec, zero_init_output)
+        network = ControlNetwork(spec)
+        initialize(network, init, zero_init_output, output_gain, spec.update_gate_bias)
+        return network
 
 
 def describe_topology(network: ControlNetwork) -> dict[str, int | Sequence[int]]:

@@ -69,18 +69,34 @@ class WeightUpdate:
 
     def surrogate(self, window: TrainingWindow) -> torch.Tensor:
         """O(alpha) over the window (module docstring), differentiable in alpha."""
+        return self._surrogate(window)[0]
+
+    def _surrogate(self, window: TrainingWindow) -> tuple[torch.Tensor, torch.Tensor]:
         images, extra, perturbations, weights, state = window.ordered()
         outputs = self.replica.outputs(images, extra, state)
         objective = (weights.unsqueeze(1) * perturbations * outputs).sum()
         if self.smoothness_gain > 0:
             previous = torch.cat((extra[:1, self.previous_output], outputs[:-1]), dim=0)
             objective = objective - self.smoothness_gain * (outputs - previous).square().sum()
-        return objective
+        return objective, outputs
 
-    def __call__(self, window: TrainingWindow) -> None:
-        """One weight update; the objective is kept as a tensor (reading it would synchronize a GPU)."""
-        objective = self.surrogate(window)
+    def __call__(self, window: TrainingWindow, measure: bool = False):
+        """One weight update; the objective is kept as a tensor (reading it would synchronize a GPU).
+
+        ``measure``: also return the window's outputs before and after the update and the output
+        bias change (controller.ai.diagnostics), at the cost of one more forward pass.
+        """
+        objective, outputs = self._surrogate(window)
+        bias = self.replica.network.output.bias
+        bias_before = bias.detach().clone() if measure and bias is not None else None
         self.optimizer.zero_grad(set_to_none=False)
         objective.neg().backward()
         self.optimizer.step()
         self.last_objective = objective.detach()
+        if not measure:
+            return None
+        with torch.no_grad():
+            images, extra, _, _, state = window.ordered()
+            after = self.replica.outputs(images, extra, state)
+        change = bias.detach() - bias_before if bias_before is not None else None
+        return outputs.detach(), after, change
