@@ -7,7 +7,7 @@ from collections.abc import Callable
 from pydantic import BaseModel
 
 from controller.base import Controller, NullController
-from controller.spgd import SCENARIO_DEFAULTS, SPGD, SPGDConfig
+from controller.spgd import SCENARIO_DEFAULTS, SPGD, ZERNIKE_DEFAULTS, SPGDConfig
 from protocol.messages import RigDescription
 from protocol.settings import validate_settings
 
@@ -30,12 +30,19 @@ def _none(description: RigDescription, overrides: dict, seed: int) -> Controller
 
 def _spgd(description: RigDescription, overrides: dict, seed: int) -> Controller:
     """SPGD on the channels, or in Zernike space (``space=zernike``, ``zernike_order``; section 2.6)."""
-    defaults = SCENARIO_DEFAULTS.get(description.scenario, {})
     overrides = dict(overrides)
     space = overrides.pop("space", "channels")
     order = overrides.pop("zernike_order", 4)
+    defaults = (ZERNIKE_DEFAULTS if space == "zernike" else SCENARIO_DEFAULTS).get(description.scenario, {})
     config = validate(SPGDConfig, {**defaults, "seed": seed, **overrides}, "spgd")
     if space == "channels":
+        if config.offset == "focus":
+            from controller.zernike import GeometryError, focus_command
+
+            try:
+                focus_command(description)
+            except GeometryError as exc:
+                raise ControllerConfigError(f"spgd setting offset: {exc}") from None
         return SPGD(config)
     if space != "zernike":
         raise ControllerConfigError(f"spgd setting space: 'channels' or 'zernike', not {space!r}")

@@ -38,6 +38,9 @@ class SPGDConfig(BaseModel):
     b_gamma: float = Field(5.0, ge=0, description="gain floor b_gamma")
     perturbation: Literal["uniform", "bernoulli"] = "uniform"
     channel_scale: list[float] | None = Field(None, description="per-channel scaling du^k (length K); default 1")
+    offset: Literal["safe", "focus"] = Field(
+        "safe", description="u_0: the rig's safe command (u_0 = 0 of section 2.1, a collimated beam) or the "
+        "geometric focus on the target (controller.zernike.focus_command)")
     tilt_scale: Literal["aperture", "none"] = Field(
         "aperture", description="scale rad/m channels by 2/d (d: subaperture diameter), so a tilt perturbation "
         "moves the subaperture edge's phase as much as a piston perturbation moves it")
@@ -50,6 +53,13 @@ SCENARIO_DEFAULTS: dict[str, dict] = {
     # Fiber array (section 3.2): phases in radians, tilts in rad/m scaled by 2/d (tilt_scale); tuned on the
     # fast preset from u = 0 (collimated): 4000 exchanges reach J ~ 0.4 (none: 0.007).
     "beam": dict(a_sigma=0.2, b_sigma=0.05, mu=1.0, a_gamma=50.0, b_gamma=20.0),
+}
+
+ZERNIKE_DEFAULTS: dict[str, dict] = {
+    # Q = 14 Zernike coefficients (rad RMS) from the focus, tuned on the fast beam of figure 8 (seed 101,
+    # 200 ms): mean J 0.78; the channels' gains (50, 20) give 0.10 there (a coefficient moves the
+    # whole aperture's phase, a channel one subaperture's).
+    "beam": dict(a_sigma=0.2, b_sigma=0.03, mu=1.0, a_gamma=1.0, b_gamma=0.5),
 }
 
 
@@ -74,7 +84,7 @@ class SPGD(Controller):
         if c.tilt_scale == "aperture" and d > 0:
             tilts = np.array([ch.unit == "rad/m" for ch in description.channels])
             self.scale = np.where(tilts, self.scale * 2.0 / d, self.scale)
-        self.u = description.safe_command.copy()
+        self.u = self.start_control(description)
         self.du = np.zeros(k)
         self._probe = np.zeros(k)
         self._draw = np.zeros(k)
@@ -82,6 +92,14 @@ class SPGD(Controller):
         self.sigma = 0.0
         self.gamma = 0.0
         self._awaiting_probe = False
+
+    def start_control(self, description: RigDescription) -> np.ndarray:
+        """u_0: the safe command or the geometric focus (``offset``)."""
+        if self.config.offset == "focus":
+            from controller.zernike import focus_command
+
+            return focus_command(description)
+        return description.safe_command.copy()
 
     def start(self) -> Action:
         self._awaiting_probe = False

@@ -289,8 +289,12 @@ class ZernikeSPGD(SPGD):
         self.basis = ZernikeBasis.from_description(description, self.zernike_order, self.tilt_scaling)
         super().reset(self.basis.coefficient_description(description))
         self.description = description
-        self._offset = description.safe_command
+        self._offset = focus_command(description) if self.config.offset == "focus" else description.safe_command
         self._command = np.zeros(description.num_channels)
+
+    def start_control(self, description: RigDescription) -> np.ndarray:
+        """The coefficients start at 0; ``offset`` moves the rig command they are added to."""
+        return np.zeros(description.num_channels)
 
     def _to_rig(self, action: Action) -> Action:
         self.basis.to_channels(action.control, out=self._command)

@@ -16,7 +16,9 @@ from controller.ai.learner import Learner
 from controller.ai.network import TopologySpec, build_network, parameter_count
 from controller.loop import run_inprocess
 from controller.registry import ControllerConfigError
+from controller.spgd import SCENARIO_DEFAULTS as SPGD_DEFAULTS
 from controller.spgd import SPGD, SPGDConfig
+from controller.zernike import focus_command
 from plant.scenarios import make_rig
 from protocol.messages import CommandKind
 from tests.test_zernike import hex_description
@@ -204,12 +206,20 @@ def test_one_step_and_combined_exchange_patterns() -> None:
     assert kinds == [CommandKind.MEASURE, CommandKind.APPLY] * 4 + [CommandKind.APPLY] * 8
 
 
-def test_combined_mode_is_spgd_until_the_first_weight_update() -> None:
-    """u = w + v with v = 0 from the zero-initialized output layer: the first N_ws steps are SPGD's."""
+@pytest.mark.parametrize("gains", [None, (3.0, 7.0)])
+def test_combined_mode_is_spgd_until_the_first_weight_update(gains) -> None:
+    """u = w + v with v = 0 from the zero-initialized output layer: the first N_ws steps are SPGD's, with
+    SPGD's own gain schedule (section 2.4: the tracking SPGD defaults 20 / 50, or spgd_a/b_gamma), not the
+    AI's gamma (0 / 1 on the tracking rig)."""
     rig = make_rig("tracking", overrides={"grid": 64})
-    ai = build_ai_controller("ai-spgd", rig.describe(), {"topology": "compact"}, 7)
+    settings = {"topology": "compact"}
+    if gains:
+        settings.update(spgd_a_gamma=gains[0], spgd_b_gamma=gains[1])
+    ai = build_ai_controller("ai-spgd", rig.describe(), settings, 7)
     c = ai.config
-    spgd = SPGD(SPGDConfig(a_sigma=c.a_sigma, b_sigma=c.b_sigma, mu=c.mu, a_gamma=c.a_gamma, b_gamma=c.b_gamma, seed=7))
+    a_gamma, b_gamma = gains or (SPGD_DEFAULTS["tracking"]["a_gamma"], SPGD_DEFAULTS["tracking"]["b_gamma"])
+    assert (a_gamma, b_gamma) != (c.a_gamma, c.b_gamma)
+    spgd = SPGD(SPGDConfig(a_sigma=c.a_sigma, b_sigma=c.b_sigma, mu=c.mu, a_gamma=a_gamma, b_gamma=b_gamma, seed=7))
     a = commands(ai, rig, 8)
     b = commands(spgd, make_rig("tracking", overrides={"grid": 64}), 8)
     assert not np.allclose(a[-1].control, b[-1].control, rtol=0, atol=1e-12)  # after the update v != 0
@@ -347,18 +357,21 @@ def test_parameter_counts_of_the_topologies() -> None:
 
 
 def test_zernike_space_commands_lie_in_the_span_of_r() -> None:
+    """u = u_0 + u_Z R: every command minus the offset (the geometric focus here) is in the row space of R."""
     desc = hex_description()
     ctl = build_ai_controller("ai", desc, {**SMALL_NET, "space": "zernike", "train_iterations": 6}, 1)
     ctl.reset(desc)
     r = ctl.space.basis.matrix
+    np.testing.assert_allclose(ctl.space.offset, focus_command(desc))
     image = np.random.default_rng(0).random((16, 16)).astype(np.float32)
     sent = [ctl.start()]
     for metric in np.linspace(0.2, 0.6, 12):
-        sent.append(ctl.step(frame(float(metric), image)))
+        sent.append(ctl.step(SimpleNamespace(metric=float(metric), image=image, control=sent[-1].control)))
     for action in sent:
-        coefficients = np.linalg.lstsq(r.T, action.control, rcond=None)[0]
-        np.testing.assert_allclose(coefficients @ r, action.control, atol=1e-9)
-    assert any(np.any(a.control != 0) for a in sent)
+        relative = action.control - ctl.space.offset
+        coefficients = np.linalg.lstsq(r.T, relative, rcond=None)[0]
+        np.testing.assert_allclose(coefficients @ r, relative, atol=1e-9)
+    assert any(np.any(a.control != ctl.space.offset) for a in sent)
 
 
 def test_network_replicas_share_weights() -> None:

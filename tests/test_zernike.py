@@ -52,6 +52,8 @@ def hex_description(controls_per_subaperture: int = 3) -> RigDescription:
             subaperture_diameter_m=D,
             controls_per_subaperture=controls_per_subaperture,
             aperture_diameter_m=2 * radius,
+            wavelength_m=1.064e-6,
+            distance_m=5000.0,
         ),
     )
 

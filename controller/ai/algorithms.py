@@ -52,7 +52,7 @@ class TwoStep:
         if self._awaiting_probe:
             self._awaiting_probe = False
             d_metric = frame.metric - self.metric
-            gamma = ctl.helper.gain(self.metric)
+            gamma = ctl.gain(self.metric)
             ctl.learner.record(ctl.helper.du, ctl.update_weight(gamma, d_metric, ctl.helper.sigma, self.metric))
             return self._advance()
         self.metric = frame.metric
@@ -101,7 +101,7 @@ class OneStep:
         ctl.learner.load_image(frame.image)
         ctl.learner.set_extra(frame.metric, self.x)
         if ctl.step_training and not self._first:
-            gamma = ctl.helper.gain(frame.metric)
+            gamma = ctl.gain(frame.metric)
             weight = ctl.update_weight(gamma, frame.metric - self.metric, ctl.helper.sigma, self.metric)
             ctl.learner.record(self.w - self.x_previous, weight)
         ctl.end_step()
@@ -144,7 +144,8 @@ class CombinedSPGD:
             ctl.learner.set_extra(self.metric, self.v, w_next)
             if ctl.step_training:
                 d_metric = frame.metric - self.metric
-                ctl.learner.record(helper.du, ctl.update_weight(helper.gamma, d_metric, helper.sigma, self.metric))
+                weight = ctl.update_weight(ctl.gain(self.metric), d_metric, helper.sigma, self.metric)
+                ctl.learner.record(helper.du, weight)
             return self._advance(w_next)
         self.metric = frame.metric
         if ctl.config.feedback == "applied":

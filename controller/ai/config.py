@@ -1,8 +1,13 @@
 """Settings of the AI controller (paper sections 2.2-2.6, 3.1, 3.2) and their presets.
 
 Precedence, lowest first: field defaults < ``topology`` and ``strategy`` presets <
-per-scenario defaults (``SCENARIO_DEFAULTS[scenario][strategy]``, applied by the
-factory) < explicit settings. The presets fill only what was not given.
+per-scenario defaults (``SCENARIO_DEFAULTS[scenario][conditioning][strategy]``, applied
+by the factory) < explicit settings. The presets fill only what was not given.
+
+Conditionings: ``image`` (the default) is what keeps the network's output dependent on the
+PVA image (chosen by experiment on the fast beam; controller/ai/README.md), ``paper-literal``
+the section 2.2 network as written (what the experiments ran before; its output ignores
+the image on the beam).
 
 Strategies (sections 3.1, 3.2):
 
@@ -118,6 +123,10 @@ class AIConfig(BaseModel):
         description="train U(I_t, u_t, J_t), the output computing u_{t+1} (eqs. (ts), (os) as written), or the "
         "output that computed the probed control u_t (eq. (08) with U_t = u_t)",
     )
+    spgd_a_gamma: float | None = Field(
+        None, ge=0, description="ai_spgd: a_gamma of the SPGD part w (section 2.4; None: SPGD's own default for "
+        "the rig and space, controller.spgd)")
+    spgd_b_gamma: float | None = Field(None, ge=0, description="ai_spgd: b_gamma of the SPGD part w")
     ai_spgd_inference: Literal["spgd", "hold"] = Field(
         "spgd", description="ai_spgd with training off: keep SPGD on w (section 2.4) or hold w"
     )
@@ -233,15 +242,52 @@ _TRACKING_NETWORK: dict[str, Any] = dict(
     smoothness_gain=0.05,
 )
 
-SCENARIO_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
+LITERAL_NETWORK: dict[str, Any] = dict(
+    # The network of section 2.2 as written: absolute output with bias, J and u_{t-1} into the GRU,
+    # raw max-pooled features, PyTorch's initialization, a zero output layer.
+    topology="paper", output="absolute", output_bias=True, control_input=True, metric_input=True,
+    feature_norm_steps=0, head_norm_steps=0, update_gate_bias=None,
+)
+
+BEAM_IMAGE: dict[str, Any] = dict(
+    # Chosen on the fast beam (seeds >= 100, one change at a time; docs/results.md, "Ablation") so the
+    # output depends on the image (controller/ai/README.md explains each):
+    topology="spatial",            # 8 x 8 x 15 features instead of a global max-pool's 1 x 1 x 16
+    conv_activation="linear",      # as the authors' code: ReLU convolutions left 130-200 of 960 features dead
+    init="keras",                  # glorot kernels, orthogonal recurrent kernel, zero biases
+    zero_init_output=False,        # a random output layer (x 0.1): hidden layers get a gradient from the start
+    output_init_gain=0.1,
+    offset="focus",                # x = 0 is the focused beam: no output has to carry the -3.8 rad defocus
+    input_scaling="scaled",        # J' = 2J - 1 and u_{t-1} / 1 into the GRU
+    feedback="applied",            # u_{t-1} is the control the rig applied (clamped), read from the frame
+    output_bound=3.0,              # U = 3 tanh(U / 3): every beamlet stays on the PVA
+    feature_norm_steps=500,        # running centring/scaling of the CNN features
+    optimizer="adam",              # the authors' code: Adam, 1e-4 (soft)
+    a_sigma=0.08,                  # perturbations near dJ ~ 0.01 (1 - J) (section 2.1): 2-3x it, not 12x
+    b_sigma=0.01,
+    l2_gain=0.0,                   # with Adam, gamma_L = 1e-3 in the gradient outweighs the SPGD term
+)
+
+SCENARIO_DEFAULTS: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
     "tracking": {
-        "soft": dict(_TRACKING_NETWORK, learning_rate=1e-4),
-        "aggressive": dict(_TRACKING_NETWORK, learning_rate=1e-2),
+        "image": {
+            "soft": dict(_TRACKING_NETWORK, learning_rate=1e-4),
+            "aggressive": dict(_TRACKING_NETWORK, learning_rate=1e-2),
+        },
+        "paper-literal": {"soft": dict(LITERAL_NETWORK), "aggressive": dict(LITERAL_NETWORK)},
     },
     "beam": {
-        # Not tuned: SPGD's beam schedule (controller.spgd) for the perturbations.
-        "soft": dict(a_sigma=0.3, b_sigma=0.05),
-        "aggressive": dict(a_sigma=0.3, b_sigma=0.05),
+        "image": {
+            "soft": dict(BEAM_IMAGE, learning_rate=1e-4),
+            "aggressive": dict(BEAM_IMAGE, learning_rate=1e-3, mu=0.5),
+        },
+        # What the beam experiments ran before the image conditioning (docs/results.md, "paper-literal"):
+        # SPGD's beam perturbation schedule on the section 2.2 network.
+        "paper-literal": {
+            "soft": dict(LITERAL_NETWORK, a_sigma=0.3, b_sigma=0.05),
+            "aggressive": dict(LITERAL_NETWORK, a_sigma=0.3, b_sigma=0.05),
+        },
     },
 }
-"""Per-scenario, per-strategy defaults (keyed by ``RigDescription.scenario``), over the strategy presets."""
+"""Per-scenario defaults ``[scenario][conditioning][strategy]`` (keyed by ``RigDescription.scenario``),
+applied by the factory over the strategy and topology presets."""

@@ -111,9 +111,12 @@ class AIController(Controller):
         self._learner_key = key
         self.learner.reset_state()
         self.learner.updates = 0
+        # The helper draws the perturbations (sigma schedule) and, in the combined mode, runs SPGD on w with
+        # SPGD's own gain schedule (section 2.4); the network's update weight uses the AI's gamma (gain()).
+        a_gamma, b_gamma = self._spgd_gains(description)
         self.helper = SPGD(
             SPGDConfig(
-                a_sigma=c.a_sigma, b_sigma=c.b_sigma, mu=c.mu, a_gamma=c.a_gamma, b_gamma=c.b_gamma,
+                a_sigma=c.a_sigma, b_sigma=c.b_sigma, mu=c.mu, a_gamma=a_gamma, b_gamma=b_gamma,
                 perturbation=c.perturbation, seed=c.seed,
             )
         )
@@ -129,6 +132,21 @@ class AIController(Controller):
         self._resumed = False
         self.step_training = False
         self.exchanges = 0
+
+    def _spgd_gains(self, description: RigDescription) -> tuple[float, float]:
+        """(a_gamma, b_gamma) of the SPGD part w in the combined mode: the settings, else SPGD's defaults."""
+        from controller.spgd import SCENARIO_DEFAULTS, ZERNIKE_DEFAULTS, SPGDConfig
+
+        c = self.config
+        table = ZERNIKE_DEFAULTS if c.space == "zernike" else SCENARIO_DEFAULTS
+        defaults = {**SPGDConfig().model_dump(), **table.get(description.scenario, {})}
+        return (c.spgd_a_gamma if c.spgd_a_gamma is not None else defaults["a_gamma"],
+                c.spgd_b_gamma if c.spgd_b_gamma is not None else defaults["b_gamma"])
+
+    def gain(self, metric: float) -> float:
+        """gamma_t = a_gamma (1 - J_t) + b_gamma of eqs. (ts), (os): the network's update weight."""
+        c = self.config
+        return c.a_gamma * max(1.0 - metric, 0.0) + c.b_gamma
 
     def _build_learner(self, spec: TopologySpec, network=None) -> Learner:
         c = self.config

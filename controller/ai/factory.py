@@ -34,8 +34,9 @@ def ai_config(name: str, description: RigDescription, overrides: dict, seed: int
             f"(use {', '.join(f'{n} for {a}' for n, a in AI_CONTROLLERS.items())})"
         )
     strategy = overrides.get("strategy", "soft")
+    conditioning = overrides.get("conditioning", "image")
     key = scenario_key(description)
-    defaults = dict(SCENARIO_DEFAULTS.get(key, {}).get(strategy, {})) if key else {}
+    defaults = dict(SCENARIO_DEFAULTS.get(key, {}).get(conditioning, {}).get(strategy, {})) if key else {}
     if "topology" in overrides:
         # An explicit topology preset replaces the scenario's network widths.
         for name_ in TOPOLOGY_PRESETS.get(overrides["topology"], {}):

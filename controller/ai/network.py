@@ -227,6 +227,20 @@ class ControlNetwork(nn.Module):
             out = bound * torch.tanh(out / bound)
         return out
 
+    def sequences(self, images: torch.Tensor, extra: torch.Tensor) -> torch.Tensor:
+        """U for B sequences of L steps at once, each from a zero GRU state (supervised training).
+
+        ``images`` (L, B, 1, Nx, Ny), ``extra`` (L, B, E); returns (L, B, K), differentiable.
+        The running statistics are not observed here (the caller decides).
+        """
+        steps, batch = images.shape[:2]
+        raw = self.features(images.reshape(steps * batch, *images.shape[2:]))
+        features = self.standardizer(raw) if self.standardizer is not None else raw
+        flat_extra = extra.reshape(steps * batch, -1)
+        sequence = torch.cat((features, self._scalars(flat_extra)), dim=1).reshape(steps, batch, -1)
+        hidden, _ = self.gru(sequence, self.initial_state(images.device).expand(1, batch, -1).contiguous())
+        return self._head(hidden.reshape(steps * batch, -1), flat_extra).reshape(steps, batch, -1)
+
     @torch.no_grad()
     def variants(
         self, images: torch.Tensor, extra: torch.Tensor, state: torch.Tensor

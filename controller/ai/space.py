@@ -54,7 +54,7 @@ class ControlSpace:
             try:
                 self.offset = focus_command(description)
             except GeometryError as exc:
-                raise SpaceError(f"offset = focus: {exc}") from None
+                raise SpaceError(f"offset = focus: {exc} (or set offset=safe)") from None
         else:
             raise SpaceError(f"unknown offset {offset!r}; choose safe or focus")
         self.basis: ZernikeBasis | None = None
@@ -89,6 +89,21 @@ class ControlSpace:
         if self.basis is not None:
             return (np.asarray(u, dtype=np.float64) - self.offset) @ self._fit
         return (np.asarray(u, dtype=np.float64) - self.offset) / self.scale
+
+    def tilt_map(self, description: RigDescription) -> np.ndarray | None:
+        """(D, 2) matrix: a change dx of the coordinates -> the Zernike tilts (x, y; rad RMS) it makes.
+
+        Zernike space: the first two coefficients; channels: the least-squares tilt of the command
+        change s * dx. None for a rig without a fiber-array geometry.
+        """
+        if self.basis is not None:
+            out = np.zeros((self.dimension, 2))
+            out[0, 0] = out[1, 1] = 1.0
+            return out
+        if not description.geometry.subaperture_x_m:
+            return None
+        tilt = ZernikeBasis.from_description(description, 1)
+        return self.scale[:, None] * np.linalg.pinv(tilt.matrix)
 
     def rig_tilt_gain(self, description: RigDescription) -> float | None:
         """Zernike tilt (rad RMS) that moves the target spot by one PVA pixel: k R p / (2 L).
