@@ -83,7 +83,8 @@ def test_tiny_experiment_writes_recordings_figures_and_summary(out: Path, name: 
         trace = Trace.load(directory / run["directory"] / "trace.npz")
         assert trace.metric.size == spec.steps and np.all((trace.metric >= 0) & (trace.metric <= 1.0 + 1e-6))
         if spec.train_steps is not None and spec.controller != "none":
-            assert int(np.sum(trace.phase == 0)) == spec.train_steps
+            first = "train" if spec.controller.startswith("ai") else "iterate"
+            assert int(np.sum(trace.phase_mask(first))) == spec.train_steps
 
 
 def test_numbers_are_the_runs_means(out: Path) -> None:
@@ -102,7 +103,7 @@ def test_numbers_are_the_runs_means(out: Path) -> None:
 def test_resume_skips_finished_runs_and_redoes_unfinished(out: Path) -> None:
     directory = _ensure(out, "fig8")
     first = json.loads((directory / "summary.json").read_text())
-    keep, redo = list(first["runs"])
+    keep, redo = "none-s1", "ai-soft-zernike-s1"
     kept_recording = directory / first["runs"][keep]["directory"] / "recording.mcap"
     stamp = kept_recording.stat().st_mtime_ns
     # An interrupted run: its summary was never written.
@@ -111,7 +112,7 @@ def test_resume_skips_finished_runs_and_redoes_unfinished(out: Path) -> None:
     assert result.exit_code == 0, result.output
     second = json.loads((directory / "summary.json").read_text())
     assert second["runs"][keep]["skipped"] and not second["runs"][redo]["skipped"]
-    assert second["resumed_runs"] == 1
+    assert second["resumed_runs"] == len(first["runs"]) - 1
     assert kept_recording.stat().st_mtime_ns == stamp
     assert second["numbers"] == first["numbers"]  # fixed seeds: the redone run is the same run
 

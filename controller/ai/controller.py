@@ -257,6 +257,7 @@ class AIController(Controller):
             "updates": float(self.updates),
             "exchanges": float(self.exchanges),
             "sigma": float(self.helper.sigma) if hasattr(self, "helper") else 0.0,
+            "learning_rate": float(self.config.learning_rate),
         }
         if self.learner is not None:
             out["parameters"] = float(parameter_count(self.learner.network))

@@ -247,5 +247,15 @@ class Diagnostics:
         return out
 
     def report(self) -> dict:
-        """Summary plus the sampled series (JSON-able lists)."""
-        return {"summary": self.summary(), "series": self.series, "updates": self.update_series}
+        """Summary plus the sampled series (JSON-able: NaN, e.g. a ratio without a reference, becomes None)."""
+        return _json_safe({"summary": self.summary(), "series": self.series, "updates": self.update_series})
+
+
+def _json_safe(value):
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

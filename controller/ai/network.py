@@ -227,19 +227,31 @@ class ControlNetwork(nn.Module):
             out = bound * torch.tanh(out / bound)
         return out
 
-    def sequences(self, images: torch.Tensor, extra: torch.Tensor) -> torch.Tensor:
+    def sequences(self, images: torch.Tensor, extra: torch.Tensor, observe: bool = False) -> torch.Tensor:
         """U for B sequences of L steps at once, each from a zero GRU state (supervised training).
 
         ``images`` (L, B, 1, Nx, Ny), ``extra`` (L, B, E); returns (L, B, K), differentiable.
-        The running statistics are not observed here (the caller decides).
+        ``observe`` folds the last step's features (and last dense layer) of each sequence into the
+        running statistics first, as the inference replica does online while training.
         """
         steps, batch = images.shape[:2]
         raw = self.features(images.reshape(steps * batch, *images.shape[2:]))
+        if observe and self.standardizer is not None:
+            self._observe_rows(self.standardizer, raw[-batch:])
         features = self.standardizer(raw) if self.standardizer is not None else raw
         flat_extra = extra.reshape(steps * batch, -1)
         sequence = torch.cat((features, self._scalars(flat_extra)), dim=1).reshape(steps, batch, -1)
         hidden, _ = self.gru(sequence, self.initial_state(images.device).expand(1, batch, -1).contiguous())
-        return self._head(hidden.reshape(steps * batch, -1), flat_extra).reshape(steps, batch, -1)
+        hidden = hidden.reshape(steps * batch, -1)
+        if observe and self.head_standardizer is not None:
+            self._observe_rows(self.head_standardizer, self.dense(hidden[-batch:]))
+        return self._head(hidden, flat_extra).reshape(steps, batch, -1)
+
+    @staticmethod
+    @torch.no_grad()
+    def _observe_rows(standardizer: FeatureStandardizer, rows: torch.Tensor) -> None:
+        for row in rows.detach():
+            standardizer.observe(row[None])
 
     @torch.no_grad()
     def variants(

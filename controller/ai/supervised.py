@@ -13,15 +13,17 @@ went from this state (the "settled" control; h = 1 is the next control, mostly t
 perturbation noise of one SPGD step). The network's output U(I_t, x_t, J_t) is fitted to it,
 so in inference x_{t+1} = U(I_t, x_t, J_t) jumps to where SPGD would have been h steps on.
 
-Training: AdamW (decoupled weight decay) on the mean squared error of U against x_{t+h}, each
+Training (one epoch = one pass over the frames in non-overlapping sequences): AdamW (decoupled
+weight decay) on the mean squared error of U against x_{t+h}, each
 mode normalized by the spread of the increments x_{t+h} - x_t (increment output) or of the
 controls (absolute output) over the training frames; sequences of
-``sequence`` steps from a zero GRU state, the feature standardizer observing the training
-images. Early stopping: the last ``validation`` fraction of the training frames is not
+``sequence`` steps from a zero GRU state, the running standardizers observing the training
+batches. Early stopping: the last ``validation`` fraction of the training frames is not
 trained on; the weights of the epoch with the lowest validation loss are kept (without it
 the ~5e5-weight network memorizes a few thousand strongly correlated frames: held-out R^2
 below -1 after two epochs). The last ``holdout`` fraction of the run (in time) is held out
-entirely: R^2 of the increments per mode on it.
+entirely: R^2 per mode on it of the increments x_{t+h} - x_t (what the image has to tell) and of
+the controls x_{t+h} themselves (what the network reproduces, its own input x_t included).
 """
 
 from __future__ import annotations
@@ -82,10 +84,11 @@ def supervised_fit(
     increment = controls[horizon:] - controls[:n]
     split = int(n * (1.0 - holdout))
     fit_end = int(split * (1.0 - validation))
-    starts_train = np.arange(0, fit_end - sequence)
+    # Non-overlapping sequences, shifted by a random offset each epoch: one epoch is one pass over the frames.
+    starts_train = np.arange(0, fit_end - 2 * sequence, sequence)
     starts_val = np.arange(fit_end, split - sequence, sequence)
     starts_test = np.arange(split, n - sequence, sequence)
-    if starts_train.size < batch or starts_val.size < 1 or starts_test.size < 1:
+    if starts_train.size < 1 or starts_val.size < 1 or starts_test.size < 1:
         raise ValueError(f"{len(images)} frames are too few to split for training, validation and hold-out")
     # The loss's per-mode scale: the increments' spread for an increment output (the identity is built
     # in, the network learns the change), the controls' spread for an absolute one (it must also carry
@@ -99,7 +102,7 @@ def supervised_fit(
     def run(starts: np.ndarray, grad: bool) -> tuple[torch.Tensor, torch.Tensor]:
         index = (torch.as_tensor(starts, device=device)[None, :] + offsets[:, None])  # (L, B)
         with torch.set_grad_enabled(grad):
-            out = network.sequences(img[index], extra[index])
+            out = network.sequences(img[index], extra[index], observe=grad)
         return out, index
 
     def loss_of(starts: np.ndarray) -> float:
@@ -115,14 +118,10 @@ def supervised_fit(
     validation_loss.append(best[0])
     t0 = time.perf_counter()
     for epoch in range(epochs):
-        order = rng.permutation(starts_train)
+        order = rng.permutation(starts_train + int(rng.integers(sequence)))
         total = 0.0
         for b in range(0, order.size, batch):
             out, index = run(order[b : b + batch], True)
-            if network.standardizer is not None:
-                with torch.no_grad():
-                    for row in network.features(img[index[-1]]):
-                        network.standardizer.observe(row[None])
             loss = ((out - target[index]) / scale).square().mean()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -134,23 +133,28 @@ def supervised_fit(
             best = (validation_loss[-1], epoch + 1, {k: v.clone() for k, v in network.state_dict().items()})
     network.load_state_dict(best[2])
 
-    def r2(starts: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        preds, targets = [], []
+    def r2(starts: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+        preds, targets, inputs = [], [], []
         with torch.no_grad():
             for b in range(0, starts.size, 64):
                 out, index = run(starts[b : b + 64], False)
-                preds.append((out - extra[index][..., 1 : 1 + k]).reshape(-1, k).cpu().numpy().astype(np.float64))
-                targets.append(increment[index.cpu().numpy()].reshape(-1, k))
-        p, t = np.concatenate(preds), np.concatenate(targets)
-        return _r2(p, t), (_r2(p @ tilt_map, t @ tilt_map) if tilt_map is not None else None)
+                preds.append(out.reshape(-1, k).cpu().numpy().astype(np.float64))
+                rows = index.cpu().numpy().reshape(-1)
+                targets.append(controls[rows + horizon])
+                inputs.append(controls[rows])
+        p, t, x = np.concatenate(preds), np.concatenate(targets), np.concatenate(inputs)
+        tilt = _r2((p - x) @ tilt_map, (t - x) @ tilt_map) if tilt_map is not None else None
+        return _r2(p - x, t - x), tilt, _r2(p, t)
 
-    r2_test, tilt_test = r2(starts_test)
-    r2_train, tilt_train = r2(np.arange(0, fit_end - sequence, sequence))
+    r2_test, tilt_test, control_test = r2(starts_test)
+    r2_train, tilt_train, control_train = r2(np.arange(0, fit_end - sequence, sequence))
     out = {
         "frames": int(len(images)), "horizon": horizon, "epochs": epochs, "sequence": sequence, "batch": batch,
         "learning_rate": learning_rate, "weight_decay": weight_decay, "holdout": holdout, "validation": validation,
         "train_frames": fit_end, "loss": history, "validation_loss": validation_loss, "best_epoch": best[1],
-        "r2_train": r2_train.tolist(), "r2_holdout": r2_test.tolist(), "fit_s": time.perf_counter() - t0,
+        "r2_train": r2_train.tolist(), "r2_holdout": r2_test.tolist(),
+        "r2_control_train": control_train.tolist(), "r2_control_holdout": control_test.tolist(),
+        "fit_s": time.perf_counter() - t0,
     }
     if tilt_test is not None:
         out["r2_holdout_tilt"] = tilt_test.tolist()

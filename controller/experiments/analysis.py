@@ -92,8 +92,58 @@ def fig6(results: Results) -> dict:
     return {"runs": runs, "groups": {k: {p: _range(v) for p, v in g.items()} for k, g in groups.items()}}
 
 
+DIAGNOSTIC_KEYS = ("image_sensitivity", "tilt_gain_ratio", "image_share", "dead_features")
+
+
+def _diagnostics(run: RunResult, key: str) -> dict:
+    """The AI run's diagnostics (controller.ai.diagnostics) as flat numbers ``<key>_<quantity>_<phase>``."""
+    d = run.summary.get("diagnostics") or {}
+    out: dict = {}
+    for phase in ("train", "inference"):
+        entry = d.get(phase) or {}
+        for q in DIAGNOSTIC_KEYS:
+            if entry.get(q) is not None:
+                out[f"{key}_{q}_{phase}"] = entry[q]
+    train = d.get("train") or {}
+    for q in ("bias_share", "probe_rule_ratio", "probe_lowered_fraction"):
+        if train.get(q) is not None:
+            out[f"{key}_{q}"] = train[q]
+    if d.get("reference_tilt_gain") is not None:
+        out["reference_tilt_gain"] = d["reference_tilt_gain"]
+    return out
+
+
+def _windows(results: Results, prefix: str, windows: dict[str, tuple[float, float] | None]) -> dict:
+    """Mean J of the run named ``prefix...`` in each named window (None when the run is absent)."""
+    found = _by_prefix(results, prefix)
+    if not found:
+        return {}
+    trace = found[0].trace()
+    return {f"{prefix.rstrip('-')}_{name}": window_mean(trace, span) for name, span in windows.items()}
+
+
+def _bound(results: Results, windows: dict[str, tuple[float, float] | None]) -> dict:
+    """The supervised bound (controller.ai.supervised): J in the AI's windows, the fit's hold-out R^2."""
+    found = _by_prefix(results, "bound-")
+    if not found:
+        return {}
+    out = _windows(results, "bound-", windows)
+    fit = found[0].summary.get("supervised") or {}
+    if fit.get("r2_control_holdout"):
+        out["bound_r2_control_holdout"] = float(np.mean(fit["r2_control_holdout"]))
+    if fit.get("r2_holdout_tilt"):
+        out["bound_r2_holdout_tilt"] = float(np.mean(fit["r2_holdout_tilt"]))
+        out["bound_r2_train_tilt"] = float(np.mean(fit["r2_train_tilt"]))
+    if "teacher_mean_metric" in fit:
+        out["bound_teacher_mean_metric"] = fit["teacher_mean_metric"]
+    out.update({k.replace("ai_", "bound_", 1): v for k, v in _diagnostics(found[0], "ai").items()
+                if k.endswith("_inference")})
+    return out
+
+
 def _zernike_pair(results: Results) -> dict:
-    """Figures 8, 9: AI (Zernike) vs no compensation in the AI's training and inference windows."""
+    """Figures 8, 9: AI (Zernike) against no compensation, the focus held, SPGD and the supervised bound,
+    in the AI's training and inference windows."""
     ai = _by_prefix(results, "ai")[0]
     none = _by_prefix(results, "none")[0]
     step = ai.summary["time_step_s"]
@@ -101,12 +151,16 @@ def _zernike_pair(results: Results) -> dict:
     train, inference = phase_span(ai_trace, "train", step), phase_span(ai_trace, "inference", step)
     coefficients, names = zernike_coefficients(ai_trace)
     end_train = int(np.flatnonzero(ai_trace.phase_mask("train"))[-1]) if ai_trace.phase_mask("train").any() else -1
-    return {
+    windows = {"train": train, "inference": inference}
+    out = {
         "ai_train": phase_mean(ai_trace, "train"),
         "ai_inference": phase_mean(ai_trace, "inference"),
         "none_train": window_mean(none_trace, train),
         "none_inference": window_mean(none_trace, inference),
         "none_all": _mean(none_trace.metric),
+        **_windows(results, "focus-", windows),
+        **_windows(results, "spgd-", windows),
+        **_bound(results, windows),
         "ai_final": float(ai_trace.metric[-1]),
         "none_final": float(none_trace.metric[-1]),
         "switch_s": ai.summary["switch_s"],
@@ -115,19 +169,26 @@ def _zernike_pair(results: Results) -> dict:
         "zernike_end_of_training": dict(zip(names[:3], coefficients[end_train, :3].tolist(), strict=True)),
         "zernike_final": dict(zip(names[:3], coefficients[-1, :3].tolist(), strict=True)),
         "ai_parameters": ai.summary["controller_status"].get("parameters"),
+        **_diagnostics(ai, "ai"),
     }
+    out["ai_inference_over_train"] = _ratio(out["ai_inference"], out["ai_train"])
+    return out
 
 
 def fig10(results: Results) -> dict:
-    """SPGD (iterate, hold), AI soft and aggressive (train, inference), and no compensation in the same windows."""
+    """SPGD (iterate, hold), AI soft and aggressive (train, inference), no compensation, the focus held and
+    the supervised bound in the same windows."""
     spgd = _by_prefix(results, "spgd")[0]
     none = _by_prefix(results, "none")[0]
     step = spgd.summary["time_step_s"]
     spgd_trace, none_trace = spgd.trace(), none.trace()
     on, off = phase_span(spgd_trace, "iterate", step), phase_span(spgd_trace, "hold", step)
+    windows = {"on": on, "off": off}
     out = {
         "spgd_on": phase_mean(spgd_trace, "iterate"), "spgd_off": phase_mean(spgd_trace, "hold"),
         "none_on": window_mean(none_trace, on), "none_off": window_mean(none_trace, off),
+        **_windows(results, "focus-", windows),
+        **_bound(results, windows),
         "switch_s": spgd.summary["switch_s"],
     }
     for strategy in ("soft", "aggressive"):
@@ -136,44 +197,135 @@ def fig10(results: Results) -> dict:
         out[f"ai_{strategy}_train"] = phase_mean(trace, "train")
         out[f"ai_{strategy}_inference"] = phase_mean(trace, "inference")
         out[f"ai_{strategy}_final"] = float(trace.metric[-1])
-        out[f"ai_{strategy}_learning_rate"] = ai.summary["controller_settings"].get("learning_rate")
+        out[f"ai_{strategy}_min_inference"] = (float(np.min(trace.metric[trace.phase_mask("inference")]))
+                                               if trace.phase_mask("inference").any() else None)
+        out[f"ai_{strategy}_learning_rate"] = ai.summary["controller_status"].get("learning_rate")
+        out.update(_diagnostics(ai, f"ai_{strategy}"))
     out["ai_soft_train_vs_spgd"] = _ratio(out["ai_soft_train"], out["spgd_on"])
     out["ai_aggressive_train_vs_spgd"] = _ratio(out["ai_aggressive_train"], out["spgd_on"])
+    out["ai_soft_inference_vs_spgd"] = _ratio(out["ai_soft_inference"], out["spgd_on"])
     return out
 
 
 def fig11(results: Results) -> dict:
-    """Per (Cn2, wind): no compensation, SPGD, AI training, AI inference means; AI relative to SPGD."""
+    """Per (Cn2, wind): no compensation, the focus held, SPGD, AI training and inference, the combined
+    SPGD + AI (section 2.4) and the supervised bound; AI relative to SPGD."""
     points = []
     windows = {}
 
+    def run(kind: str, group: str) -> RunResult | None:
+        return next((r for r in results.values() if r.spec.group == group and r.spec.controller == kind
+                     and r.spec.teacher is None and not (kind == "none" and r.spec.settings)), None)
+
     def condition(group: str) -> tuple[float, float]:
-        plant = results[f"none-{group}"].spec.plant
+        plant = run("none", group).spec.plant
         return plant["cn2"], plant["wind_speed_m_s"]
 
     for group in sorted({r.spec.group for r in results.values()}, key=condition):
-        none, spgd, ai = (results[f"{c}-{group}"] for c in ("none", "spgd", "ai"))
+        none, spgd, ai = run("none", group), run("spgd", group), run("ai", group)
         step = ai.summary["time_step_s"]
         ai_trace, none_trace = ai.trace(), none.trace()
         train, inference = phase_span(ai_trace, "train", step), phase_span(ai_trace, "inference", step)
+        spgd_trace = spgd.trace()
         p = {
             "group": group, "cn2": none.spec.plant["cn2"], "wind_m_s": none.spec.plant["wind_speed_m_s"],
             "none": window_mean(none_trace, train), "none_inference_window": window_mean(none_trace, inference),
-            "spgd": _mean(spgd.trace().metric),
+            "spgd": phase_mean(spgd_trace, "iterate"),
             "ai_train": phase_mean(ai_trace, "train"), "ai_inference": phase_mean(ai_trace, "inference"),
         }
+        members = {name: r for name, r in results.items() if r.spec.group == group}
+        focus = [r for r in members.values() if r.spec.controller == "none" and r.spec.settings]
+        if focus:
+            p["focus"] = window_mean(focus[0].trace(), train)
+            p["focus_inference_window"] = window_mean(focus[0].trace(), inference)
+        combined = [r for r in members.values() if r.spec.controller == "ai-spgd"]
+        if combined:
+            p["ai_spgd_train"] = phase_mean(combined[0].trace(), "train")
+            p["ai_spgd_inference"] = phase_mean(combined[0].trace(), "inference")
+            p["ai_spgd_train_vs_spgd"] = _ratio(p["ai_spgd_train"], p["spgd"])
+            p["ai_spgd_inference_vs_spgd"] = _ratio(p["ai_spgd_inference"], p["spgd"])
+        bound = [r for r in members.values() if r.spec.teacher is not None]
+        if bound:
+            trace = bound[0].trace()
+            p["bound_train"] = window_mean(trace, train)
+            p["bound_inference"] = window_mean(trace, inference)
+            p["bound_inference_vs_spgd"] = _ratio(p["bound_inference"], p["spgd"])
         p["ai_train_vs_spgd"] = _ratio(p["ai_train"], p["spgd"])
         p["ai_inference_vs_spgd"] = _ratio(p["ai_inference"], p["spgd"])
+        p.update(_diagnostics(ai, "ai"))
         points.append(p)
         windows = {"train_window_s": train, "inference_window_s": inference}
-    return {
+    out = {
         "points": points,
         "ai_train_vs_spgd": _range([p["ai_train_vs_spgd"] for p in points]),
         "ai_inference_vs_spgd": _range([p["ai_inference_vs_spgd"] for p in points]),
         **windows,
     }
+    for key in ("ai_spgd_train_vs_spgd", "ai_spgd_inference_vs_spgd", "bound_inference_vs_spgd"):
+        if any(key in p for p in points):
+            out[key] = _range([p.get(key) for p in points])
+    return out
+
+
+def by_seed(results: Results) -> dict[int, Results]:
+    """The results split by run seed, in seed order."""
+    out: dict[int, Results] = {}
+    for name, r in results.items():
+        out.setdefault(r.spec.seed, {})[name] = r
+    return dict(sorted(out.items()))
+
+
+def aggregate(per_seed: dict[int, dict]) -> dict:
+    """Numbers over seeds: every number the mean over seeds (lists of points element by element), every
+    other value the first seed's; plus ``seeds``, ``per_seed`` and ``ranges`` (min, max, mean, count of
+    each top-level number and of each point's numbers, keyed ``<key>`` and ``<point group>/<key>``)."""
+    seeds = list(per_seed)
+    first = per_seed[seeds[0]]
+    if len(seeds) == 1:
+        return {**first, "seeds": seeds}
+    ranges: dict[str, dict] = {}
+
+    def number(v) -> bool:
+        return isinstance(v, int | float) and not isinstance(v, bool)
+
+    def merge(values: list, path: tuple):
+        head = values[0]
+        if isinstance(head, dict):
+            return {k: merge([v.get(k) if isinstance(v, dict) else None for v in values], (*path, k)) for k in head}
+        if isinstance(head, list) and head and isinstance(head[0], dict):
+            return [merge([v[i] for v in values], (*path[:-1], str(head[i].get("group", i))))
+                    for i in range(len(head))]
+        if number(head) and all(number(v) or v is None for v in values):
+            r = _range(values)
+            if len(path) <= 2:
+                ranges["/".join(path)] = r
+            return r["mean"]
+        return head
+
+    out = merge([per_seed[s] for s in seeds], ())
+    out["seeds"] = seeds
+    out["per_seed"] = {str(s): v for s, v in per_seed.items()}
+    out["ranges"] = ranges
+    return out
+
+
+def per_seed_analysis(analysis: Callable[[Results], dict]) -> Callable[[Results], dict]:
+    """An analysis applied to each seed's runs, then :func:`aggregate`."""
+
+    def run(results: Results) -> dict:
+        out = aggregate({seed: analysis(group) for seed, group in by_seed(results).items()})
+        if "points" in out:
+            # Ranges over the points of the seed-averaged numbers (not means of per-seed ranges).
+            for key in ("ai_train_vs_spgd", "ai_inference_vs_spgd", "ai_spgd_train_vs_spgd",
+                        "ai_spgd_inference_vs_spgd", "bound_inference_vs_spgd"):
+                if key in out:
+                    out[key] = _range([p.get(key) for p in out["points"]])
+        return out
+
+    return run
 
 
 ANALYSES: dict[str, Callable[[Results], dict]] = {
-    "fig6": fig6, "fig8": _zernike_pair, "fig9": _zernike_pair, "fig10": fig10, "fig11": fig11,
+    "fig6": fig6, "fig8": per_seed_analysis(_zernike_pair), "fig9": per_seed_analysis(_zernike_pair),
+    "fig10": per_seed_analysis(fig10), "fig11": per_seed_analysis(fig11),
 }

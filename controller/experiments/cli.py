@@ -11,7 +11,7 @@ from pathlib import Path
 
 import click
 
-from controller.experiments.definitions import EXPERIMENTS, PRESETS
+from controller.experiments.definitions import CONDITIONINGS, EXPERIMENTS, PRESETS
 from controller.experiments.spec import ExperimentError
 
 NAMES = (*EXPERIMENTS, "all")
@@ -43,15 +43,21 @@ def format_numbers(summary: dict) -> str:
     numbers = summary["numbers"]
     if summary["experiment"] == "fig11":
         for p in numbers["points"]:
+            extra = "".join(f", {label} {_fmt(p[key])}" for key, label in (
+                ("focus", "focus"), ("ai_spgd_train", "AI+SPGD train"), ("ai_spgd_inference", "AI+SPGD inference"),
+                ("bound_inference", "bound inference")) if key in p)
             lines.append(f"  Cn2 {p['cn2']:.1e} wind {p['wind_m_s']:g}: none {_fmt(p['none'])}, SPGD {_fmt(p['spgd'])}"
-                         f", AI train {_fmt(p['ai_train'])}, AI inference {_fmt(p['ai_inference'])}")
+                         f", AI train {_fmt(p['ai_train'])}, AI inference {_fmt(p['ai_inference'])}{extra}")
     elif summary["experiment"] == "fig6":
         for group, g in numbers["groups"].items():
             lines.append(f"  {group}: training {_fmt(g['train'])}, inference {_fmt(g['inference'])}")
     else:
+        ranges = numbers.get("ranges", {})
         for key, value in numbers.items():
             if not isinstance(value, dict | list):
-                lines.append(f"  {key}: {_fmt(value)}")
+                spread = ranges.get(key)
+                lines.append(f"  {key}: {_fmt(value)}" + (f" ({_fmt(spread['min'])}..{_fmt(spread['max'])})"
+                                                           if spread else ""))
     for key, value in summary["paper"].items():
         lines.append(f"  paper {key}: {value}")
     return "\n".join(lines)
@@ -62,15 +68,22 @@ def format_numbers(summary: dict) -> str:
 @click.option("--preset", default="fast", show_default=True, help=f"{' | '.join(PRESETS)}")
 @click.option("--device", default="cpu", show_default=True, help="cpu | cuda (plant FFTs and AI network)")
 @click.option("--seed", type=int, default=1, show_default=True, help="first seed (screens, perturbations, weights)")
+@click.option("--seeds", type=int, default=1, show_default=True,
+              help="seeds --seed .. --seed + N - 1 (figures 8-11; the numbers are means with ranges)")
+@click.option("--conditioning", type=click.Choice(list(CONDITIONINGS)), default="image", show_default=True,
+              help="image: the AI conditioning that keeps the image path open, with focus, SPGD and supervised-bound "
+              "references; paper-literal: the section 2.2 network as the earlier runs had it")
 @click.option("--out", "out", type=click.Path(file_okay=False), default="experiment_results", show_default=True,
-              help="results directory (<out>/<preset>/<experiment>/)")
+              help="results directory (<out>/<preset>/<experiment>/; <out>/<preset>-paper-literal/... for that "
+              "conditioning)")
 @click.option("--workers", type=int, default=None,
               help="runs in parallel (processes, 1 core each) [default: 2 for fig11, else 1]")
 @click.option("--estimate", "only_estimate", is_flag=True,
               help="time a few exchanges of each kind of run and print the estimated run time instead of running")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="progress bars on stderr")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
-def experiment_command(name, preset, device, seed, out, workers, only_estimate, progress, as_json):
+def experiment_command(name, preset, device, seed, seeds, conditioning, out, workers, only_estimate, progress,
+                       as_json):
     """Run the paper's experiment NAME (fig6, fig8, fig9, fig10, fig11 or all) and write recordings, figures and
     summary.json under --out. Finished runs are kept: rerunning resumes where an interrupted run stopped."""
     try:
@@ -86,8 +99,8 @@ def experiment_command(name, preset, device, seed, out, workers, only_estimate, 
                 from controller.experiments.experiment import check_device, experiment_directory
 
                 check_device(device)
-                result = estimate(one, preset, seed, device, say=say)
-                write_estimate(experiment_directory(Path(out), one, preset), result)
+                result = estimate(one, preset, seed, device, say=say, seeds=seeds, conditioning=conditioning)
+                write_estimate(experiment_directory(Path(out), one, preset, conditioning), result)
                 click.echo(json.dumps(result, indent=2) if as_json else
                            f"{one} ({preset}): {result['runs']} runs, {result['exchanges']} exchanges, estimated "
                            f"{result['total_s']:.0f} s = {result['total_h']:.2f} h = {result['total_days']:.2f} days "
@@ -95,8 +108,8 @@ def experiment_command(name, preset, device, seed, out, workers, only_estimate, 
                 continue
             from controller.experiments.experiment import run_experiment
 
-            summary = run_experiment(one, preset=preset, seed=seed, out=Path(out), device=device, workers=workers,
-                                     progress=progress, say=say)
+            summary = run_experiment(one, preset=preset, seed=seed, seeds=seeds, conditioning=conditioning,
+                                     out=Path(out), device=device, workers=workers, progress=progress, say=say)
             click.echo(json.dumps(summary, indent=2) if as_json else format_numbers(summary))
     except _user_errors() as exc:
         raise click.ClickException(str(exc)) from None

@@ -33,13 +33,23 @@ def ms(milliseconds: float) -> int:
 
 # --- controller settings --------------------------------------------------------------------------
 
+CONDITIONINGS = ("image", "paper-literal")
+"""``image`` (default): the AI conditioning that keeps the image path open (controller.ai.config.BEAM_IMAGE),
+SPGD starting from the geometric focus like the AI, and beside every AI run the focus held, SPGD and
+the supervised bound; ``paper-literal``: the section 2.2 network and the run list these experiments had
+before it (docs/results.md reproduces those numbers)."""
+
+DIAGNOSTICS_EVERY = {"beam": 50, "tracking": 20}
+"""Steps between the AI diagnostics' samples (controller.ai.diagnostics) in every experiment run."""
+
+# paper-literal (the settings of the earlier experiments; docs/results.md "paper-literal"):
 AI_ZERNIKE = dict(space="zernike", zernike_order=4, a_sigma=0.3, b_sigma=0.05)
 """Figures 8, 9: Q = 14 Zernike coefficients (N_Z = 4, section 2.6), perturbations as the beam AI defaults."""
 AI_CHANNELS = dict(space="channels", channel_scale="aperture", a_sigma=0.2, b_sigma=0.05)
 """Figures 10, 11: piston/tip-tilt (K = 57) with SPGD's beam amplitudes and its 2/d tilt scale."""
 SOFT_BEAM_RATE = 0.1
 """Soft learning rate in Zernike space (Q = 14), tuned on the fast beam (docs/results.md): the paper's 1e-3
-does not move the output measurably in 800 ms with this objective's scaling."""
+does not move the output measurably in 800 ms with this objective's scaling and momentum SGD."""
 SOFT_CHANNELS_RATE = 0.05
 """Soft learning rate on the K = 57 channels: the dense layers are 6K = 342 wide instead of 84, so one
 update moves the output more; at 0.1 the soft AI of figure 10 collapsed (mean J 0.07 in training)."""
@@ -57,17 +67,29 @@ def l2_for(rate: float) -> float:
     return 1e-3 * 1e-3 / rate
 
 
-AI_ZERNIKE_SOFT = dict(AI_ZERNIKE, strategy="soft", learning_rate=SOFT_BEAM_RATE, l2_gain=l2_for(SOFT_BEAM_RATE))
-AI_CHANNELS_SOFT = dict(AI_CHANNELS, strategy="soft", learning_rate=SOFT_CHANNELS_RATE,
+LITERAL = dict(conditioning="paper-literal")
+AI_ZERNIKE_SOFT = dict(AI_ZERNIKE, **LITERAL, strategy="soft", learning_rate=SOFT_BEAM_RATE,
+                       l2_gain=l2_for(SOFT_BEAM_RATE))
+AI_CHANNELS_SOFT = dict(AI_CHANNELS, **LITERAL, strategy="soft", learning_rate=SOFT_CHANNELS_RATE,
                         l2_gain=l2_for(SOFT_CHANNELS_RATE))
-AI_CHANNELS_AGGRESSIVE = dict(AI_CHANNELS, strategy="aggressive", learning_rate=AGGRESSIVE_CHANNELS_RATE)
+AI_CHANNELS_AGGRESSIVE = dict(AI_CHANNELS, **LITERAL, strategy="aggressive", learning_rate=AGGRESSIVE_CHANNELS_RATE)
+LITERAL_TRACKING_NETWORK = dict(LITERAL)
+"""Figure 6's literal network: the tracking scenario's paper-literal defaults (controller.ai.config.LITERAL_NETWORK)."""
 
-LITERAL_TRACKING_NETWORK = dict(
-    # The network of section 2.2 as written (controller/ai/README.md): absolute output with bias,
-    # J and u_{t-1} into the GRU, raw max-pooled features, PyTorch's GRU initialization.
-    topology="paper", output="absolute", output_bias=True, control_input=True, metric_input=True,
-    feature_norm_steps=0, head_norm_steps=0, update_gate_bias=None,
-)
+# image (the defaults of controller.ai.config.SCENARIO_DEFAULTS["beam"]["image"]; the experiments name
+# only the space, the strategy and the channels' scale):
+IMAGE_ZERNIKE = dict(space="zernike", zernike_order=4, strategy="soft")
+IMAGE_CHANNELS = dict(space="channels", channel_scale="aperture", a_sigma=0.2, b_sigma=0.03)
+"""On the K = 57 channels the image conditioning's a_sigma = 0.08 probes at 0.7x the dJ ~ 0.01 (1 - J) rule
+(figure 10, seeds 101, 102); 0.2 / 0.03 probes at 1.7-1.9x it, as 0.08 does in Zernike space (2.5x)."""
+SPGD_FROM_FOCUS = dict(offset="focus")
+"""SPGD starts where the AI starts (the geometric focus), so the two compare on the same footing."""
+SPGD_ZERNIKE = dict(SPGD_FROM_FOCUS, space="zernike", zernike_order=4)
+"""Figures 8, 9: SPGD in the AI's Zernike space (controller.spgd.ZERNIKE_DEFAULTS), the bound's teacher."""
+BOUND_FIT = {"tiny": dict(horizon=2, epochs=1, sequence=2, batch=2),
+             "fast": dict(horizon=50, epochs=3, sequence=8, batch=16),
+             "paper": dict(horizon=50, epochs=3, sequence=8, batch=16)}
+"""Supervised-bound training (controller.ai.supervised.supervised_fit) per preset."""
 
 # --- durations (time steps) --------------------------------------------------------------------------
 
@@ -94,17 +116,19 @@ RECORD_TRACKING = {"tiny": 1, "fast": 10, "paper": 10}
 
 @dataclass(frozen=True)
 class Experiment:
-    """One figure of section 3: its runs per preset and what the paper reports."""
+    """One figure of section 3: its runs per preset, seed and conditioning, and what the paper reports."""
 
     name: str
     title: str
     paper: dict[str, str]
     """The paper's statements and numbers, keyed like the experiment's summary numbers."""
-    build: Callable[[str, int], list[RunSpec]]
+    build: Callable[[str, int, str], list[RunSpec]]
     default_workers: int = 1
+    multi_seed: bool = True
+    """Whether ``--seeds N`` repeats the run list per seed (figure 6 has its own seed list)."""
 
 
-def _fig6(preset: str, seed: int) -> list[RunSpec]:
+def _fig6(preset: str, seed: int, conditioning: str) -> list[RunSpec]:
     train, total = TRACKING_STEPS[preset]
     tuned_seeds, literal_seeds = FIG6_SEEDS[preset]
     runs = [RunSpec(experiment="fig6", name=f"none-s{seed}", label="no control", scenario="tracking",
@@ -121,53 +145,81 @@ def _fig6(preset: str, seed: int) -> list[RunSpec]:
     return runs
 
 
-def _beam_pair(experiment: str, preset: str, seed: int, plant: dict, steps: tuple[int, int]) -> list[RunSpec]:
-    train, total = steps
-    common = dict(experiment=experiment, scenario="beam", seed=seed, steps=total, preset=BEAM_PRESET[preset],
-                  plant=plant, record_every=RECORD_BEAM[preset])
-    return [
-        RunSpec(name=f"none-s{seed}", label="no compensation", controller="none", **common),
-        RunSpec(name=f"ai-soft-zernike-s{seed}", label="AI (soft, Zernike Q = 14)", controller="ai",
-                train_steps=train, settings=AI_ZERNIKE_SOFT, **common),
+def _references(common: dict, seed: int, suffix: str, train: int, total: int, spgd: dict, ai: dict,
+                fit: dict, image: bool) -> list[RunSpec]:
+    """No compensation, and with the image conditioning the focus held, SPGD (iterating for ``train`` steps,
+    then held) and the supervised bound (the AI network fitted to that SPGD run, then inference only)."""
+    runs = [RunSpec(name=f"none-{suffix}", label="no compensation", controller="none", steps=total, **common)]
+    if not image:
+        return runs
+    runs += [
+        RunSpec(name=f"focus-{suffix}", label="focus held (no compensation)", controller="none", steps=total,
+                settings={"control": "focus"}, **common),
+        RunSpec(name=f"spgd-{suffix}", label="SPGD", controller="spgd", steps=total, train_steps=train,
+                settings=spgd, **common),
+        RunSpec(name=f"bound-{suffix}", label="supervised bound", controller="ai", steps=total, train_steps=0,
+                settings=ai, teacher=f"spgd-{suffix}", fit=fit, **common),
     ]
+    return runs
 
 
-def _fig8(preset: str, seed: int) -> list[RunSpec]:
+def _beam_pair(experiment: str, preset: str, seed: int, conditioning: str, plant: dict,
+               steps: tuple[int, int]) -> list[RunSpec]:
+    train, total = steps
+    image = conditioning == "image"
+    ai = IMAGE_ZERNIKE if image else AI_ZERNIKE_SOFT
+    common = dict(experiment=experiment, scenario="beam", seed=seed, preset=BEAM_PRESET[preset],
+                  plant=plant, record_every=RECORD_BEAM[preset])
+    runs = _references(common, seed, f"s{seed}", train, total, SPGD_ZERNIKE, ai, BOUND_FIT[preset], image)
+    runs.append(RunSpec(name=f"ai-soft-zernike-s{seed}", label="AI (soft, Zernike Q = 14)", controller="ai",
+                        steps=total, train_steps=train, settings=ai, **common))
+    return runs
+
+
+def _fig8(preset: str, seed: int, conditioning: str) -> list[RunSpec]:
     grid = 1024 if BEAM_PRESET[preset] == "paper" else 256
     # The paper's periodic screens are grid-sized (0.8 m: "10 complete cycles" in 1600 ms at 5 m/s), so
     # the turbulence repeats every 160 ms; plant.beam's default sizes them not to repeat at all.
     plant = dict(screens="periodic", screen_cells=grid, subharmonics=0, num_screens=5, wind_speed_m_s=5.0, cn2=1e-15)
-    return _beam_pair("fig8", preset, seed, plant, FIG8_STEPS[preset])
+    return _beam_pair("fig8", preset, seed, conditioning, plant, FIG8_STEPS[preset])
 
 
-def _fig9(preset: str, seed: int) -> list[RunSpec]:
+def _fig9(preset: str, seed: int, conditioning: str) -> list[RunSpec]:
     plant = dict(screens="infinite", num_screens=6, wind_speed_m_s=6.0, cn2=1e-15)
-    return _beam_pair("fig9", preset, seed, plant, FIG9_STEPS[preset])
+    return _beam_pair("fig9", preset, seed, conditioning, plant, FIG9_STEPS[preset])
 
 
-def _fig10(preset: str, seed: int) -> list[RunSpec]:
+def _fig10(preset: str, seed: int, conditioning: str) -> list[RunSpec]:
     train, total = FIG10_STEPS[preset]
     beam = BEAM_PRESET[preset]
+    image = conditioning == "image"
     plant = dict(screens="infinite", wind_speed_m_s=4.0, cn2=1e-15)
-    common = dict(experiment="fig10", scenario="beam", seed=seed, steps=total, preset=beam, plant=plant,
+    common = dict(experiment="fig10", scenario="beam", seed=seed, preset=beam, plant=plant,
                   record_every=RECORD_BEAM[preset])
-    return [
-        RunSpec(name=f"none-s{seed}", label="no compensation", controller="none", **common),
-        RunSpec(name=f"spgd-s{seed}", label="SPGD", controller="spgd", train_steps=train, **common),
-        RunSpec(name=f"ai-soft-s{seed}", label="AI soft", controller="ai", train_steps=train,
-                settings=AI_CHANNELS_SOFT, group="a", **common),
-        RunSpec(name=f"ai-aggressive-s{seed}", label="AI aggressive", controller="ai", train_steps=train,
-                settings=AI_CHANNELS_AGGRESSIVE, group="b", **common),
+    soft = dict(IMAGE_CHANNELS, strategy="soft") if image else AI_CHANNELS_SOFT
+    aggressive = dict(IMAGE_CHANNELS, strategy="aggressive") if image else AI_CHANNELS_AGGRESSIVE
+    runs = _references(common, seed, f"s{seed}", train, total, SPGD_FROM_FOCUS, soft, BOUND_FIT[preset], image)
+    if not image:
+        runs.append(RunSpec(name=f"spgd-s{seed}", label="SPGD", controller="spgd", steps=total, train_steps=train,
+                            **common))
+    runs += [
+        RunSpec(name=f"ai-soft-s{seed}", label="AI soft", controller="ai", steps=total, train_steps=train,
+                settings=soft, group="a", **common),
+        RunSpec(name=f"ai-aggressive-s{seed}", label="AI aggressive", controller="ai", steps=total,
+                train_steps=train, settings=aggressive, group="b", **common),
     ]
+    return runs
 
 
 def fig11_group(cn2: float, wind: float) -> str:
     return f"cn2_{cn2:.1e}-w{wind:g}"
 
 
-def _fig11(preset: str, seed: int) -> list[RunSpec]:
+def _fig11(preset: str, seed: int, conditioning: str) -> list[RunSpec]:
     train, total = FIG11_STEPS[preset]
     beam = BEAM_PRESET[preset]
+    image = conditioning == "image"
+    ai = dict(IMAGE_CHANNELS, strategy="soft") if image else AI_CHANNELS_SOFT
     runs = []
     for cn2 in FIG11_CN2[preset]:
         for wind in FIG11_WIND[preset]:
@@ -175,12 +227,17 @@ def _fig11(preset: str, seed: int) -> list[RunSpec]:
             common = dict(experiment="fig11", scenario="beam", seed=seed, preset=beam, group=group,
                           plant=dict(screens="infinite", wind_speed_m_s=wind, cn2=cn2),
                           record_every=RECORD_SWEEP[preset])
-            runs += [
-                RunSpec(name=f"none-{group}", label="no compensation", controller="none", steps=total, **common),
-                RunSpec(name=f"spgd-{group}", label="SPGD", controller="spgd", steps=train, **common),
-                RunSpec(name=f"ai-{group}", label="AI soft", controller="ai", steps=total, train_steps=train,
-                        settings=AI_CHANNELS_SOFT, **common),
-            ]
+            suffix = f"{group}-s{seed}"
+            runs += _references(common, seed, suffix, train, total, SPGD_FROM_FOCUS, ai, BOUND_FIT[preset], image)
+            if not image:
+                runs.append(RunSpec(name=f"spgd-{suffix}", label="SPGD", controller="spgd", steps=train, **common))
+            runs.append(RunSpec(name=f"ai-{suffix}", label="AI soft", controller="ai", steps=total,
+                                train_steps=train, settings=ai, **common))
+            if image:
+                # Section 2.4's hedge: SPGD on w (its own gains) plus the network's v, trained together;
+                # in inference SPGD keeps running on w (the paper's listing), the weights are frozen.
+                runs.append(RunSpec(name=f"ai-spgd-{suffix}", label="AI + SPGD (combined, section 2.4)",
+                                    controller="ai-spgd", steps=total, train_steps=train, settings=ai, **common))
     return runs
 
 
@@ -189,7 +246,7 @@ EXPERIMENTS: dict[str, Experiment] = {
         "fig6", "Tracking task (section 3.1, figure 6): AI two-step, soft vs aggressive, training then inference",
         {"soft": "learns the tracking principle: keeps the spot with training off",
          "aggressive": "fails to learn: turning training off loses the spot; 'saw'-type control"},
-        _fig6),
+        _fig6, multi_seed=False),
     "fig8": Experiment(
         "fig8", "Beam, 5 periodic screens, w = 5 m/s, Cn2 = 1e-15, AI in Zernike space (figure 8)",
         {"ai_train": "0.8", "ai_inference": "0.8 (about the same as training)"}, _fig8),
@@ -216,10 +273,16 @@ def experiment(name: str) -> Experiment:
     return EXPERIMENTS[name]
 
 
-def runs(name: str, preset: str, seed: int) -> list[RunSpec]:
-    """The runs of experiment ``name`` on ``preset`` from ``seed``."""
+def runs(name: str, preset: str, seed: int, seeds: int = 1, conditioning: str = "image") -> list[RunSpec]:
+    """The runs of experiment ``name`` on ``preset`` for seeds ``seed .. seed + seeds - 1``."""
     if preset not in PRESETS:
         raise ExperimentError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     if seed < 0:
         raise ExperimentError(f"seed must be >= 0, got {seed}")
-    return experiment(name).build(preset, seed)
+    if seeds < 1:
+        raise ExperimentError(f"seeds must be >= 1, got {seeds}")
+    if conditioning not in CONDITIONINGS:
+        raise ExperimentError(f"unknown conditioning {conditioning!r}; choose one of {', '.join(CONDITIONINGS)}")
+    definition = experiment(name)
+    count = seeds if definition.multi_seed else 1
+    return [spec for s in range(seed, seed + count) for spec in definition.build(preset, s, conditioning)]

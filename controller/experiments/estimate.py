@@ -57,10 +57,15 @@ def _time_mode(spec: RunSpec, device: str, training: bool) -> tuple[float, float
     return setup, (marks[-1] - marks[WARMUP - 1]) / MEASURED
 
 
-def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=None) -> dict:
-    """Estimated wall time of experiment ``name`` on ``preset`` run one run after another on this machine."""
+def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=None, seeds: int = 1,
+             conditioning: str = "image") -> dict:
+    """Estimated wall time of experiment ``name`` on ``preset`` run one run after another on this machine.
+
+    The supervised bound's fit (controller.ai.supervised; about a minute per 10^4 frames on fast) is
+    not included: only its inference exchanges are.
+    """
     say = say or (lambda _m: None)
-    specs = runs(name, preset, seed)
+    specs = runs(name, preset, seed, seeds, conditioning)
     costs: dict[str, dict] = {}
     for spec in specs:
         key = _cost_key(spec)
@@ -79,7 +84,8 @@ def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=Non
                               + (spec.exchanges - iterating) * c["apply_s_per_exchange"])
     total = sum(per_run.values())
     return {
-        "experiment": name, "preset": preset, "device": device,
+        "experiment": name, "preset": preset, "device": device, "conditioning": conditioning,
+        "seeds": sorted({s.seed for s in specs}), "bound_fits_excluded": sum(s.teacher is not None for s in specs),
         "runs": len(specs), "exchanges": sum(s.exchanges for s in specs),
         "costs": list(costs.values()), "per_run_s": per_run,
         "total_s": total, "total_h": total / 3600, "total_days": total / 86400,

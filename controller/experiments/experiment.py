@@ -36,8 +36,9 @@ def check_device(device: str) -> None:
         raise ExperimentError("--device cuda: no CUDA device is available (torch.cuda.is_available() is False)")
 
 
-def experiment_directory(out: Path, name: str, preset: str) -> Path:
-    return Path(out) / preset / name
+def experiment_directory(out: Path, name: str, preset: str, conditioning: str = "image") -> Path:
+    """``<out>/<preset>/<experiment>``; ``<out>/<preset>-paper-literal/<experiment>`` for that conditioning."""
+    return Path(out) / (preset if conditioning == "image" else f"{preset}-{conditioning}") / name
 
 
 def run_experiment(
@@ -45,6 +46,8 @@ def run_experiment(
     *,
     preset: str = "fast",
     seed: int = 1,
+    seeds: int = 1,
+    conditioning: str = "image",
     out: Path = Path("experiment_results"),
     device: str = "cpu",
     workers: int | None = None,
@@ -55,8 +58,8 @@ def run_experiment(
     say = say or (lambda _m: None)
     check_device(device)
     definition = experiment(name)
-    specs = runs(name, preset, seed)
-    directory = experiment_directory(out, name, preset)
+    specs = runs(name, preset, seed, seeds, conditioning)
+    directory = experiment_directory(out, name, preset, conditioning)
     directory.mkdir(parents=True, exist_ok=True)
     workers = definition.default_workers if workers is None else workers
     if workers < 1:
@@ -74,6 +77,8 @@ def run_experiment(
         "title": definition.title,
         "preset": preset,
         "seed": seed,
+        "seeds": sorted({s.seed for s in specs}),
+        "conditioning": conditioning,
         "device": device,
         "workers": workers,
         "paper": definition.paper,
@@ -86,6 +91,7 @@ def run_experiment(
                 "seed": r.spec.seed,
                 "group": r.spec.group,
                 "directory": str(r.directory.relative_to(directory)),
+                "teacher": r.spec.teacher,
                 "skipped": r.skipped,
                 "exchanges": r.summary["exchanges"],
                 "simulated_s": r.summary["simulated_s"],

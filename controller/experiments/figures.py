@@ -23,7 +23,8 @@ from controller.experiments.runner import RunResult
 from controller.experiments.trace import Trace
 
 DPI = 110
-COLORS = {"none": "0.55", "spgd": "tab:blue", "ai": "tab:red", "ai_inference": "tab:orange"}
+COLORS = {"none": "0.55", "focus": "0.3", "spgd": "tab:blue", "ai": "tab:red", "ai_inference": "tab:orange",
+          "bound": "tab:purple", "ai_spgd": "tab:green"}
 
 
 def _pyplot():
@@ -43,6 +44,38 @@ def _save(fig, path: Path) -> str:
 
 def _first(results: Results, prefix: str) -> RunResult:
     return next(r for name, r in results.items() if name.startswith(prefix))
+
+
+def _maybe(results: Results, prefix: str) -> RunResult | None:
+    return next((r for name, r in results.items() if name.startswith(prefix)), None)
+
+
+def _references(ax, results: Results, scale: float) -> None:
+    """The focus held, SPGD and the supervised bound of the first seed, where the experiment has them."""
+    for prefix, label, color in (("focus-", "focus held", COLORS["focus"]), ("spgd-", "SPGD", COLORS["spgd"]),
+                                 ("bound-", "supervised bound (inference)", COLORS["bound"])):
+        run = _maybe(results, prefix)
+        if run is not None:
+            _metric(ax, run.trace(), scale, label, color)
+
+
+def _sensitivity(ax, runs: list[tuple[RunResult, str, str]], scale: float) -> None:
+    """The diagnostics' tilt gain over time, as a fraction of the one-pixel tilt (controller.ai.diagnostics)."""
+    import json
+
+    for run, label, color in runs:
+        path = run.directory / "diagnostics.json"
+        if not path.is_file():
+            continue
+        series = json.loads(path.read_text())["series"]
+        t = np.asarray(series["step"]) * run.summary["time_step_s"] * scale
+        ratio = np.asarray([np.nan if v is None else v for v in series["tilt_gain_ratio"]], dtype=float)
+        ax.plot(t, ratio, lw=0.8, color=color, label=label)
+    ax.axhline(1.0, color="k", lw=0.6, ls=":")
+    ax.axhline(0.0, color="k", lw=0.4)
+    ax.set(ylabel="tilt gain / k R p (2L)", title="image sensitivity: tilt response per pixel of spot shift, "
+           "relative to the one-pixel tilt (1 = corrects in one step)")
+    ax.legend(fontsize=7, loc="upper left")
 
 
 def _switch(ax, result: RunResult, scale: float) -> None:
@@ -101,10 +134,11 @@ def _zernike(results: Results, out: Path, name: str, images: bool) -> list[str]:
     ai_trace, none_trace = ai.trace(), none.trace()
     coefficients, names = zernike_coefficients(ai_trace)
     msec = 1e3
-    fig = plt.figure(figsize=(11, 9 if images else 6.5))
-    grid = fig.add_gridspec(3 if images else 2, 2, height_ratios=[1, 1, 1.3] if images else [1, 1])
+    fig = plt.figure(figsize=(11, 11.5 if images else 9))
+    grid = fig.add_gridspec(4 if images else 3, 2, height_ratios=[1, 1, 0.8, 1.3] if images else [1, 1, 0.8])
     ax = fig.add_subplot(grid[0, :])
     _metric(ax, none_trace, msec, "no compensation", COLORS["none"])
+    _references(ax, results, msec)
     _metric(ax, ai_trace, msec, "AI controller", COLORS["ai"])
     _switch(ax, ai, msec)
     ax.set(xlabel="t, ms", ylabel="J", ylim=(0, 1.05), title="(a) performance metric J_t")
@@ -120,10 +154,18 @@ def _zernike(results: Results, out: Path, name: str, images: bool) -> list[str]:
     _switch(ax, ai, msec)
     ax.set(xlabel="t, ms", ylabel="rad RMS", title="(c) defocus (Noll q = 3; the paper's u_Z^4)")
     ax.legend(fontsize=7)
+    ax = fig.add_subplot(grid[2, :])
+    refs = [(ai, "AI controller", COLORS["ai"])]
+    bound = _maybe(results, "bound-")
+    if bound is not None:
+        refs.append((bound, "supervised bound", COLORS["bound"]))
+    _sensitivity(ax, refs, msec)
+    _switch(ax, ai, msec)
+    ax.set_xlabel("t, ms")
     if images:
         t_end = ai_trace.time_s[-1] * msec
-        _pva(fig.add_subplot(grid[2, 0]), none_trace, f"(d) sqrt(I), no compensation, t = {t_end:.0f} ms")
-        _pva(fig.add_subplot(grid[2, 1]), ai_trace, f"(e) sqrt(I), AI controller, t = {t_end:.0f} ms")
+        _pva(fig.add_subplot(grid[3, 0]), none_trace, f"(d) sqrt(I), no compensation, t = {t_end:.0f} ms")
+        _pva(fig.add_subplot(grid[3, 1]), ai_trace, f"(e) sqrt(I), AI controller, t = {t_end:.0f} ms")
     fig.tight_layout()
     return [_save(fig, out / f"{name}.png")]
 
@@ -139,20 +181,26 @@ def fig9(results: Results, out: Path) -> list[str]:
 def fig10(results: Results, out: Path) -> list[str]:
     plt = _pyplot()
     none, spgd = _first(results, "none").trace(), _first(results, "spgd")
-    spgd_trace = spgd.trace()
     msec = 1e3
-    fig, axes = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True)
-    for ax, strategy, panel in zip(axes, ("soft", "aggressive"), "ab", strict=True):
+    fig, axes = plt.subplots(3, 1, figsize=(11, 9), sharex=True, gridspec_kw={"height_ratios": [1, 1, 0.8]})
+    for ax, strategy, panel in zip(axes[:2], ("soft", "aggressive"), "ab", strict=True):
         ai = _first(results, f"ai-{strategy}")
         _metric(ax, none, msec, "no compensation", COLORS["none"])
-        _metric(ax, spgd_trace, msec, "SPGD", COLORS["spgd"])
-        _metric(ax, ai.trace(), msec, f"AI {strategy} (lr {ai.summary['controller_settings']['learning_rate']:g})",
-                COLORS["ai"])
+        _references(ax, results, msec)
+        rate = ai.summary["controller_status"].get("learning_rate")
+        _metric(ax, ai.trace(), msec, f"AI {strategy}" + (f" (lr {rate:g})" if rate else ""), COLORS["ai"])
         _switch(ax, spgd, msec)
         ax.set(ylabel="J", ylim=(0, 1.05), title=f"({panel}) {strategy} training strategy; SPGD off / AI inference "
                "after the line")
         ax.legend(fontsize=8, loc="upper right")
-    axes[1].set_xlabel("t, ms")
+    refs = [(_first(results, "ai-soft"), "AI soft", COLORS["ai"]),
+            (_first(results, "ai-aggressive"), "AI aggressive", COLORS["ai_inference"])]
+    bound = _maybe(results, "bound-")
+    if bound is not None:
+        refs.append((bound, "supervised bound", COLORS["bound"]))
+    _sensitivity(axes[2], refs, msec)
+    _switch(axes[2], spgd, msec)
+    axes[2].set_xlabel("t, ms")
     fig.tight_layout()
     return [_save(fig, out / "fig10.png")]
 
@@ -162,22 +210,27 @@ def fig11(results: Results, out: Path, numbers: dict) -> list[str]:
     points = numbers["points"]
     cn2s = sorted({p["cn2"] for p in points})
     fig, axes = plt.subplots(1, len(cn2s), figsize=(4.2 * len(cn2s), 4), sharey=True, squeeze=False)
-    series = (("none", "no compensation", COLORS["none"]), ("spgd", "SPGD", COLORS["spgd"]),
-              ("ai_train", "AI training", COLORS["ai"]), ("ai_inference", "AI inference", COLORS["ai_inference"]))
+    series = [("none", "no compensation", COLORS["none"]), ("focus", "focus held", COLORS["focus"]),
+              ("spgd", "SPGD", COLORS["spgd"]), ("ai_train", "AI training", COLORS["ai"]),
+              ("ai_inference", "AI inference", COLORS["ai_inference"]),
+              ("ai_spgd_inference", "AI + SPGD inference", COLORS["ai_spgd"]),
+              ("bound_inference", "supervised bound", COLORS["bound"])]
+    series = [s for s in series if any(s[0] in p for p in points)]
     for ax, cn2 in zip(axes[0], cn2s, strict=True):
         chosen = sorted((p for p in points if p["cn2"] == cn2), key=lambda p: p["wind_m_s"])
         x = np.arange(len(chosen))
-        width = 0.2
+        width = 0.8 / len(series)
         for i, (key, label, color) in enumerate(series):
-            ax.bar(x + (i - 1.5) * width, [p[key] or 0.0 for p in chosen], width, label=label, color=color)
+            ax.bar(x + (i - (len(series) - 1) / 2) * width, [p.get(key) or 0.0 for p in chosen], width, label=label,
+                   color=color)
         ax.set_xticks(x, [f"{p['wind_m_s']:g}" for p in chosen])
         ax.set(xlabel="wind, m/s", title=f"Cn2 = {cn2:.1e} m^-2/3")
     axes[0, 0].set_ylabel("<J>")
     axes[0, 0].set_ylim(0, 1.0)
     # One legend above the panels: inside, it would hide the first bars.
     handles, labels = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="upper center", ncol=len(series), fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0, 1, 0.92))
+    fig.legend(handles, labels, loc="upper center", ncol=min(len(series), 4), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.86))
     return [_save(fig, out / "fig11.png")]
 
 

@@ -34,6 +34,8 @@ from protocol.messages import Command, FrameFlag, RigDescription
 SUMMARY = "summary.json"
 TRACE = "trace.npz"
 RECORDING = "recording.mcap"
+DIAGNOSTICS = "diagnostics.json"
+NETWORK = "network.pt"
 PROGRESS_EVERY = 200
 """Exchanges between progress-bar refreshes (a refresh costs ~50 us; an exchange 0.1-150 ms)."""
 
@@ -70,17 +72,67 @@ def resolve_settings(spec: RunSpec, description: RigDescription, device: str) ->
     ``channel_scale="aperture"`` gives the AI controller's channels the scale SPGD uses
     (controller.spgd, ``tilt_scale="aperture"``): 1 for pistons (rad) and 2/d for tilts
     (rad/m), so one perturbation amplitude moves a subaperture's edge phase equally
-    through its piston and its tilts.
+    through its piston and its tilts. ``control="focus"`` (the ``none`` controller) holds the
+    geometric focus (controller.zernike.focus_command). AI runs sample their diagnostics
+    (controller.ai.diagnostics) every DIAGNOSTICS_EVERY steps unless the spec says otherwise.
     """
+    from controller.experiments.definitions import DIAGNOSTICS_EVERY
+
     settings = dict(spec.settings)
     if settings.get("channel_scale") == "aperture":
         d = description.geometry.subaperture_diameter_m
         settings["channel_scale"] = [2.0 / d if c.unit == "rad/m" else 1.0 for c in description.channels]
+    if spec.controller == "none" and settings.get("control") == "focus":
+        from controller.zernike import focus_command
+
+        settings["control"] = focus_command(description).tolist()
     if spec.controller.startswith("ai"):
         if spec.train_steps is not None:
             settings["train_iterations"] = spec.train_exchanges
         settings.setdefault("device", device)
+        settings.setdefault("diagnostics_every", DIAGNOSTICS_EVERY.get(spec.scenario, 0))
     return settings
+
+
+def teacher_frames(path: Path, until_s: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(images, applied rig commands, J) of a recording's APPLY frames measured before ``until_s``.
+
+    Probe frames (MEASURE, flag PROBE) are left out: the network is fitted to the control state.
+    """
+    from protocol.codec import decode_frame
+    from recorder.reading import RecordingError, RecordingScan
+
+    images, controls, metrics = [], [], []
+    for message in RecordingScan(path).messages(["*/frame"]):
+        frame = decode_frame(message.data)
+        if frame.flags & FrameFlag.PROBE or (until_s is not None and frame.sim_time_s >= until_s):
+            continue
+        images.append(np.array(frame.image, dtype=np.float32))
+        controls.append(np.array(frame.control, dtype=np.float64))
+        metrics.append(frame.metric)
+    if not images:
+        raise RecordingError(f"{path}: no APPLY frames to fit to")
+    return np.stack(images), np.stack(controls), np.asarray(metrics)
+
+
+def fit_to_teacher(spec: RunSpec, controller, description: RigDescription, runs_dir: Path, directory: Path) -> dict:
+    """The supervised bound's training: the AI ``controller``'s network fitted to its teacher's recording.
+
+    The teacher's frames of its iterating phase (before its ``switch_s``) are the data; the fitted
+    network is saved as ``network.pt`` in the run's directory. Returns the fit's report
+    (controller.ai.supervised.supervised_fit) with the teacher's name.
+    """
+    from controller.ai.supervised import supervised_fit
+
+    teacher_dir = Path(runs_dir) / spec.teacher
+    summary = json.loads((teacher_dir / SUMMARY).read_text())
+    images, commands, metrics = teacher_frames(teacher_dir / RECORDING, summary.get("switch_s"))
+    controller.reset(description)
+    controls = np.stack([controller.space.from_rig(u) for u in commands])
+    report = supervised_fit(controller, images, controls, metrics, seed=spec.seed,
+                            tilt_map=controller.space.tilt_map(description), **spec.fit)
+    controller.save(directory / NETWORK)
+    return {"teacher": spec.teacher, "teacher_mean_metric": summary["mean_metric"], **report}
 
 
 def plant_settings(spec: RunSpec, device: str, threads: int | None) -> dict:
@@ -161,7 +213,7 @@ def run_spec(
     if done is not None:
         return RunResult(spec, done, directory, skipped=True)
     directory.mkdir(parents=True, exist_ok=True)
-    for stale in (SUMMARY, TRACE, RECORDING):
+    for stale in (SUMMARY, TRACE, RECORDING, DIAGNOSTICS, NETWORK):
         (directory / stale).unlink(missing_ok=True)
     import torch
 
@@ -174,6 +226,7 @@ def run_spec(
     description = rig.describe()
     settings = resolve_settings(spec, description, device)
     inner = build_controller(spec.controller, description, settings, seed=spec.seed)
+    fitted = fit_to_teacher(spec, inner, description, runs_dir, directory) if spec.teacher else None
     off_after = spec.train_exchanges if spec.controller == "spgd" and spec.train_steps is not None else None
     controller = ExperimentController(inner, off_after)
     run_config = {"spec": spec.to_json(), "controller_settings": settings, "device": device, "threads": threads}
@@ -223,6 +276,9 @@ def run_spec(
     trace.save(directory / TRACE)
     phases = phase_windows(trace, step_s)
     status = {k: float(v) for k, v in controller.status().items()}
+    report = getattr(inner, "diagnostics_report", lambda: None)()
+    if report is not None:
+        write_json(directory / DIAGNOSTICS, report)
     if hasattr(inner, "parameter_count"):
         status["parameters"] = float(inner.parameter_count())
     summary = {
@@ -251,5 +307,11 @@ def run_spec(
                       "frames_every": spec.record_every},
         "files": {"recording": RECORDING, "trace": TRACE},
     }
+    if report is not None:
+        summary["diagnostics"] = report["summary"]
+        summary["files"]["diagnostics"] = DIAGNOSTICS
+    if fitted is not None:
+        summary["supervised"] = fitted
+        summary["files"]["network"] = NETWORK
     write_json(directory / SUMMARY, summary)
     return RunResult(spec, summary, directory)

@@ -46,6 +46,11 @@ class RunSpec:
     """Controller settings (controller.registry.build_controller overrides)."""
     group: str = ""
     """Condition key shared by the runs compared with each other (the sweep's Cn2/wind point)."""
+    teacher: str | None = None
+    """Name of a run of the same experiment whose recording trains this run's network by supervised backprop
+    before it runs in inference (the supervised bound, controller.ai.supervised); it runs after its teacher."""
+    fit: dict = field(default_factory=dict)
+    """Settings of the supervised fit (controller.ai.supervised.supervised_fit keywords) for a run with a teacher."""
     record_every: int = 1
     """Record every frame (1) or every n-th (by sequence number; the first and each phase's first too): the
     paper preset's 256 x 256 frames are 256 KiB each, 20 GB for figure 8 alone. Commands are always all recorded."""
@@ -55,6 +60,8 @@ class RunSpec:
             raise ExperimentError(f"run {self.name}: steps must be >= 1, got {self.steps}")
         if self.train_steps is not None and not 0 <= self.train_steps <= self.steps:
             raise ExperimentError(f"run {self.name}: train_steps {self.train_steps} outside 0..{self.steps}")
+        if self.teacher is not None and not self.controller.startswith("ai"):
+            raise ExperimentError(f"run {self.name}: only an AI controller can be fitted to a teacher")
         if self.record_every < 1:
             raise ExperimentError(f"run {self.name}: record_every must be >= 1, got {self.record_every}")
 
@@ -69,10 +76,17 @@ class RunSpec:
         return self.controller in TWO_STEP_CONTROLLERS
 
     @property
+    def probes_after_training(self) -> bool:
+        """The combined SPGD + AI keeps SPGD (and its probes) on w after training (section 2.4's listing)."""
+        return self.controller == "ai-spgd" and self.settings.get("ai_spgd_inference", "spgd") == "spgd"
+
+    @property
     def exchanges(self) -> int:
         """Command/frame exchanges of the whole run (what ``run_inprocess`` iterates)."""
         if not self.two_step:
             return self.steps
+        if self.probes_after_training:
+            return 2 * self.steps
         return 2 * self.iterating_steps + (self.steps - self.iterating_steps)
 
     @property

@@ -47,22 +47,27 @@ def run_all(
             results[spec.name] = RunResult(spec, done, runs_dir / spec.name, skipped=True)
         else:
             pending.append(spec)
+    # Runs fitted to a teacher's recording (the supervised bound) go after every other run.
+    for stage in ([s for s in pending if s.teacher is None], [s for s in pending if s.teacher is not None]):
+        _run_stage(stage, runs_dir, results, workers, device, threads, progress)
+    return {spec.name: results[spec.name] for spec in specs}
+
+
+def _run_stage(pending: list[RunSpec], runs_dir: Path, results: dict, workers: int, device: str,
+               threads: int | None, progress: bool) -> None:
     if workers <= 1 or len(pending) <= 1:
         for spec in pending:
             results[spec.name] = run_spec(spec, runs_dir, device=device, threads=threads, progress=progress)
-    else:
-        # spawn: a clean interpreter per worker (torch and FFTW threads do not survive fork well).
-        context = multiprocessing.get_context("spawn")
-        count = min(workers, len(pending))
-        with context.Manager() as manager:
-            slots = manager.Queue()
-            for i in range(count):
-                slots.put(i)  # each worker's progress bar gets its own terminal line
-            with ProcessPoolExecutor(count, mp_context=context, initializer=_init_worker,
-                                     initargs=(slots,)) as pool:
-                futures = [pool.submit(_run_in_worker, s, runs_dir, device, threads or 1, progress)
-                           for s in pending]
-                for future in as_completed(futures):
-                    result = future.result()
-                    results[result.spec.name] = result
-    return {spec.name: results[spec.name] for spec in specs}
+        return
+    # spawn: a clean interpreter per worker (torch and FFTW threads do not survive fork well).
+    context = multiprocessing.get_context("spawn")
+    count = min(workers, len(pending))
+    with context.Manager() as manager:
+        slots = manager.Queue()
+        for i in range(count):
+            slots.put(i)  # each worker's progress bar gets its own terminal line
+        with ProcessPoolExecutor(count, mp_context=context, initializer=_init_worker, initargs=(slots,)) as pool:
+            futures = [pool.submit(_run_in_worker, s, runs_dir, device, threads or 1, progress) for s in pending]
+            for future in as_completed(futures):
+                result = future.result()
+                results[result.spec.name] = result
