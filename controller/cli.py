@@ -250,8 +250,9 @@ def format_summary(s: dict) -> str:
     for phase in ("train", "inference"):
         d = diag.get(phase)
         if d:
+            unit = "rad RMS/px" if s.get("scenario") == "beam" else "units/px"
             lines.append(
-                f"  AI {phase:9}  image sensitivity {_fmt(d['image_sensitivity'], 4)} rad/px (tilt gain "
+                f"  AI {phase:9}  image sensitivity {_fmt(d['image_sensitivity'], 4)} {unit} (tilt gain "
                 f"{_fmt(d['tilt_gain_ratio'], 2)} x {_fmt(diag.get('reference_tilt_gain'), 3)}), image share "
                 f"{_fmt(d['image_share'], 2)}, dead features {_fmt(d['dead_features'], 1)} of {d['features']}"
                 + (f", bias share {_fmt(d['bias_share'], 2)}" if "bias_share" in d else ""))

@@ -36,11 +36,17 @@ def test_ai_train_then_inference_on_tracking(tmp_path) -> None:
 
 
 def test_ai_on_the_beam_plant(tmp_path) -> None:
+    """Over Zenoh, with the diagnostics in the summary: the image-conditioned network's output responds to the
+    image from the first frames, and its features are alive."""
     s = launch(RunSpec(scenario="beam", preset="fast", controller="ai", iterations=300, seed=2, record=False,
-                       controller_settings=["train_iterations=200", "space=\"zernike\""], timeout_s=600),
+                       controller_settings=["train_iterations=200", "space=\"zernike\"", "diagnostics_every=10"],
+                       timeout_s=600),
                workdir=str(tmp_path))
     assert [p["name"] for p in s["phases"]] == ["train", "inference"]
     assert s["phases"][0]["iterations"] == 200 and s["updates"] > 0
+    d = s["diagnostics"]
+    assert d["reference_tilt_gain"] > 0 and d["train"]["samples"] + d["inference"]["samples"] >= 20
+    assert d["train"]["image_sensitivity"] > 1e-3 and d["train"]["dead_features"] < 0.02 * d["train"]["features"]
 
 
 def test_runtime_control_of_a_running_controller(tmp_path, free_ports) -> None:

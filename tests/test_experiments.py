@@ -123,6 +123,8 @@ def test_resume_skips_finished_runs_and_redoes_unfinished(out: Path) -> None:
         (["fig7"], "unknown experiment 'fig7'"),
         (["fig8", "--preset", "huge"], "unknown preset 'huge'"),
         (["fig8", "--seed", "-1", "--preset", "tiny"], "seed must be >= 0"),
+        (["fig8", "--seeds", "0", "--preset", "tiny"], "seeds must be >= 1"),
+        (["fig8", "--train-factor", "0.5", "--preset", "tiny"], "train factor must be >= 1"),
     ],
 )
 def test_bad_input_is_one_line(tmp_path: Path, args: list[str], message: str) -> None:
@@ -149,3 +151,22 @@ def test_spec_counts_exchanges() -> None:
     assert none.exchanges == 10
     with pytest.raises(ExperimentError):
         RunSpec(experiment="x", name="b", label="b", scenario="beam", controller="ai", seed=0, steps=5, train_steps=6)
+
+
+def test_run_lists_per_conditioning_seeds_and_train_factor() -> None:
+    image = runs("fig9", "tiny", 1, seeds=2)
+    names = [s.name for s in image]
+    assert len(names) == len(set(names)) == 10 and {s.seed for s in image} == {1, 2}
+    bound = next(s for s in image if s.name == "bound-s2")
+    assert bound.teacher == "spgd-s2" and bound.train_steps == 0 and bound.seed == 2
+    assert next(s for s in image if s.name == "spgd-s1").settings["offset"] == "focus"
+    literal = runs("fig9", "tiny", 1, conditioning="paper-literal")
+    assert [s.name for s in literal] == ["none-s1", "ai-soft-zernike-s1"]
+    assert literal[1].settings["conditioning"] == "paper-literal"
+    assert all(s.teacher is None for s in literal)
+    # Twice the training, the same inference window, every run as long as the AI's.
+    base, longer = runs("fig9", "tiny", 1), runs("fig9", "tiny", 1, train_factor=2.0)
+    for a, b in zip(base, longer, strict=True):
+        assert b.steps - (b.train_steps or 0) == a.steps - (a.train_steps or 0) or b.train_steps in (None, 0)
+        assert b.steps == a.steps + 40
+    assert runs("fig6", "tiny", 1, seeds=3) == runs("fig6", "tiny", 1)  # figure 6 has its own seed list

@@ -73,6 +73,8 @@ def format_numbers(summary: dict) -> str:
 @click.option("--conditioning", type=click.Choice(list(CONDITIONINGS)), default="image", show_default=True,
               help="image: the AI conditioning that keeps the image path open, with focus, SPGD and supervised-bound "
               "references; paper-literal: the section 2.2 network as the earlier runs had it")
+@click.option("--train-factor", type=float, default=1.0, show_default=True,
+              help="beyond the paper: lengthen every training window by this factor (inference windows unchanged)")
 @click.option("--out", "out", type=click.Path(file_okay=False), default="experiment_results", show_default=True,
               help="results directory (<out>/<preset>/<experiment>/; <out>/<preset>-paper-literal/... for that "
               "conditioning)")
@@ -82,8 +84,8 @@ def format_numbers(summary: dict) -> str:
               help="time a few exchanges of each kind of run and print the estimated run time instead of running")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="progress bars on stderr")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
-def experiment_command(name, preset, device, seed, seeds, conditioning, out, workers, only_estimate, progress,
-                       as_json):
+def experiment_command(name, preset, device, seed, seeds, conditioning, train_factor, out, workers, only_estimate,
+                       progress, as_json):
     """Run the paper's experiment NAME (fig6, fig8, fig9, fig10, fig11 or all) and write recordings, figures and
     summary.json under --out. Finished runs are kept: rerunning resumes where an interrupted run stopped."""
     try:
@@ -99,8 +101,9 @@ def experiment_command(name, preset, device, seed, seeds, conditioning, out, wor
                 from controller.experiments.experiment import check_device, experiment_directory
 
                 check_device(device)
-                result = estimate(one, preset, seed, device, say=say, seeds=seeds, conditioning=conditioning)
-                write_estimate(experiment_directory(Path(out), one, preset, conditioning), result)
+                result = estimate(one, preset, seed, device, say=say, seeds=seeds, conditioning=conditioning,
+                                  train_factor=train_factor)
+                write_estimate(experiment_directory(Path(out), one, preset, conditioning, train_factor), result)
                 click.echo(json.dumps(result, indent=2) if as_json else
                            f"{one} ({preset}): {result['runs']} runs, {result['exchanges']} exchanges, estimated "
                            f"{result['total_s']:.0f} s = {result['total_h']:.2f} h = {result['total_days']:.2f} days "
@@ -109,7 +112,8 @@ def experiment_command(name, preset, device, seed, seeds, conditioning, out, wor
             from controller.experiments.experiment import run_experiment
 
             summary = run_experiment(one, preset=preset, seed=seed, seeds=seeds, conditioning=conditioning,
-                                     out=Path(out), device=device, workers=workers, progress=progress, say=say)
+                                     train_factor=train_factor, out=Path(out), device=device, workers=workers,
+                                     progress=progress, say=say)
             click.echo(json.dumps(summary, indent=2) if as_json else format_numbers(summary))
     except _user_errors() as exc:
         raise click.ClickException(str(exc)) from None

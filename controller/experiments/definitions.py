@@ -14,7 +14,7 @@ Settings the paper leaves open are named here (docs/results.md lists them with t
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from controller.experiments.spec import ExperimentError, RunSpec
 
@@ -273,8 +273,14 @@ def experiment(name: str) -> Experiment:
     return EXPERIMENTS[name]
 
 
-def runs(name: str, preset: str, seed: int, seeds: int = 1, conditioning: str = "image") -> list[RunSpec]:
-    """The runs of experiment ``name`` on ``preset`` for seeds ``seed .. seed + seeds - 1``."""
+def runs(name: str, preset: str, seed: int, seeds: int = 1, conditioning: str = "image",
+         train_factor: float = 1.0) -> list[RunSpec]:
+    """The runs of experiment ``name`` on ``preset`` for seeds ``seed .. seed + seeds - 1``.
+
+    ``train_factor`` (beyond the paper) lengthens the training window (AI training, SPGD iterating) by
+    that factor and every run by the same number of steps, so the inference window keeps its length:
+    node perturbation needs roughly K times the samples of true gradient descent.
+    """
     if preset not in PRESETS:
         raise ExperimentError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     if seed < 0:
@@ -283,6 +289,15 @@ def runs(name: str, preset: str, seed: int, seeds: int = 1, conditioning: str = 
         raise ExperimentError(f"seeds must be >= 1, got {seeds}")
     if conditioning not in CONDITIONINGS:
         raise ExperimentError(f"unknown conditioning {conditioning!r}; choose one of {', '.join(CONDITIONINGS)}")
+    if not train_factor >= 1.0:
+        raise ExperimentError(f"train factor must be >= 1, got {train_factor}")
     definition = experiment(name)
     count = seeds if definition.multi_seed else 1
-    return [spec for s in range(seed, seed + count) for spec in definition.build(preset, s, conditioning)]
+    specs = [spec for s in range(seed, seed + count) for spec in definition.build(preset, s, conditioning)]
+    if train_factor == 1.0:
+        return specs
+    train = max(spec.train_steps or 0 for spec in specs)
+    extra = round(train * (train_factor - 1.0))
+    return [replace(spec, steps=spec.steps + extra,
+                    train_steps=round(spec.train_steps * train_factor) if spec.train_steps else spec.train_steps)
+            for spec in specs]

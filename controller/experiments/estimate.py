@@ -58,14 +58,14 @@ def _time_mode(spec: RunSpec, device: str, training: bool) -> tuple[float, float
 
 
 def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=None, seeds: int = 1,
-             conditioning: str = "image") -> dict:
+             conditioning: str = "image", train_factor: float = 1.0) -> dict:
     """Estimated wall time of experiment ``name`` on ``preset`` run one run after another on this machine.
 
     The supervised bound's fit (controller.ai.supervised; about a minute per 10^4 frames on fast) is
     not included: only its inference exchanges are.
     """
     say = say or (lambda _m: None)
-    specs = runs(name, preset, seed, seeds, conditioning)
+    specs = runs(name, preset, seed, seeds, conditioning, train_factor)
     costs: dict[str, dict] = {}
     for spec in specs:
         key = _cost_key(spec)

@@ -36,9 +36,14 @@ def check_device(device: str) -> None:
         raise ExperimentError("--device cuda: no CUDA device is available (torch.cuda.is_available() is False)")
 
 
-def experiment_directory(out: Path, name: str, preset: str, conditioning: str = "image") -> Path:
-    """``<out>/<preset>/<experiment>``; ``<out>/<preset>-paper-literal/<experiment>`` for that conditioning."""
-    return Path(out) / (preset if conditioning == "image" else f"{preset}-{conditioning}") / name
+def experiment_directory(out: Path, name: str, preset: str, conditioning: str = "image",
+                         train_factor: float = 1.0) -> Path:
+    """``<out>/<preset>/<experiment>``; ``<preset>-paper-literal`` for that conditioning, ``<preset>-train<F>x``
+    for a longer training."""
+    folder = preset if conditioning == "image" else f"{preset}-{conditioning}"
+    if train_factor != 1.0:
+        folder += f"-train{train_factor:g}x"
+    return Path(out) / folder / name
 
 
 def run_experiment(
@@ -48,6 +53,7 @@ def run_experiment(
     seed: int = 1,
     seeds: int = 1,
     conditioning: str = "image",
+    train_factor: float = 1.0,
     out: Path = Path("experiment_results"),
     device: str = "cpu",
     workers: int | None = None,
@@ -58,8 +64,8 @@ def run_experiment(
     say = say or (lambda _m: None)
     check_device(device)
     definition = experiment(name)
-    specs = runs(name, preset, seed, seeds, conditioning)
-    directory = experiment_directory(out, name, preset, conditioning)
+    specs = runs(name, preset, seed, seeds, conditioning, train_factor)
+    directory = experiment_directory(out, name, preset, conditioning, train_factor)
     directory.mkdir(parents=True, exist_ok=True)
     workers = definition.default_workers if workers is None else workers
     if workers < 1:
@@ -79,6 +85,7 @@ def run_experiment(
         "seed": seed,
         "seeds": sorted({s.seed for s in specs}),
         "conditioning": conditioning,
+        "train_factor": train_factor,
         "device": device,
         "workers": workers,
         "paper": definition.paper,
