@@ -92,8 +92,11 @@ def test_vacuum_optimum_gives_unit_metric(vacuum_rig):
     j, image = vacuum_rig.measure(u, 0.0)
     assert j == pytest.approx(1.0, abs=1e-3)
     assert image.dtype == np.float32 and image.shape == (40, 40)
-    # Both starts (flat phase, lens) reach the same optimum.
-    assert max(vacuum_rig.vacuum_starts) == pytest.approx(vacuum_rig.j_vac)
+    # Both starts (flat phase, lens) reach the same optimum: the *worst* of them within 1e-3 of J_vac (the
+    # best is J_vac by construction), and the optimum is no worse than the lens control it started from.
+    assert min(vacuum_rig.vacuum_starts) == pytest.approx(vacuum_rig.j_vac, rel=1e-3)
+    lens_metric, _ = vacuum_rig.measure(vacuum_rig.fiber.focus_control(1.064e-6, 5000.0), 0.0)
+    assert lens_metric <= 1.0 + 1e-9
     rng = np.random.default_rng(4)
     scale = np.r_[np.full(19, 0.05), np.full(38, 1.0)]
     for _ in range(5):

@@ -15,6 +15,7 @@ shape; a new controller object starts from the seed's initial weights.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -171,8 +172,12 @@ class AIController(Controller):
         if self._loaded is not None:
             saved_spec, state = self._loaded
             wanted = _spec_dict(spec.__dict__)
-            if _spec_dict(saved_spec) != wanted:
-                raise ValueError(f"the saved network was built for {_spec_dict(saved_spec)}, this rig needs {wanted}")
+            # Files saved before a topology field existed hold its default (the behaviour they were built with).
+            defaults = {f.name: f.default for f in dataclasses.fields(TopologySpec)
+                        if f.default is not dataclasses.MISSING}
+            saved = _spec_dict({**defaults, **saved_spec})
+            if saved != wanted:
+                raise ValueError(f"the saved network was built for {saved}, this rig needs {wanted}")
             learner.network.load_state_dict(state)
             self._loaded = None
         return learner
