@@ -54,6 +54,19 @@ def _spgd(description: RigDescription, overrides: dict, seed: int) -> Controller
         raise ControllerConfigError(f"spgd setting space: {exc}") from None
 
 
+def _centroid(description: RigDescription, overrides: dict, seed: int) -> Controller:
+    """The classical focus + centroid-tilt reference (controller.centroid): needs a fiber-array geometry."""
+    from controller.centroid import CentroidConfig, CentroidTracker
+    from controller.zernike import GeometryError, focus_command
+
+    config = validate(CentroidConfig, dict(overrides), "centroid")
+    try:
+        focus_command(description)
+    except GeometryError as exc:
+        raise ControllerConfigError(f"controller centroid: {exc}") from None
+    return CentroidTracker(config)
+
+
 def _ai(name: str) -> Callable[[RigDescription, dict, int], Controller]:
     def build(description: RigDescription, overrides: dict, seed: int) -> Controller:
         # Imported on use: torch stays out of the start-up of every other command.
@@ -67,6 +80,7 @@ def _ai(name: str) -> Callable[[RigDescription, dict, int], Controller]:
 CONTROLLERS: dict[str, Callable[[RigDescription, dict, int], Controller]] = {
     "none": _none,
     "spgd": _spgd,
+    "centroid": _centroid,
     "ai": _ai("ai"),
     "ai-onestep": _ai("ai-onestep"),
     "ai-spgd": _ai("ai-spgd"),

@@ -156,7 +156,7 @@ def test_spec_counts_exchanges() -> None:
 def test_run_lists_per_conditioning_seeds_and_train_factor() -> None:
     image = runs("fig9", "tiny", 1, seeds=2)
     names = [s.name for s in image]
-    assert len(names) == len(set(names)) == 10 and {s.seed for s in image} == {1, 2}
+    assert len(names) == len(set(names)) == 12 and {s.seed for s in image} == {1, 2}
     bound = next(s for s in image if s.name == "bound-s2")
     assert bound.teacher == "spgd-s2" and bound.train_steps == 0 and bound.seed == 2
     assert next(s for s in image if s.name == "spgd-s1").settings["offset"] == "focus"

@@ -160,6 +160,7 @@ def _zernike_pair(results: Results) -> dict:
         "none_all": _mean(none_trace.metric),
         **_windows(results, "focus-", windows),
         **_windows(results, "spgd-", windows),
+        **_windows(results, "centroid-", windows),
         **_bound(results, windows),
         "ai_final": float(ai_trace.metric[-1]),
         "none_final": float(none_trace.metric[-1]),
@@ -188,6 +189,7 @@ def fig10(results: Results) -> dict:
         "spgd_on": phase_mean(spgd_trace, "iterate"), "spgd_off": phase_mean(spgd_trace, "hold"),
         "none_on": window_mean(none_trace, on), "none_off": window_mean(none_trace, off),
         **_windows(results, "focus-", windows),
+        **_windows(results, "centroid-", windows),
         **_bound(results, windows),
         "switch_s": spgd.summary["switch_s"],
     }

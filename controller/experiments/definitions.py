@@ -86,6 +86,9 @@ SPGD_FROM_FOCUS = dict(offset="focus")
 """SPGD starts where the AI starts (the geometric focus), so the two compare on the same footing."""
 SPGD_ZERNIKE = dict(SPGD_FROM_FOCUS, space="zernike", zernike_order=4)
 """Figures 8, 9: SPGD in the AI's Zernike space (controller.spgd.ZERNIKE_DEFAULTS), the bound's teacher."""
+CENTROID = dict(gain=0.2)
+"""The classical reference's integrator gain (controller.centroid): 0.05-0.2 gave the same J on figure 8's
+turbulence (seed 101: 0.72); 0.2 corrects a displacement in ~5 steps (0.25 ms)."""
 BOUND_FIT = {"tiny": dict(horizon=2, epochs=1, sequence=2, batch=2),
              "fast": dict(horizon=50, epochs=3, sequence=8, batch=16),
              "paper": dict(horizon=50, epochs=3, sequence=8, batch=16)}
@@ -146,9 +149,10 @@ def _fig6(preset: str, seed: int, conditioning: str) -> list[RunSpec]:
 
 
 def _references(common: dict, seed: int, suffix: str, train: int, total: int, spgd: dict, ai: dict,
-                fit: dict, image: bool) -> list[RunSpec]:
+                fit: dict, image: bool, centroid: bool = True) -> list[RunSpec]:
     """No compensation, and with the image conditioning the focus held, SPGD (iterating for ``train`` steps,
-    then held) and the supervised bound (the AI network fitted to that SPGD run, then inference only)."""
+    then held), the supervised bound (the AI network fitted to that SPGD run, then inference only) and
+    (``centroid``) the classical focus + centroid-tilt law (controller.centroid)."""
     runs = [RunSpec(name=f"none-{suffix}", label="no compensation", controller="none", steps=total, **common)]
     if not image:
         return runs
@@ -160,6 +164,9 @@ def _references(common: dict, seed: int, suffix: str, train: int, total: int, sp
         RunSpec(name=f"bound-{suffix}", label="supervised bound", controller="ai", steps=total, train_steps=0,
                 settings=ai, teacher=f"spgd-{suffix}", fit=fit, **common),
     ]
+    if centroid:
+        runs.append(RunSpec(name=f"centroid-{suffix}", label="focus + centroid tilt (classical)",
+                            controller="centroid", steps=total, settings=CENTROID, **common))
     return runs
 
 
@@ -228,7 +235,8 @@ def _fig11(preset: str, seed: int, conditioning: str) -> list[RunSpec]:
                           plant=dict(screens="infinite", wind_speed_m_s=wind, cn2=cn2),
                           record_every=RECORD_SWEEP[preset])
             suffix = f"{group}-s{seed}"
-            runs += _references(common, seed, suffix, train, total, SPGD_FROM_FOCUS, ai, BOUND_FIT[preset], image)
+            runs += _references(common, seed, suffix, train, total, SPGD_FROM_FOCUS, ai, BOUND_FIT[preset], image,
+                                centroid=False)
             if not image:
                 runs.append(RunSpec(name=f"spgd-{suffix}", label="SPGD", controller="spgd", steps=train, **common))
             runs.append(RunSpec(name=f"ai-{suffix}", label="AI soft", controller="ai", steps=total,

@@ -24,7 +24,7 @@ from controller.experiments.trace import Trace
 
 DPI = 110
 COLORS = {"none": "0.55", "focus": "0.3", "spgd": "tab:blue", "ai": "tab:red", "ai_inference": "tab:orange",
-          "bound": "tab:purple", "ai_spgd": "tab:green"}
+          "bound": "tab:purple", "ai_spgd": "tab:green", "centroid": "tab:brown"}
 
 
 def _pyplot():
@@ -53,6 +53,7 @@ def _maybe(results: Results, prefix: str) -> RunResult | None:
 def _references(ax, results: Results, scale: float) -> None:
     """The focus held, SPGD and the supervised bound of the first seed, where the experiment has them."""
     for prefix, label, color in (("focus-", "focus held", COLORS["focus"]), ("spgd-", "SPGD", COLORS["spgd"]),
+                                 ("centroid-", "focus + centroid tilt", COLORS["centroid"]),
                                  ("bound-", "supervised bound (inference)", COLORS["bound"])):
         run = _maybe(results, prefix)
         if run is not None:
