@@ -12,6 +12,7 @@ from plant.beam import PRESETS, BeamConfig, BeamRig, make_beam_rig, preset_confi
 from plant.propagation import SamplingError
 from plant.pva import cached_vacuum_optimum
 from plant.rig import Measurement, RigState
+from plant.turbulence import ExtrudedScreen, FrozenFlowScreen, Wind
 from protocol.messages import CommandKind, TimingMode
 
 # A small grid that keeps the paper's geometry: 128 x 128 over 0.64 m (delta = 5 mm, PVA 40 x 40).
@@ -156,13 +157,41 @@ def test_screen_position_is_a_pure_function_of_time(screens):
     assert stepped.measure(u, 0.02)[0] != j1
 
 
-def test_wind_moves_frames_continuously(rig):
-    """Sub-pixel wind shifts are continuous: 1/10 step apart frames are closer than frames 1 ms apart."""
-    u = rig.vacuum_control
-    j0, i0 = rig.measure(u, 0.01)
-    j1, i1 = rig.measure(u, 0.01 + 5e-6)
-    j2, i2 = rig.measure(u, 0.011)
-    assert np.abs(i1 - i0).max() < np.abs(i2 - i0).max()
+@pytest.mark.parametrize("screens", ["periodic", "infinite"])
+def test_wind_moves_frames_continuously_across_a_pixel(screens):
+    """Frames are continuous where the wind offset crosses an integer pixel (the window moves by one cell and
+    the sub-pixel Fourier shift wraps from ~1 to 0): a sign error in either part jumps by ~2 px there."""
+    rig = _tiny(screens=screens, seed=3)
+    u, delta = rig.vacuum_control, rig.delta
+    t_px = delta / 5.0  # one pixel of offset at the default 5 m/s
+    t = 10 * t_px
+    eps = 1e-3 * t_px
+    _, before = rig.measure(u, t - eps)
+    _, after = rig.measure(u, t + eps)
+    _, near = rig.measure(u, t - 0.1 * t_px)
+    _, far = rig.measure(u, t + 0.1 * t_px)
+    across, tenth = np.abs(after - before).max(), np.abs(far - near).max()
+    assert tenth > 0 and across < 0.05 * tenth, (across, tenth)
+
+
+@pytest.mark.parametrize("direction,axis", [(0.0, 1), (90.0, 0), (180.0, 1), (270.0, 0)])
+def test_wind_moves_the_screen_downwind(direction, axis):
+    """Frozen flow phi(x, t) = phi_screen(x - v t): after 3 pixels of wind the lab window is the first one
+    moved 3 cells downwind (+x for 0 deg, +y for 90 deg), for the periodic and the infinite screen."""
+    n, delta = 32, 0.005
+    wind = Wind(5.0, direction)
+    sign = 1 if direction in (0.0, 90.0) else -1
+    t = (3 + sign * 1e-6) * delta / 5.0  # an offset of 3 px and a fraction of 1e-6 px (floor of -2.999999 is -3)
+    screens = (FrozenFlowScreen((64, 64), n, delta, 0.05, wind, rng=1),
+               ExtrudedScreen(n, delta, 0.05, wind, 10.0, rng=1))
+    for screen in screens:
+        w0 = np.array(screen.window(0.0)[0])
+        w1, frac = screen.window(t)
+        moved = np.roll(np.array(w1), -3 * sign, axis=axis)
+        keep = [slice(None), slice(None)]
+        keep[axis] = slice(0, n - 3) if sign > 0 else slice(3, n)
+        assert np.array_equal(moved[tuple(keep)], w0[tuple(keep)]), type(screen).__name__
+        assert max(frac) < 1e-5 and not np.array_equal(np.array(w1), w0)
 
 
 def test_backends_agree(rig):

@@ -69,4 +69,5 @@ def test_freerun_loop_closes(tmp_path, free_ports) -> None:
     assert summary["iterations"] == 400
     # In free run the plant keeps publishing: frames held without a fresh command are flagged HELD.
     assert len(frames) >= 400
-    assert summary["mean_metric"] > 0.42
+    # No control keeps J = exp(-1/1.16) = 0.422 on the unit circle: the loop must have closed by the second half.
+    assert summary["mean_metric_second_half"] > 0.7, summary["mean_metric_second_half"]
