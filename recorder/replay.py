@@ -67,7 +67,8 @@ def republish(
     wait_timeout_s: float = 30.0,
     node_name: str = "replay",
 ) -> dict:
-    """Publish the recording's messages with their relative timing; returns counts per topic.
+    """Publish the recording's messages with their relative timing; returns counts per topic, and for the last
+    pass the wall time from its first message to its last (``elapsed_s``) and the recorded span (``recorded_s``).
 
     The replay is a node of the target rig (liveliness ``alive/replay``); with
     ``wait_for`` it starts only when those nodes are alive, so they miss nothing.
@@ -86,6 +87,7 @@ def republish(
     publishers: dict[str, object] = {}
     counts: dict[str, int] = {}
     passes = 0
+    elapsed_s = recorded_s = 0.0
     try:
         while True:
             scan = RecordingScan(path)
@@ -98,6 +100,7 @@ def republish(
                     continue
                 if first_log is None:
                     first_log = msg.log_time
+                last_log = msg.log_time
                 if speed is not None:
                     due = t0 + (msg.log_time - first_log) / 1e9 / speed
                     delay = due - time.perf_counter()
@@ -114,13 +117,16 @@ def republish(
             passes += 1
             if first_log is None:
                 raise RecordingError(f"{path}: no messages to replay ({scan.stop_reason or 'empty recording'})")
+            # The last pass's own clock: what --speed did, measured where it is applied.
+            elapsed_s, recorded_s = time.perf_counter() - t0, (last_log - first_log) / 1e9
             if not loop:
                 break
     finally:
         for pub in publishers.values():
             pub.undeclare()
         node.close()
-    return {"published": counts, "passes": passes, "complete": scan.complete, "stop_reason": scan.stop_reason}
+    return {"published": counts, "passes": passes, "complete": scan.complete, "stop_reason": scan.stop_reason,
+            "elapsed_s": elapsed_s, "recorded_s": recorded_s}
 
 
 def reevaluate(path: str | Path, controller: str, *, seed: int | None = None, overrides: dict | None = None) -> dict:

@@ -104,19 +104,23 @@ def test_replay_is_byte_identical(recorded_run, tmp_path, free_ports) -> None:
     assert tap.commands == recorded["command"]
 
 
-def test_replay_with_timing(recorded_run, tmp_path, free_ports) -> None:
-    """--speed 4 replays the 600-iteration run in about a quarter of its recorded duration."""
+def test_replay_with_timing(recorded_run, free_ports) -> None:
+    """--speed 4 replays the 600-iteration run in about a quarter of its recorded duration: more than 0.9 of a
+    quarter (pacing applied) and less than half (not played at speed 1), timed inside the replayer."""
     path, _ = recorded_run
     scan = RecordingScan(path)
-    times = [m.log_time for m in scan.messages(["*/frame"])]
+    # The 34-byte commands, not the 256 KiB frames: publishing them costs milliseconds, so the pacing (or its
+    # absence) is what the elapsed time shows, even on a loaded machine.
+    times = [m.log_time for m in scan.messages(["*/command"])]
     recorded_s = (times[-1] - times[0]) / 1e9
-    t0 = time.perf_counter()
-    out = subprocess.run(POWERBEAM + ["replay", str(path), "--speed", "4", "--topic", "*/frame", "--listen",
+    assert recorded_s > 0.2
+    out = subprocess.run(POWERBEAM + ["replay", str(path), "--speed", "4", "--topic", "*/command", "--listen",
                                       f"tcp/127.0.0.1:{free_ports(1)[0]}", "--json"], capture_output=True, text=True)
-    elapsed = time.perf_counter() - t0
     assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout)["published"] == {"powerbeam/sim/frame": 600}
-    assert elapsed >= recorded_s / 4 * 0.9
+    result = json.loads(out.stdout)
+    assert result["published"] == {"powerbeam/sim/command": 600}
+    assert result["recorded_s"] == pytest.approx(recorded_s, rel=1e-9)
+    assert recorded_s / 4 * 0.9 <= result["elapsed_s"] < recorded_s / 2, (result["elapsed_s"], recorded_s)
 
 
 def test_report_figures_and_summary(recorded_run, tmp_path) -> None:
