@@ -95,3 +95,38 @@ def descendants() -> list[psutil.Process]:
             continue
         out.append(child)
     return out
+
+
+def recorded_phase_means(path: str | Path) -> dict[str, float]:
+    """Mean metric per phase, from a recording's frames alone: frames answering MEASURE probes excluded, each
+    frame in the phase whose switch (``/phase`` with its ``frame_seq``) it follows. Independent of the summary
+    code: it reads the MCAP the way a user's own script would."""
+    import json
+
+    import numpy as np
+
+    from protocol.codec import decode_frame, decode_rig_description
+    from protocol.messages import FrameFlag
+    from recorder.reading import RecordingScan
+
+    channels, frames, switches = None, [], []
+    for msg in RecordingScan(path).messages():
+        leaf = msg.topic.rsplit("/", 1)[-1]
+        if leaf == "info":
+            channels = decode_rig_description(msg.data).num_channels
+        elif leaf == "frame":
+            frame = decode_frame(msg.data, channels=channels)
+            if not frame.flags & FrameFlag.PROBE:
+                frames.append((frame.seq, frame.metric))
+        elif leaf == "phase":
+            p = json.loads(msg.data)
+            switches.append((p["frame_seq"], p["phase"]))
+    switches.sort()
+    values: dict[str, list[float]] = {}
+    for seq, metric in frames:
+        phase = "run"
+        for start, name in switches:
+            if seq >= start:
+                phase = name
+        values.setdefault(phase, []).append(metric)
+    return {name: float(np.mean(v, dtype=np.float64)) for name, v in values.items()}

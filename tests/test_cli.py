@@ -12,7 +12,7 @@ import psutil
 import pytest
 
 from controller.launcher import LaunchError, RunSpec, launch
-from tests.helpers import descendants
+from tests.helpers import descendants, recorded_phase_means
 
 POWERBEAM = [sys.executable, "-m", "controller.cli"]
 
@@ -27,8 +27,9 @@ def test_help(sub: list[str]) -> None:
     assert out.returncode == 0 and "Usage:" in out.stdout
 
 
-def test_run_json_summary() -> None:
-    out = powerbeam("run", "--iterations", "400", "--seed", "2", "--json")
+def test_run_json_summary(tmp_path) -> None:
+    recording = tmp_path / "run.mcap"
+    out = powerbeam("run", "--iterations", "400", "--seed", "2", "--json", "--out", str(recording))
     assert out.returncode == 0, out.stderr
     s = json.loads(out.stdout)
     for key in ("iterations", "mean_metric", "final_metric", "iterations_per_s", "rtt_p50_us", "rtt_p99_us",
@@ -37,7 +38,11 @@ def test_run_json_summary() -> None:
     assert s["iterations"] == 400
     (phase,) = s["phases"]
     assert phase["name"] == "run" and phase["iterations"] == 400
-    assert phase["mean_metric"] == pytest.approx(s["mean_metric"], rel=1e-12)
+    # The summary's mean is the mean of the recorded APPLY frames (SPGD's probe frames excluded), read back here.
+    recorded = recorded_phase_means(recording)
+    assert set(recorded) == {"run"}
+    assert s["mean_metric"] == pytest.approx(recorded["run"], rel=1e-6)
+    assert phase["mean_metric"] == pytest.approx(recorded["run"], rel=1e-6)
     assert s["rtt_p50_us"] > 0 and s["iterations_per_s"] > 0
 
 

@@ -20,6 +20,7 @@ from controller.experiments.cli import experiment_command
 from controller.experiments.trace import Trace
 from protocol.codec import decode_command, decode_frame, decode_rig_description
 from recorder.reading import RecordingScan
+from tests.helpers import recorded_phase_means
 
 
 def invoke(*args: str):
@@ -88,16 +89,21 @@ def test_tiny_experiment_writes_recordings_figures_and_summary(out: Path, name: 
 
 
 def test_numbers_are_the_runs_means(out: Path) -> None:
-    """fig10: SPGD switched off holds its last control; the numbers are phase means of the traces."""
+    """fig10: SPGD switched off holds its last control; the numbers are the phase means of the recorded APPLY
+    frames (read from the MCAP, not from the traces the numbers were computed from)."""
     directory = _ensure(out, "fig10")
     summary = json.loads((directory / "summary.json").read_text())
     spgd = Trace.load(directory / summary["runs"]["spgd-s1"]["directory"] / "trace.npz")
     held = spgd.phase_mask("hold")
     assert held.any() and np.all(spgd.control[held] == spgd.control[held][0])
-    assert summary["numbers"]["spgd_on"] == pytest.approx(float(np.mean(spgd.metric[spgd.phase_mask("iterate")])))
-    ai = Trace.load(directory / summary["runs"]["ai-soft-s1"]["directory"] / "trace.npz")
-    inference = float(np.mean(ai.metric[ai.phase_mask("inference")]))
-    assert summary["numbers"]["ai_soft_inference"] == pytest.approx(inference)
+    numbers = summary["numbers"]
+    spgd_means = recorded_phase_means(directory / summary["runs"]["spgd-s1"]["directory"] / "recording.mcap")
+    assert set(spgd_means) == {"iterate", "hold"}
+    assert numbers["spgd_on"] == pytest.approx(spgd_means["iterate"], rel=1e-6)
+    assert numbers["spgd_off"] == pytest.approx(spgd_means["hold"], rel=1e-6)
+    ai_means = recorded_phase_means(directory / summary["runs"]["ai-soft-s1"]["directory"] / "recording.mcap")
+    assert numbers["ai_soft_train"] == pytest.approx(ai_means["train"], rel=1e-6)
+    assert numbers["ai_soft_inference"] == pytest.approx(ai_means["inference"], rel=1e-6)
 
 
 def test_resume_skips_finished_runs_and_redoes_unfinished(out: Path) -> None:
