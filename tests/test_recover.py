@@ -1,8 +1,11 @@
 """Recovery compared by content (recorder/recover.py): after a cut or corruption at several places, the recovered
 file's messages are byte-equal to a prefix of what was written, and every complete chunk before the damage is
-kept. No Zenoh: the writer is fed directly, so the cut points are known exactly."""
+kept; and the writer's overload policies with a stalled disk. No Zenoh: the writer is fed directly."""
 
 from __future__ import annotations
+
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -80,3 +83,44 @@ def test_a_complete_file_recovers_every_message(recording, tmp_path):
     path, payloads, chunks = recording
     result, recovered = _recovered(path, tmp_path)
     assert result["source_complete"] and recovered == payloads
+
+
+def _stalled_writer(path, **config) -> tuple[RecordingWriter, threading.Event]:
+    """A writer whose disk stalls until the returned event is set (every write waits on it)."""
+    writer = RecordingWriter(path, WriterConfig(preview_hz=0, **config))
+    gate, write = threading.Event(), writer._write
+    writer._write = lambda item: (gate.wait(), write(item))[1]
+    return writer, gate
+
+
+def test_default_overload_blocks_then_drops_after_the_stated_time(tmp_path):
+    """docs/reliability.md: a full queue blocks the receiver (nothing lost while the disk catches up) and drops
+    only after block_timeout_s (5 s by default), counting the drop."""
+    defaults = WriterConfig()
+    assert defaults.overload == "block" and defaults.block_timeout_s == 5.0
+    writer, gate = _stalled_writer(tmp_path / "o.mcap", max_queue_bytes=10_000, block_timeout_s=0.3)
+    m = [bytes([i]) * 4000 for i in range(4)]
+    assert writer.submit(TOPIC, m[0], 1) and writer.submit(TOPIC, m[1], 2)  # 8000 of 10000 queued
+    t0 = time.monotonic()
+    assert not writer.submit(TOPIC, m[2], 3)  # would exceed the bound: blocks for the timeout, then drops
+    assert time.monotonic() - t0 >= 0.3
+    # Blocked, then released by the disk catching up: accepted, not dropped.
+    threading.Timer(0.1, gate.set).start()
+    t0 = time.monotonic()
+    assert writer.submit(TOPIC, m[3], 4)
+    assert time.monotonic() - t0 >= 0.09
+    summary = writer.close()
+    assert writer.counts[TOPIC].messages == 3 and writer.counts[TOPIC].dropped == 1, summary
+    assert [x.data for x in RecordingScan(tmp_path / "o.mcap").messages([TOPIC])] == [m[0], m[1], m[3]]
+
+
+def test_drop_policy_drops_at_once(tmp_path):
+    writer, gate = _stalled_writer(tmp_path / "d.mcap", max_queue_bytes=10_000, overload="drop",
+                                   block_timeout_s=30.0)
+    assert writer.submit(TOPIC, b"a" * 4000, 1) and writer.submit(TOPIC, b"b" * 4000, 2)
+    t0 = time.monotonic()
+    assert not writer.submit(TOPIC, b"c" * 4000, 3)
+    assert time.monotonic() - t0 < 30.0  # not the block timeout
+    gate.set()
+    writer.close()
+    assert writer.counts[TOPIC].dropped == 1 and writer.counts[TOPIC].messages == 2
