@@ -11,9 +11,10 @@ import pytest
 import zenoh
 from click.testing import CliRunner
 
+from plant.core import PlantCore
 from plant.drivers import load_driver
 from plant.service import PlantService, PlantServiceConfig
-from protocol import keys
+from protocol import codec, keys
 from protocol.codec import encode_frame, encode_rig_description, encode_status
 from protocol.conformance import format_results, run_conformance
 from protocol.conformance_cli import conformance_command
@@ -146,3 +147,54 @@ def test_results_are_plain_data() -> None:
     r = run_conformance("nobody", TransportConfig(listen=(), connect=()), timeout_s=0.5)
     assert [x.name for x in r] == ["liveliness", "remaining checks"] and not r[0].passed
     assert dataclasses.asdict(r[0])["passed"] is False
+
+
+def _accept_non_finite(values, name, expected):
+    control = np.fromiter(values, dtype=np.float64, count=len(values))
+    if expected is not None and control.shape[0] != expected:
+        return _control_vector(values, name, expected)
+    return control
+
+
+def _echo_next(self, flags, clock=time.time_ns):
+    frame = _measure(self, flags, clock)
+    return dataclasses.replace(frame, command_seq=frame.command_seq + 1)
+
+
+def _unclamped(self, control):
+    self._last = np.array(control)
+    return np.array(control), 0
+
+
+# One defect each, planted in the real plant service (in this process) in front of the example MOPA driver, which
+# passes every check without them (test above). Each must fail its named check, and only a few others.
+DEFECTS = {
+    "no clamping": ("plant.safety.CommandGuard.admit", _unclamped, "clamping"),
+    "NaN accepted": ("protocol.codec._control_vector", _accept_non_finite, "reject non_finite"),
+    "duplicates re-applied": ("plant.core.PlantCore.classify", lambda self, command: "fresh", "duplicate command"),
+    "wrong sequence echo": ("plant.core.PlantCore.measure", _echo_next, "frame fields"),
+    "no watchdog": (None, None, "watchdog"),
+}
+_control_vector = codec._control_vector
+_measure = PlantCore.measure
+
+
+@pytest.mark.parametrize(("defect", "mode"), [(d, TimingMode.LOCKSTEP) for d in DEFECTS]
+                         + [("no watchdog", TimingMode.FREERUN)])
+def test_a_plant_with_one_defect_fails_that_check(free_port, monkeypatch, defect, mode) -> None:
+    target, replacement, check = DEFECTS[defect]
+    if target is not None:
+        monkeypatch.setattr(target, replacement)
+    rig = load_driver("plant.drivers.example_mopa:ExampleMopaRig", rig_name="mopa", settings={"seed": 3})
+    watchdog = 1e6 if defect == "no watchdog" else None
+    plant = PlantService(rig, PlantServiceConfig(rig="mopa", mode=mode, frame_rate_hz=100.0, watchdog_s=watchdog,
+                                                 transport=TransportConfig(listen=(loopback(free_port),))))
+    thread = threading.Thread(target=plant.run, name="defective-plant", daemon=True)
+    thread.start()
+    try:
+        results = run_conformance("mopa", TransportConfig(connect=(loopback(free_port),)), timeout_s=3.0)
+    finally:
+        plant.request_stop()
+        thread.join(30)
+    failed = {r.name for r in results if not r.passed}
+    assert check in failed, format_results(results)
