@@ -14,5 +14,5 @@ def test_spgd_on_the_beam_plant_over_zenoh(tmp_path) -> None:
     assert none["mean_metric"] < 0.05  # collimated beamlets (u = 0) barely hit the smooth-Strehl window
     # 1000 SPGD updates from the collimated u = 0 reach J 0.535 in the second half here (seed 3; from the
     # geometric focus: 0.76): the loop must focus and steer, not only beat a near-zero baseline.
-    assert spgd["mean_metric_second_half"] > 0.45, spgd["mean_metric_second_half"]
+    assert spgd["mean_metric_second_half"] >= 0.5, spgd["mean_metric_second_half"]
     assert not descendants()
