@@ -60,3 +60,8 @@ class CommandGuard:
         self._last = applied
         self.counters.accepted += 1
         return applied, int(flags)
+
+    def settle(self, applied: np.ndarray) -> None:
+        """The rig now holds ``applied`` without a command (the safe command in the safe state): the next
+        command's slew is limited from there, not from the last command admitted before it."""
+        self._last = np.array(applied, dtype=np.float64)

@@ -270,6 +270,7 @@ class PlantService(Node):
             if self._state in ("safe", "waiting"):
                 applied = safe if (self.config.safe_action == "safe" or not self._got_command) else control
                 frame_flags = (frame_flags & ~FrameFlag.PROBE) | FrameFlag.SAFE_STATE
+                core.guard.settle(applied)
             else:
                 applied = control
             self._publish(core.hold(applied, frame_flags))

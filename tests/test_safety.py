@@ -1,0 +1,148 @@
+"""The plant's safety behaviour in free run (docs/reliability.md), with the example MOPA driver behind the real
+plant service on loopback: SAFE_STATE frames carry the rig's safe command, an invalid command while safe keeps it
+safe, the slew limit holds (also when leaving the safe state), the watchdog reacts within the watchdog time plus
+two frame periods, and ``safe_action = hold`` holds the last control instead."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from plant.drivers import load_driver
+from plant.service import PlantService, PlantServiceConfig
+from protocol import keys
+from protocol.codec import decode_frame, encode_command
+from protocol.messages import Command, FrameFlag, TimingMode
+from protocol.session import COMMAND_QOS, TransportConfig, loopback
+
+RATE_HZ, WATCHDOG_S, SLEW = 200.0, 0.05, 0.1
+DAC = 1e-3  # the driver reports the phase its DAC produced: within ~2e-4 rad of the command
+
+
+def _near(a: np.ndarray, b: np.ndarray) -> bool:
+    return bool(np.allclose(a, b, rtol=0, atol=DAC))
+
+
+class FreeRunPlant:
+    """The MOPA stand-in behind PlantService in a thread; a client session that sends commands, keeps frames."""
+
+    def __init__(self, port: int, safe_action: str = "safe") -> None:
+        self.rig = load_driver("plant.drivers.example_mopa:ExampleMopaRig", rig_name="safety",
+                               settings={"seed": 3, "max_slew_rad": SLEW})
+        self.service = PlantService(self.rig, PlantServiceConfig(
+            rig="safety", mode=TimingMode.FREERUN, frame_rate_hz=RATE_HZ, watchdog_s=WATCHDOG_S,
+            safe_action=safe_action, transport=TransportConfig(listen=(loopback(port),))))
+        self.thread = threading.Thread(target=self.service.run, name="safety-plant", daemon=True)
+        self.thread.start()
+        self.session = TransportConfig(connect=(loopback(port),)).open()
+        self.frames: list = []
+        self.lock = threading.Lock()
+        self.sub = self.session.declare_subscriber(keys.frame("safety"), self._on_frame)
+        self.pub = self.session.declare_publisher(keys.command("safety"), **COMMAND_QOS)
+        self.seq = 0
+        self.wait(lambda f: True, 10.0)
+        self.desc = self.service.description
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        frame = decode_frame(sample.payload.to_bytes())
+        with self.lock:
+            self.frames.append(frame)
+
+    def since(self, n: int) -> list:
+        with self.lock:
+            return self.frames[n:]
+
+    def wait(self, predicate, timeout_s: float, start: int = 0):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for f in self.since(start):
+                if predicate(f):
+                    return f
+            time.sleep(0.005)
+        raise AssertionError(f"no such frame within {timeout_s} s")
+
+    def send(self, control: np.ndarray) -> int:
+        self.seq += 1
+        last = self.since(0)[-1].seq if self.frames else 0
+        self.pub.put(encode_command(Command(seq=self.seq, frame_seq=last, control=control,
+                                            publish_time_ns=time.time_ns())))
+        return time.time_ns()
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.pub.undeclare()
+        self.session.close()
+        self.service.request_stop()
+        self.thread.join(30)
+
+
+@pytest.fixture
+def plant(free_port):
+    p = FreeRunPlant(free_port)
+    yield p
+    p.close()
+    assert not p.thread.is_alive()
+
+
+def test_safe_state_slew_watchdog_and_invalid_commands(plant: FreeRunPlant) -> None:
+    safe = plant.desc.safe_command
+    idle = plant.since(0)
+    assert idle and all(f.flags & FrameFlag.SAFE_STATE and _near(f.control, safe) for f in idle)
+
+    # A target 1 rad away on every channel: each frame moves at most SLEW towards it, flagged SLEW_LIMITED.
+    target = np.clip(safe + 1.0, plant.desc.lower_limits, plant.desc.upper_limits)
+    start = len(plant.since(0))
+    t_end = time.monotonic() + 0.4
+    while time.monotonic() < t_end:
+        plant.send(target)
+        time.sleep(1.0 / RATE_HZ)
+    t_last = plant.send(target)
+    running = [f for f in plant.since(start) if not f.flags & FrameFlag.SAFE_STATE]
+    assert running and any(f.flags & FrameFlag.SLEW_LIMITED for f in running)
+    steps = np.abs(np.diff(np.array([safe] + [f.control for f in running]), axis=0))
+    assert steps.max() <= SLEW + DAC, steps.max()
+    assert _near(running[-1].control, target)
+
+    # No command: SAFE_STATE with the safe command, within the watchdog plus two frame periods of the last one.
+    n = len(plant.since(0))
+    first_safe = plant.wait(lambda f: f.flags & FrameFlag.SAFE_STATE, 2.0, start=n - 5)
+    reaction_s = (first_safe.publish_time_ns - t_last) / 1e9
+    assert reaction_s <= WATCHDOG_S + 2 / RATE_HZ + 0.02, reaction_s  # + scheduling of this 2-core machine
+    assert _near(first_safe.control, safe)
+    assert plant.service.status_snapshot()[0]["watchdog_trips"] >= 1
+
+    # An invalid command while safe: rejected and counted, still safe.
+    bad = target.copy()
+    bad[0] = np.nan
+    rejected = plant.service.status_snapshot()[0].get("commands_rejected", 0)
+    n = len(plant.since(0))
+    plant.send(bad)
+    time.sleep(0.1)
+    after = plant.since(n)
+    assert after and all(f.flags & FrameFlag.SAFE_STATE and _near(f.control, safe) for f in after)
+    assert plant.service.status_snapshot()[0]["commands_rejected"] == rejected + 1
+
+    # Leaving the safe state: the first control is one slew step from the safe command, not from the target.
+    n = len(plant.since(0))
+    plant.send(target)
+    resumed = plant.wait(lambda f: not f.flags & FrameFlag.SAFE_STATE, 2.0, start=n)
+    assert np.abs(resumed.control - safe).max() <= SLEW + DAC, resumed.control - safe
+
+
+def test_safe_action_hold_keeps_the_last_control(free_port) -> None:
+    plant = FreeRunPlant(free_port, safe_action="hold")
+    try:
+        safe = plant.desc.safe_command
+        target = np.clip(safe + 0.05, plant.desc.lower_limits, plant.desc.upper_limits)  # within one slew step
+        for _ in range(10):
+            plant.send(target)
+            time.sleep(1.0 / RATE_HZ)
+        n = len(plant.since(0))
+        held = plant.wait(lambda f: f.flags & FrameFlag.SAFE_STATE, 2.0, start=max(n - 3, 0))
+        assert _near(held.control, target) and not _near(target, safe)
+    finally:
+        plant.close()
