@@ -107,11 +107,14 @@ def test_safe_state_slew_watchdog_and_invalid_commands(plant: FreeRunPlant) -> N
     assert steps.max() <= SLEW + DAC, steps.max()
     assert _near(running[-1].control, target)
 
-    # No command: SAFE_STATE with the safe command, within the watchdog plus two frame periods of the last one.
-    n = len(plant.since(0))
-    first_safe = plant.wait(lambda f: f.flags & FrameFlag.SAFE_STATE, 2.0, start=n - 5)
-    reaction_s = (first_safe.publish_time_ns - t_last) / 1e9
-    assert reaction_s <= WATCHDOG_S + 2 / RATE_HZ + 0.02, reaction_s  # + scheduling of this 2-core machine
+    # No command: SAFE_STATE with the safe command, within the watchdog plus two frame periods of the frame that
+    # applied the last command. Counted in the plant's own frames, so a loaded machine (late ticks, which the
+    # plant does not catch up) cannot fail it, while a watchdog of 5x the time would.
+    last_seq = plant.seq
+    applied = plant.wait(lambda f: f.command_seq == last_seq, 2.0, start=start)
+    first_safe = plant.wait(lambda f: f.flags & FrameFlag.SAFE_STATE and f.seq > applied.seq, 2.0, start=start)
+    assert first_safe.seq - applied.seq <= round(WATCHDOG_S * RATE_HZ) + 2, (first_safe.seq, applied.seq)
+    assert (first_safe.publish_time_ns - t_last) / 1e9 >= WATCHDOG_S  # and not before the watchdog time
     assert _near(first_safe.control, safe)
     assert plant.service.status_snapshot()[0]["watchdog_trips"] >= 1
 
