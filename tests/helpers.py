@@ -130,3 +130,33 @@ def recorded_phase_means(path: str | Path) -> dict[str, float]:
                 phase = name
         values.setdefault(phase, []).append(metric)
     return {name: float(np.mean(v, dtype=np.float64)) for name, v in values.items()}
+
+
+class ServedMopa:
+    """The example MOPA driver behind the real PlantService, served in a thread of the test process (so a test
+    can monkeypatch the plant); ``close()`` stops it and re-raises anything the service raised."""
+
+    def __init__(self, rig_name: str, port: int, settings: dict | None = None, **config) -> None:
+        from plant.drivers import load_driver
+        from plant.service import PlantService, PlantServiceConfig
+
+        self.rig = load_driver("plant.drivers.example_mopa:ExampleMopaRig", rig_name=rig_name,
+                               settings={"seed": 3, **(settings or {})})
+        self.service = PlantService(self.rig, PlantServiceConfig(
+            rig=rig_name, transport=TransportConfig(listen=(loopback(port),)), **config))
+        self.errors: list[BaseException] = []
+        self.thread = threading.Thread(target=self._serve, name=f"{rig_name}-plant", daemon=True)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        try:
+            self.service.run()
+        except BaseException as exc:  # reported by close(), not lost in the thread
+            self.errors.append(exc)
+
+    def close(self, expect_errors: bool = False) -> None:
+        """Stop and join; the service must not have raised unless ``expect_errors`` (a planted defect)."""
+        self.service.request_stop()
+        self.thread.join(30)
+        assert not self.thread.is_alive()
+        assert expect_errors or not self.errors, self.errors

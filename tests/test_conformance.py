@@ -12,15 +12,13 @@ import zenoh
 from click.testing import CliRunner
 
 from plant.core import PlantCore
-from plant.drivers import load_driver
-from plant.service import PlantService, PlantServiceConfig
 from protocol import codec, keys
 from protocol.codec import encode_frame, encode_rig_description, encode_status
 from protocol.conformance import format_results, run_conformance
 from protocol.conformance_cli import conformance_command
 from protocol.messages import ChannelSpec, Frame, ImageSpec, RigDescription, Status, TimingMode
 from protocol.session import FRAME_QOS, TransportConfig, loopback
-from tests.helpers import descendants, service
+from tests.helpers import ServedMopa, descendants, service
 
 SMALL = ("--set", "grid=64")
 
@@ -56,25 +54,12 @@ def test_tracking_rig_freerun_passes(tmp_path, free_port) -> None:
 
 @pytest.mark.parametrize("mode", [TimingMode.LOCKSTEP, TimingMode.FREERUN])
 def test_example_mopa_driver_passes_behind_the_plant_service(free_port, mode) -> None:
-    rig = load_driver("plant.drivers.example_mopa:ExampleMopaRig", rig_name="mopa", settings={"seed": 3})
-    plant = PlantService(rig, PlantServiceConfig(rig="mopa", mode=mode, frame_rate_hz=100.0,
-                                                 transport=TransportConfig(listen=(loopback(free_port),))))
-    errors: list[BaseException] = []
-
-    def serve() -> None:
-        try:
-            plant.run()
-        except BaseException as exc:  # reported by the test, not lost in the thread
-            errors.append(exc)
-
-    thread = threading.Thread(target=serve, name="mopa-plant")
-    thread.start()
+    plant = ServedMopa("mopa", free_port, mode=mode, frame_rate_hz=100.0)
     try:
         results = run_conformance("mopa", TransportConfig(connect=(loopback(free_port),)))
     finally:
-        plant.request_stop()
-        thread.join(30)
-    assert not thread.is_alive() and not errors, errors
+        plant.close()
+    rig = plant.rig
     assert not _failures(results), format_results(results)
     info = next(r for r in results if r.name == "info")
     assert "example_mopa: K = 7 (piston_00...)" in info.detail
@@ -185,16 +170,11 @@ def test_a_plant_with_one_defect_fails_that_check(free_port, monkeypatch, defect
     target, replacement, check = DEFECTS[defect]
     if target is not None:
         monkeypatch.setattr(target, replacement)
-    rig = load_driver("plant.drivers.example_mopa:ExampleMopaRig", rig_name="mopa", settings={"seed": 3})
     watchdog = 1e6 if defect == "no watchdog" else None
-    plant = PlantService(rig, PlantServiceConfig(rig="mopa", mode=mode, frame_rate_hz=100.0, watchdog_s=watchdog,
-                                                 transport=TransportConfig(listen=(loopback(free_port),))))
-    thread = threading.Thread(target=plant.run, name="defective-plant", daemon=True)
-    thread.start()
+    plant = ServedMopa("mopa", free_port, mode=mode, frame_rate_hz=100.0, watchdog_s=watchdog)
     try:
         results = run_conformance("mopa", TransportConfig(connect=(loopback(free_port),)), timeout_s=3.0)
     finally:
-        plant.request_stop()
-        thread.join(30)
+        plant.close(expect_errors=True)  # an unclamped or NaN command makes the driver refuse and the service fail
     failed = {r.name for r in results if not r.passed}
     assert check in failed, format_results(results)

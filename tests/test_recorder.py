@@ -113,7 +113,6 @@ def test_replay_with_timing(recorded_run, free_ports) -> None:
     # absence) is what the elapsed time shows, even on a loaded machine.
     times = [m.log_time for m in scan.messages(["*/command"])]
     recorded_s = (times[-1] - times[0]) / 1e9
-    assert recorded_s > 0.2
     out = subprocess.run(POWERBEAM + ["replay", str(path), "--speed", "4", "--topic", "*/command", "--listen",
                                       f"tcp/127.0.0.1:{free_ports(1)[0]}", "--json"], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr

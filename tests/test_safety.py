@@ -12,12 +12,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from plant.drivers import load_driver
-from plant.service import PlantService, PlantServiceConfig
 from protocol import keys
 from protocol.codec import decode_frame, encode_command
 from protocol.messages import Command, FrameFlag, TimingMode
 from protocol.session import COMMAND_QOS, TransportConfig, loopback
+from tests.helpers import ServedMopa
 
 RATE_HZ, WATCHDOG_S, SLEW = 200.0, 0.05, 0.1
 DAC = 1e-3  # the driver reports the phase its DAC produced: within ~2e-4 rad of the command
@@ -31,13 +30,9 @@ class FreeRunPlant:
     """The MOPA stand-in behind PlantService in a thread; a client session that sends commands, keeps frames."""
 
     def __init__(self, port: int, safe_action: str = "safe") -> None:
-        self.rig = load_driver("plant.drivers.example_mopa:ExampleMopaRig", rig_name="safety",
-                               settings={"seed": 3, "max_slew_rad": SLEW})
-        self.service = PlantService(self.rig, PlantServiceConfig(
-            rig="safety", mode=TimingMode.FREERUN, frame_rate_hz=RATE_HZ, watchdog_s=WATCHDOG_S,
-            safe_action=safe_action, transport=TransportConfig(listen=(loopback(port),))))
-        self.thread = threading.Thread(target=self.service.run, name="safety-plant", daemon=True)
-        self.thread.start()
+        self.plant = ServedMopa("safety", port, settings={"max_slew_rad": SLEW}, mode=TimingMode.FREERUN,
+                                frame_rate_hz=RATE_HZ, watchdog_s=WATCHDOG_S, safe_action=safe_action)
+        self.service = self.plant.service
         self.session = TransportConfig(connect=(loopback(port),)).open()
         self.frames: list = []
         self.lock = threading.Lock()
@@ -76,8 +71,7 @@ class FreeRunPlant:
         self.sub.undeclare()
         self.pub.undeclare()
         self.session.close()
-        self.service.request_stop()
-        self.thread.join(30)
+        self.plant.close()
 
 
 @pytest.fixture
@@ -85,7 +79,6 @@ def plant(free_port):
     p = FreeRunPlant(free_port)
     yield p
     p.close()
-    assert not p.thread.is_alive()
 
 
 def test_safe_state_slew_watchdog_and_invalid_commands(plant: FreeRunPlant) -> None:
