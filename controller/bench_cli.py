@@ -135,6 +135,22 @@ def controller_bench_command(duration, device, as_json):
         click.echo(json.dumps(r["ai"], indent=2))
 
 
+@bench_group.command("watchdog")
+@click.option("--frame-rate", type=click.FloatRange(min=1), default=1000.0, show_default=True,
+              help="free-run frame rate, Hz")
+@click.option("--watchdog-ms", type=click.FloatRange(min=0, min_open=True), default=5.0, show_default=True,
+              help="the plant's watchdog time")
+@click.option("--trials", type=click.IntRange(min=1), default=5, show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+@click.option("--quiet", is_flag=True, help="no progress messages")
+def watchdog_bench_command(frame_rate, watchdog_ms, trials, as_json, quiet):
+    """kill -9 of the controller in free run: time and frames to the plant's safe state (docs/reliability.md)."""
+    from controller.watchdog_bench import bench_watchdog, format_watchdog
+
+    r = bench_watchdog(frame_rate, watchdog_ms, trials, progress=_progress(quiet))
+    click.echo(json.dumps(r, indent=2) if as_json else format_watchdog(r))
+
+
 @bench_group.command("pong", hidden=True)
 @transport_options()
 @click.option("--bytes", "reply_bytes", type=int, required=True)

@@ -1,4 +1,4 @@
-"""The controller's per-frame logic, free of I/O: frame in, numbered command out.
+"""The controller's per-frame logic, free of I/O: frame in, numbered command out; frame accounting.
 
 The Zenoh controller service and the in-process loop both step a controller
 through this object, so they issue the same commands for the same frames.
@@ -7,6 +7,7 @@ through this object, so they issue the same commands for the same frames.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 from controller.base import Action, Controller
 from controller.stats import RunStats
@@ -60,3 +61,33 @@ class ControllerCore:
         probe = bool(frame.flags & FrameFlag.PROBE) or self.last_kind is CommandKind.MEASURE
         self.stats.add_frame(self.controller.phase, frame.metric, probe)
         return self._command(self.controller.step(frame), frame.seq, clock)
+
+
+@dataclass
+class FrameAccounting:
+    """What the plant's frame numbering and stamps say about the link (docs/protocol.md, "Frames").
+
+    A plant numbers its frames 1, 2, 3, ... and stamps each with its publish time. Seen from the
+    controller: a jump forward is frames lost in transport (``missed``), less those the controller
+    itself skipped as stale in free run; the same number again is the plant re-sending its last frame
+    for a repeated command (``duplicates``); a smaller number is a new plant (``restarts``); a frame
+    older than the loop budget when it arrives is ``late``.
+    """
+
+    last_seq: int = 0
+    missed: int = 0
+    duplicates: int = 0
+    restarts: int = 0
+    late: int = 0
+
+    def observe(self, seq: int, publish_time_ns: int, now_ns: int, budget_ns: int, skipped: int = 0) -> None:
+        """Account one decoded frame; ``skipped`` frames before it were received but dropped as stale."""
+        if self.last_seq and seq > self.last_seq + 1:
+            self.missed += max(seq - self.last_seq - 1 - skipped, 0)
+        elif seq == self.last_seq:
+            self.duplicates += 1
+        elif seq < self.last_seq:
+            self.restarts += 1
+        self.last_seq = seq
+        if now_ns - publish_time_ns > budget_ns:
+            self.late += 1

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
 from pydantic import BaseModel
 
 from controller.base import Controller, NullController
@@ -25,7 +26,26 @@ def _none(description: RigDescription, overrides: dict, seed: int) -> Controller
     unknown = set(overrides) - {"control"}
     if unknown:
         raise ControllerConfigError(f"controller none has no setting {sorted(unknown)[0]!r} (only 'control')")
-    return NullController(overrides.get("control"))
+    control = overrides.get("control")
+    if isinstance(control, str):
+        if control != "focus":
+            raise ControllerConfigError(f"controller none setting control: 'focus' or {description.num_channels} "
+                                        f"numbers, not {control!r}")
+        from controller.zernike import GeometryError, focus_command
+
+        try:
+            control = focus_command(description)
+        except GeometryError as exc:
+            raise ControllerConfigError(f"controller none setting control=focus: {exc}") from None
+    elif control is not None:
+        try:
+            control = np.asarray(control, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ControllerConfigError(f"controller none setting control: not numbers: {control!r}") from None
+        if control.shape != (description.num_channels,) or not np.isfinite(control).all():
+            raise ControllerConfigError(f"controller none setting control: {control.size} values, the rig has "
+                                        f"K = {description.num_channels} (finite numbers or 'focus')")
+    return NullController(control)
 
 
 def _spgd(description: RigDescription, overrides: dict, seed: int) -> Controller:

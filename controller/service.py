@@ -19,7 +19,7 @@ from pathlib import Path
 
 import zenoh
 
-from controller.core import ControllerCore
+from controller.core import ControllerCore, FrameAccounting
 from controller.registry import build_controller
 from protocol import keys
 from protocol.codec import (
@@ -79,9 +79,7 @@ class ControllerService(Node):
         self.description: RigDescription | None = None
         self.protocol_errors = 0
         self.resends = 0
-        self.frames_missed = 0
-        self.late_frames = 0
-        self.plant_restarts = 0
+        self.frames = FrameAccounting()
         self.loop_breaks = 0
         self.loop_broken = False
         self._rate_mark = (time.monotonic(), 0)
@@ -101,9 +99,10 @@ class ControllerService(Node):
             "protocol_errors": self.protocol_errors,
             "resends": self.resends,
             "updates": self.core.controller.updates,
-            "frames_missed": self.frames_missed,
-            "late_frames": self.late_frames,
-            "plant_restarts": self.plant_restarts,
+            "frames_missed": self.frames.missed,
+            "duplicate_frames": self.frames.duplicates,
+            "late_frames": self.frames.late,
+            "plant_restarts": self.frames.restarts,
             "loop_breaks": self.loop_breaks,
         }
         gauges = dict(self.core.controller.status())
@@ -214,13 +213,6 @@ class ControllerService(Node):
             self.state = "running"
             self.core.controller.on_loop_restored()
 
-    def _check_sequence(self, frame, last_seq: int) -> None:
-        """Count frames we never got (gaps) and plant restarts (sequence starting again)."""
-        if frame.seq > last_seq + 1 and last_seq:
-            self.frames_missed += frame.seq - last_seq - 1
-        elif frame.seq <= last_seq:
-            self.plant_restarts += 1
-
     def _watchdog(self) -> None:
         # Wakes the blocking receive loop so it can resend or give up; it never touches the controller.
         period = self.config.frame_timeout_s / 4
@@ -275,9 +267,10 @@ class ControllerService(Node):
             stale_frames=core.stale_frames,
             protocol_errors=self.protocol_errors,
             resends=self.resends,
-            frames_missed=self.frames_missed,
-            late_frames=self.late_frames,
-            plant_restarts=self.plant_restarts,
+            frames_missed=self.frames.missed,
+            duplicate_frames=self.frames.duplicates,
+            late_frames=self.frames.late,
+            plant_restarts=self.frames.restarts,
             loop_breaks=self.loop_breaks,
             updates=core.controller.updates,
         )
@@ -302,7 +295,6 @@ class ControllerService(Node):
         commands.put(encode_command(command))
         t_start = time.perf_counter()
         self._last_activity = last_frame_time = time.monotonic()
-        last_seq = 0
         end = time.monotonic() + cfg.duration_s if cfg.duration_s else float("inf")
         while not self.stop_event.is_set() and (cfg.iterations is None or core.stats.iterations < cfg.iterations):
             if time.monotonic() >= end:
@@ -329,13 +321,15 @@ class ControllerService(Node):
                     self._last_activity = now
                 if payload == self.wake_token:
                     continue
+            skipped = 0
             if freerun:
                 # Act on the newest frame; older queued ones are stale by definition.
                 while (newer := frames.try_recv()) is not None:
                     data = newer.payload.to_bytes()
                     if data != self.wake_token:
                         payload = data
-                        core.stale_frames += 1
+                        skipped += 1
+                core.stale_frames += skipped
             try:
                 frame = decode_frame(payload, channels=k, image_shape=shape)
             except ProtocolError as exc:
@@ -343,10 +337,7 @@ class ControllerService(Node):
                 self.errors.append(str(exc))
                 continue
             last_frame_time = time.monotonic()
-            self._check_sequence(frame, last_seq)
-            last_seq = frame.seq
-            if (time.time_ns() - frame.publish_time_ns) > budget_ns:
-                self.late_frames += 1
+            self.frames.observe(frame.seq, frame.publish_time_ns, time.time_ns(), budget_ns, skipped)
             if not core.answers_last_command(frame):
                 core.stale_frames += 1
                 continue

@@ -138,13 +138,15 @@ def expected_structure_function(
     l0: float = 0.0,
     subharmonics: int = 3,
     direction: tuple[float, float] = (0.0, 1.0),
+    aliases: int = 0,
 ) -> np.ndarray:
     """Exact expected structure function of :func:`phase_screen`'s discrete generator, rad^2.
 
     E[D(r)] = sum_k 2 Phi(f_k) df^2 (1 - cos(2 pi f_k . r)) over the FFT grid (f = 0 excluded)
     plus the same sum over the subharmonic frequencies with their cell areas. Removing
     the screen mean does not change differences, so this is exact. ``r`` are separations
-    in metres along the unit ``direction`` (dy, dx).
+    in metres along the unit ``direction`` (dy, dx); ``aliases`` folds the PSD as
+    :func:`phase_screen` does (exact at whole-pixel ``r``, where the folded copies' phases agree).
     """
     ny, nx = _shape(n)
     r = np.atleast_1d(np.asarray(r, dtype=np.float64))
@@ -152,7 +154,10 @@ def expected_structure_function(
     fx = np.fft.fftfreq(nx, delta)
     fy = np.fft.fftfreq(ny, delta)
     fyy, fxx = np.meshgrid(fy, fx, indexing="ij")
-    psd = von_karman_psd(np.hypot(fxx, fyy), r0, L0, l0)
+    psd = np.zeros((ny, nx))
+    for ay in range(-aliases, aliases + 1):
+        for ax in range(-aliases, aliases + 1):
+            psd += von_karman_psd(np.hypot(fxx + ax / delta, fyy + ay / delta), r0, L0, l0)
     psd[0, 0] = 0.0
     w = 2.0 * psd / (nx * delta * ny * delta)
     proj = fxx * dx + fyy * dy

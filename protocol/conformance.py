@@ -107,6 +107,11 @@ class _Probe:
                 return found
             time.sleep(0.1)
 
+    def present(self) -> bool:
+        """Whether the plant's liveliness token is still there (one query, no waiting for it to appear)."""
+        return any(r.ok is not None for r in self.session.liveliness().get(keys.alive(self.rig, "plant"),
+                                                                          timeout=1.0))
+
     def info(self) -> tuple[bytes | None, str]:
         last = "no reply"
         deadline = time.monotonic() + self.timeout_s
@@ -227,6 +232,11 @@ class _Suite:
 
     def record(self, name: str, passed: bool, detail: str) -> bool:
         self.results.append(CheckResult(name, passed, detail))
+        if not passed and self.desc is not None and not self.p.present():
+            # A plant that died on a check (e.g. its driver refused a NaN it let through) fails every later
+            # check by timeout: say so once instead of waiting out each of them.
+            self.results.append(CheckResult("plant present", False, f"the plant left the network after {name!r}"))
+            raise _Abort()
         return passed
 
     # --- helpers -------------------------------------------------------------------------

@@ -139,14 +139,21 @@ def reevaluate(path: str | Path, controller: str, *, seed: int | None = None, ov
     run_seed = None
     description = None
     core: ControllerCore | None = None
-    waiting: list = []  # frames seen before the rig description (normally none)
+    waiting: list[tuple[str, bytes]] = []  # frames and commands seen before the rig description (normally none)
     produced: dict[int, object] = {}
     recorded: dict[int, object] = {}
 
-    def feed(frame) -> None:
-        if frame.command_seq == core.command_seq:
-            cmd = core.on_frame(frame, clock=lambda: 0)
-            produced[cmd.seq] = cmd
+    def take(leaf: str, data: bytes) -> None:
+        # Decoded with the rig's K and image shape: a truncated command is not a valid shorter one.
+        k = description.num_channels
+        if leaf == "frame":
+            frame = decode_frame(data, channels=k, image_shape=(description.image.height, description.image.width))
+            if frame.command_seq == core.command_seq:
+                cmd = core.on_frame(frame, clock=lambda: 0)
+                produced[cmd.seq] = cmd
+        else:
+            cmd = decode_command(data, channels=k)
+            recorded[cmd.seq] = cmd
 
     for msg in scan.messages(["*/info", "*/frame", "*/command"]):
         leaf = msg.topic.rsplit("/", 1)[-1]
@@ -159,19 +166,14 @@ def reevaluate(path: str | Path, controller: str, *, seed: int | None = None, ov
                                                        seed if seed is not None else run_seed), description)
                 first = core.start(clock=lambda: 0)
                 produced[first.seq] = first
-                for frame in waiting:
-                    feed(frame)
+                for early_leaf, data in waiting:
+                    take(early_leaf, data)
                 waiting.clear()
-            elif leaf == "frame":
-                # Frames only, not images, are kept: the controller consumes each one at once.
-                frame = decode_frame(msg.data)
-                if core is None:
-                    waiting.append(frame)
+            elif leaf in ("frame", "command"):
+                if description is None:
+                    waiting.append((leaf, msg.data))
                 else:
-                    feed(frame)
-            elif leaf == "command":
-                cmd = decode_command(msg.data)
-                recorded[cmd.seq] = cmd
+                    take(leaf, msg.data)
         except ProtocolError as exc:
             raise RecordingError(f"{path}: recorded {leaf} does not decode: {exc}") from None
     if description is None:

@@ -69,18 +69,23 @@ class RecordingAnalysis:
 
 
 def analyse(scan: RecordingScan) -> RecordingAnalysis:
+    """One streaming pass over ``scan``. Frames and commands are decoded with the rig's K and image
+    shape (from its description), so a truncated command never counts as a valid shorter one; any seen
+    before the description wait for it."""
     a = RecordingAnalysis()
     pending_commands = []
-    for msg in scan.messages():
-        a.counts[msg.topic] = a.counts.get(msg.topic, 0) + 1
-        a.first_log = msg.log_time if a.first_log is None else a.first_log
-        a.last_log = msg.log_time
-        leaf = msg.topic.rsplit("/", 1)[-1]
+    early: list[tuple[str, bytes]] = []
+
+    def shape() -> dict:
+        d = a.description
+        if d is None:
+            return {}
+        return {"channels": d.num_channels, "image_shape": (d.image.height, d.image.width)}
+
+    def take(leaf: str, data: bytes) -> None:
         try:
-            if leaf == "info" and a.description is None:
-                a.description = decode_rig_description(msg.data)
-            elif leaf == "frame":
-                f = decode_frame(msg.data)
+            if leaf == "frame":
+                f = decode_frame(data, **shape())
                 a.frames.add(f.seq)
                 a.frame_publish[f.seq] = f.publish_time_ns
                 if f.flags & FrameFlag.PROBE:
@@ -93,15 +98,36 @@ def analyse(scan: RecordingScan) -> RecordingAnalysis:
                 if f.seq & (f.seq - 1) == 0:
                     a.snapshots[f.seq] = (f.sim_time_s, f.image.copy())
                 a.snapshots[-1] = (f.sim_time_s, f.image)
-            elif leaf == "command":
-                c = decode_command(msg.data)
+            else:
+                c = decode_command(data, channels=shape().get("channels"))
                 a.commands.add(c.seq)
                 pending_commands.append((c.frame_seq, c.publish_time_ns))
+        except ProtocolError:
+            a.undecodable += 1
+
+    for msg in scan.messages():
+        a.counts[msg.topic] = a.counts.get(msg.topic, 0) + 1
+        a.first_log = msg.log_time if a.first_log is None else a.first_log
+        a.last_log = msg.log_time
+        leaf = msg.topic.rsplit("/", 1)[-1]
+        try:
+            if leaf == "info" and a.description is None:
+                a.description = decode_rig_description(msg.data)
+                for early_leaf, data in early:
+                    take(early_leaf, data)
+                early.clear()
+            elif leaf in ("frame", "command"):
+                if a.description is None:
+                    early.append((leaf, msg.data))
+                else:
+                    take(leaf, msg.data)
             elif leaf == "phase":
                 event = json.loads(msg.data)
                 a.phase_marks.append((float(event.get("sim_time_s", 0.0)), str(event.get("phase", ""))))
         except (ProtocolError, ValueError):
             a.undecodable += 1
+    for early_leaf, data in early:  # no description in the recording: decoded without K
+        take(early_leaf, data)
     for frame_seq, t_cmd in pending_commands:
         t_frame = a.frame_publish.get(frame_seq)
         if t_frame:

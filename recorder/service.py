@@ -47,7 +47,7 @@ class RecorderServiceConfig:
     transport: TransportConfig = dataclasses.field(default_factory=TransportConfig)
 
 
-def _fresh_path(path: Path) -> Path:
+def fresh_path(path: Path) -> Path:
     """``path`` itself if free, else the first free ``stem.N.suffix``: a restarted recorder never overwrites."""
     if not path.exists():
         return path
@@ -77,7 +77,7 @@ class RecorderService(Node):
     def __init__(self, config: RecorderServiceConfig) -> None:
         super().__init__(config.rig, config.node, "recorder", config.transport, config.status_period_s)
         self.config = config
-        self.path = _fresh_path(Path(config.path))
+        self.path = fresh_path(Path(config.path))
         self.writer: RecordingWriter | None = None
         self._last_data = time.monotonic()
         self._described = threading.Event()

@@ -1,8 +1,15 @@
-"""Shared pytest set-up: the ``slow`` marker (run with ``--runslow``), free ports, GPU skip."""
+"""Shared pytest set-up: the ``slow`` marker (run with ``--runslow``), free ports, GPU skip, a private cache.
+
+Shared test helpers (services, taps, rig descriptions) live in ``tests/helpers.py``; no test
+module imports another.
+"""
 
 from __future__ import annotations
 
+import os
+import shutil
 import socket
+import tempfile
 
 import pytest
 
@@ -11,6 +18,23 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption(
         "--runslow", action="store_true", default=False, help="also run heavy tests marked slow (minutes to hours)"
     )
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # A cache of the session's own (FFTW wisdom, J_vac optima), inherited by every child process:
+    # no test may pass or fail because of files an earlier run left in the home directory.
+    if "POWERBEAM_TEST_CACHE" not in os.environ:  # a nested pytest (slow fuzz) shares its parent's
+        path = tempfile.mkdtemp(prefix="powerbeam-test-cache-")
+        config._powerbeam_cache = path  # type: ignore[attr-defined]
+        os.environ["POWERBEAM_CACHE"] = path
+        os.environ["POWERBEAM_TEST_CACHE"] = path
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    path = getattr(config, "_powerbeam_cache", None)
+    if path:
+        shutil.rmtree(path, ignore_errors=True)
+        os.environ.pop("POWERBEAM_TEST_CACHE", None)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

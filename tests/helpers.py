@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import psutil
 import zenoh
 
 from controller.launcher import Child
 from protocol import keys
+from protocol.messages import ChannelSpec, Geometry, ImageSpec, RigDescription, TimingMode
 from protocol.session import TransportConfig, loopback
 
 ENTRY = [sys.executable, "-m", "controller.cli"]
@@ -160,3 +163,54 @@ class ServedMopa:
         self.thread.join(30)
         assert not self.thread.is_alive()
         assert expect_errors or not self.errors, self.errors
+
+
+# --- rig descriptions shared by several test modules ------------------------------------
+
+PITCH = 0.06
+SUBAPERTURE_D = 0.06
+
+
+def hex19() -> np.ndarray:
+    """Centres of 19 subapertures on a hexagonal grid of 60 mm spacing (centre, ring of 6, ring of 12)."""
+    a1 = PITCH * np.array([1.0, 0.0])
+    a2 = PITCH * np.array([0.5, math.sqrt(3) / 2])
+    pts = [i * a1 + j * a2 for i in range(-2, 3) for j in range(-2, 3) if max(abs(i), abs(j), abs(i + j)) <= 2]
+    return np.array(pts)
+
+
+def hex_description(controls_per_subaperture: int = 3) -> RigDescription:
+    centres = hex19()
+    radius = float(np.max(np.hypot(centres[:, 0], centres[:, 1]))) + SUBAPERTURE_D / 2
+    n = len(centres)
+    names = [f"piston_{i:02d}" for i in range(n)]
+    if controls_per_subaperture == 3:
+        names += [f"tilt_x_{i:02d}" for i in range(n)] + [f"tilt_y_{i:02d}" for i in range(n)]
+    return RigDescription(
+        rig="hex19",
+        scenario="beam",
+        channels=tuple(ChannelSpec(name, "rad", -1e3, 1e3) for name in names),
+        image=ImageSpec(16, 16, 0.01, -0.08, -0.08),
+        time_step_s=5e-5,
+        timing_mode=TimingMode.LOCKSTEP,
+        geometry=Geometry(
+            subaperture_x_m=tuple(centres[:, 0]),
+            subaperture_y_m=tuple(centres[:, 1]),
+            subaperture_diameter_m=SUBAPERTURE_D,
+            controls_per_subaperture=controls_per_subaperture,
+            aperture_diameter_m=2 * radius,
+            wavelength_m=1.064e-6,
+            distance_m=5000.0,
+        ),
+    )
+
+
+def make_description() -> RigDescription:
+    return RigDescription(
+        rig="lab1", scenario="beam",
+        channels=tuple(ChannelSpec(f"piston_{i:02d}", "rad", -10.0, 10.0, 0.0, 0.5) for i in range(19)),
+        image=ImageSpec(256, 256, 7.8125e-4, -0.0996, -0.0996), time_step_s=5e-5, timing_mode=TimingMode.FREERUN,
+        frame_period_s=1e-3,
+        geometry=Geometry((0.0, 0.06), (0.0, 0.0), 0.06, 0.027, 1.064e-6, 5000.0, 1, 0.3),
+        metric="smooth_strehl", config_json='{"a": 1}', software="powerbeam test", state="running", seed=9,
+    )

@@ -21,7 +21,7 @@ from controller.spgd import SPGD, SPGDConfig
 from controller.zernike import focus_command
 from plant.scenarios import make_rig
 from protocol.messages import CommandKind
-from tests.test_zernike import hex_description
+from tests.helpers import hex_description
 
 SMALL_NET = dict(
     topology="compact", conv_channels=(2, 3, 2), conv_kernels=(3, 3, 3), conv_strides=(1, 1, 1),

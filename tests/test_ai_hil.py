@@ -7,10 +7,17 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from controller.launcher import RunSpec, launch
+from controller.loop import run_inprocess
+from controller.registry import build_controller
+from plant.scenarios import make_rig
 from protocol.control import ask
 from protocol.session import TransportConfig, loopback
 from tests.helpers import descendants, service
+
+pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
 
 POWERBEAM = [sys.executable, "-m", "controller.cli"]
 
@@ -47,6 +54,11 @@ def test_ai_on_the_beam_plant(tmp_path) -> None:
     d = s["diagnostics"]
     assert d["reference_tilt_gain"] > 0 and d["train"]["samples"] + d["inference"]["samples"] >= 20
     assert d["train"]["image_sensitivity"] > 1e-3 and d["train"]["dead_features"] < 0.02 * d["train"]["features"]
+    # The metric against an independent reference on the same seed: the focus held (the AI's starting point)
+    # gives 0.054 and no compensation 0.011 over these 300 exchanges (Cn2 1e-15); the AI measured 0.063.
+    rig = make_rig("beam", preset="fast", seed=2)
+    focus = run_inprocess(rig, build_controller("none", rig.describe(), {"control": "focus"}), 300)
+    assert s["mean_metric"] > 0.8 * focus.summary["mean_metric"], (s["mean_metric"], focus.summary["mean_metric"])
 
 
 def test_runtime_control_of_a_running_controller(tmp_path, free_ports) -> None:

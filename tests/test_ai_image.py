@@ -28,7 +28,7 @@ from controller.spgd import SPGD, SPGDConfig
 from controller.zernike import focus_command
 from plant.scenarios import make_rig
 from protocol.messages import FrameFlag, ImageSpec
-from tests.test_zernike import hex_description
+from tests.helpers import hex_description
 
 FRESH_SENSITIVITY_FLOOR = 1e-3
 """rad RMS of tilt per pixel of spot shift; a fresh image-conditioned Zernike network measured 0.0125

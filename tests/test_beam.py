@@ -26,8 +26,14 @@ def _tiny(**kw) -> BeamRig:
 
 
 @pytest.fixture(scope="module")
-def vacuum_rig() -> BeamRig:
-    return _tiny(turbulence=False)
+def vacuum_rig(tmp_path_factory) -> BeamRig:
+    """The vacuum rig, its J_vac optimizer run cold: an empty cache before set-up, one entry after."""
+    cache = tmp_path_factory.mktemp("cold-cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("POWERBEAM_CACHE", str(cache))
+        rig = _tiny(turbulence=False)
+    assert [p.suffix for p in (cache / "vacuum").iterdir()] == [".json"]
+    return rig
 
 
 @pytest.fixture(scope="module")

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import pytest
+
 from controller.launcher import RunSpec, launch
 from tests.helpers import descendants
+
+pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
 
 
 def test_spgd_on_the_beam_plant_over_zenoh(tmp_path) -> None:

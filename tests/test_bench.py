@@ -11,6 +11,8 @@ import pytest
 
 from tests.helpers import descendants
 
+pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
+
 POWERBEAM = [sys.executable, "-m", "controller.cli"]
 FIGURES = ("rtt_p50_us", "rtt_p90_us", "rtt_p99_us", "rtt_p999_us", "rtt_max_us", "jitter_us", "iterations_per_s",
            "overruns")
@@ -42,6 +44,18 @@ def test_bench_recorder_has_zero_loss() -> None:
     for name, case in r["cases"].items():
         assert case["recorder"]["zero_loss"], name
         assert case["raw"]["messages_per_s"] > 0 and case["recorder"]["mb_per_s"] > 0 and case["ratio"] > 0
+
+
+def test_bench_watchdog_reproduces_the_reliability_figure() -> None:
+    """docs/reliability.md's watchdog figure comes from this command; the count is in the plant's frames."""
+    r = bench("watchdog", "--trials", "2", "--frame-rate", "200", "--watchdog-ms", "50", "--quiet")
+    assert len(r["trials"]) == 2 and r["bound_frames"] == 50 // 5 + 2
+    for trial in r["trials"]:
+        assert math.isfinite(trial["reaction_ms"]) and trial["reaction_ms"] > 0
+        # Within watchdog / period + 2 frames of the last applied command. (No lower bound: a plant that falls
+        # behind its frame clock on a loaded machine publishes fewer frames per watchdog time.)
+        assert 0 < trial["frames_after_last_command"] <= r["bound_frames"]
+    assert r["within_bound"]
 
 
 def test_bench_plant() -> None:

@@ -14,6 +14,8 @@ import pytest
 from controller.launcher import LaunchError, RunSpec, launch
 from tests.helpers import descendants, recorded_phase_means
 
+pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
+
 POWERBEAM = [sys.executable, "-m", "controller.cli"]
 
 

@@ -11,20 +11,15 @@ import pytest
 
 from protocol import (
     ChannelCountMismatch,
-    ChannelSpec,
     Command,
     CommandKind,
     Frame,
-    Geometry,
     ImageShapeMismatch,
-    ImageSpec,
     InvalidField,
     MalformedMessage,
     NonFiniteValue,
     ProtocolError,
-    RigDescription,
     Status,
-    TimingMode,
     VersionMismatch,
     decode_command,
     decode_frame,
@@ -36,6 +31,7 @@ from protocol import (
     encode_status,
 )
 from protocol import powerbeam_pb2 as pb
+from tests.helpers import make_description
 
 RNG = np.random.default_rng(1234)
 
@@ -50,17 +46,6 @@ def make_frame(h: int = 16, w: int = 12, k: int = 57) -> Frame:
 def make_command(k: int = 57) -> Command:
     return Command(seq=7, frame_seq=6, control=RNG.standard_normal(k), kind=CommandKind.MEASURE,
                    publish_time_ns=1_700_000_000_000_000_001)
-
-
-def make_description() -> RigDescription:
-    return RigDescription(
-        rig="lab1", scenario="beam",
-        channels=tuple(ChannelSpec(f"piston_{i:02d}", "rad", -10.0, 10.0, 0.0, 0.5) for i in range(19)),
-        image=ImageSpec(256, 256, 7.8125e-4, -0.0996, -0.0996), time_step_s=5e-5, timing_mode=TimingMode.FREERUN,
-        frame_period_s=1e-3,
-        geometry=Geometry((0.0, 0.06), (0.0, 0.0), 0.06, 0.027, 1.064e-6, 5000.0, 1, 0.3),
-        metric="smooth_strehl", config_json='{"a": 1}', software="powerbeam test", state="running", seed=9,
-    )
 
 
 def test_frame_round_trip() -> None:

@@ -20,6 +20,8 @@ from protocol.messages import ChannelSpec, Frame, ImageSpec, RigDescription, Sta
 from protocol.session import FRAME_QOS, TransportConfig, loopback
 from tests.helpers import ServedMopa, descendants, service
 
+pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
+
 SMALL = ("--set", "grid=64")
 
 

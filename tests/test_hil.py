@@ -13,6 +13,8 @@ from plant.scenarios import make_rig
 from protocol import decode_command, decode_frame
 from tests.helpers import Tap, descendants, service, wait_exit
 
+pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
+
 
 def frame_key(f):
     """Everything of a frame except the wall-clock publish time."""
@@ -63,8 +65,10 @@ def test_lockstep_is_deterministic_across_runs(tmp_path, free_ports) -> None:
 
 
 def test_freerun_loop_closes(tmp_path, free_ports) -> None:
+    # 500 Hz leaves the controller 2 ms per frame: at 2000 Hz a loaded machine skipped most frames (sim time
+    # ran on without commands) and the second half fell to 0.50; at 500 Hz 0.99 with four busy loops beside.
     summary, frames, _ = run_two_process(tmp_path, free_ports, "spgd", 400, 2, "--mode", "freerun",
-                                         "--frame-rate", "2000")
+                                         "--frame-rate", "500")
     assert summary["mode"] == "freerun"
     assert summary["iterations"] == 400
     # In free run the plant keeps publishing: frames held without a fresh command are flagged HELD.

@@ -26,6 +26,8 @@ from protocol.messages import FrameFlag
 from protocol.session import TransportConfig, loopback
 from tests.helpers import descendants, service, wait_exit
 
+pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
+
 RIG = "mh"
 PORT = 7447
 

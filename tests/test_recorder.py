@@ -15,12 +15,13 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from controller.launcher import RunSpec, launch
-from protocol import encode_frame
-from protocol.messages import Frame
+from protocol import decode_command, encode_command, encode_frame
+from protocol.messages import Command, Frame
 from recorder.reading import RecordingError, RecordingScan
 from recorder.recover import recover
 from recorder.replay import reevaluate
-from recorder.service import _fresh_path
+from recorder.report import report
+from recorder.service import fresh_path
 from recorder.writer import RecordingWriter, WriterConfig
 from tests.helpers import Tap, descendants, service, wait_exit
 
@@ -35,6 +36,7 @@ def recorded_run(tmp_path_factory) -> tuple[Path, dict]:
     return path, summary
 
 
+@pytest.mark.hil
 def test_generic_reader_sees_everything(recorded_run) -> None:
     path, summary = recorded_run
     with open(path, "rb") as fh:
@@ -74,6 +76,7 @@ def test_generic_reader_sees_everything(recorded_run) -> None:
     assert summary["recording"]["channels"]["powerbeam/sim/frame"]["messages"] == 600
 
 
+@pytest.mark.hil
 def test_open_loop_replay_reproduces_spgd_exactly(recorded_run) -> None:
     path, _ = recorded_run
     r = reevaluate(path, "spgd")
@@ -85,6 +88,7 @@ def test_open_loop_replay_reproduces_spgd_exactly(recorded_run) -> None:
     assert out.returncode == 0 and "reproduced exactly" in out.stdout
 
 
+@pytest.mark.hil
 def test_replay_is_byte_identical(recorded_run, tmp_path, free_ports) -> None:
     path, _ = recorded_run
     (port,) = free_ports(1)
@@ -104,6 +108,7 @@ def test_replay_is_byte_identical(recorded_run, tmp_path, free_ports) -> None:
     assert tap.commands == recorded["command"]
 
 
+@pytest.mark.hil
 def test_replay_with_timing(recorded_run, free_ports) -> None:
     """--speed 4 replays the 600-iteration run in about a quarter of its recorded duration: more than 0.9 of a
     quarter (pacing applied) and less than half (not played at speed 1), timed inside the replayer."""
@@ -122,6 +127,7 @@ def test_replay_with_timing(recorded_run, free_ports) -> None:
     assert recorded_s / 4 * 0.9 <= result["elapsed_s"] < recorded_s / 2, (result["elapsed_s"], recorded_s)
 
 
+@pytest.mark.hil
 def test_report_figures_and_summary(recorded_run, tmp_path) -> None:
     path, _ = recorded_run
     out = subprocess.run(POWERBEAM + ["report", str(path), "-o", str(tmp_path), "--json"], capture_output=True,
@@ -135,6 +141,29 @@ def test_report_figures_and_summary(recorded_run, tmp_path) -> None:
         assert (tmp_path / name).stat().st_size > 1000
 
 
+@pytest.mark.hil
+def test_a_command_with_too_few_channels_is_not_a_command(recorded_run, tmp_path) -> None:
+    """Report and replay decode with the rig's K: a recorded command one channel short is undecodable."""
+    path, _ = recorded_run
+    scan = RecordingScan(path)
+    bad = tmp_path / "short.mcap"
+    writer = RecordingWriter(bad, metadata=scan.metadata)
+    for msg in scan.messages():
+        data = msg.data
+        if msg.topic.endswith("/command"):
+            cmd = decode_command(data)
+            if cmd.seq == 10:
+                data = encode_command(Command(seq=cmd.seq, frame_seq=cmd.frame_seq, control=cmd.control[:-1],
+                                              kind=cmd.kind, publish_time_ns=cmd.publish_time_ns))
+        writer.submit(msg.topic, data, msg.log_time)
+    writer.close()
+    s = report(bad)
+    assert s["undecodable"] == 1 and s["commands"]["count"] == 599
+    with pytest.raises(RecordingError, match="command does not decode.*K = "):
+        reevaluate(bad, "spgd")
+
+
+@pytest.mark.hil
 def test_truncated_and_bad_files(recorded_run, tmp_path) -> None:
     path, _ = recorded_run
     data = path.read_bytes()
@@ -161,6 +190,7 @@ def test_truncated_and_bad_files(recorded_run, tmp_path) -> None:
         recover(path, path)
 
 
+@pytest.mark.hil
 def test_kill_9_recorder_then_recover(tmp_path, free_ports) -> None:
     plant_port, ctrl_port, rec_port = free_ports(3)
     out = tmp_path / "killed.mcap"
@@ -224,6 +254,6 @@ def test_writer_counts_drops_and_rotates(tmp_path) -> None:
 
 def test_restarted_recorder_never_overwrites(tmp_path) -> None:
     p = tmp_path / "run.mcap"
-    assert _fresh_path(p) == p
+    assert fresh_path(p) == p
     p.write_bytes(b"x")
-    assert _fresh_path(p).name == "run.1.mcap"
+    assert fresh_path(p).name == "run.1.mcap"

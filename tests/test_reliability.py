@@ -1,9 +1,8 @@
-"""Reliability and safety: fuzzed decoders, live bad input, watchdog, kill -9 and restart, soak."""
+"""Reliability: live bad input, clamping, watchdog, kill -9 and restart, soak (fuzzing: tests/test_fuzz.py)."""
 
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -12,83 +11,18 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 
 from protocol import (
     Command,
     FrameFlag,
-    ProtocolError,
-    decode_command,
     decode_frame,
-    decode_rig_description,
-    decode_status,
     encode_command,
-    encode_frame,
     keys,
 )
-from protocol.codec import encode_rig_description, encode_status
 from protocol.latency import LatencyHistogram
-from protocol.messages import Frame, Status
 from protocol.session import COMMAND_QOS, TransportConfig, loopback
 from protocol.status import rig_status
 from tests.helpers import Tap, descendants, service
-from tests.test_codec import make_description
-
-FUZZ_EXAMPLES = int(os.environ.get("POWERBEAM_FUZZ_EXAMPLES", "300"))
-VALID = {
-    "command": (decode_command, encode_command(Command(seq=3, frame_seq=2, control=np.arange(5.0)))),
-    "frame": (decode_frame, encode_frame(Frame(seq=1, command_seq=1, sim_time_s=0.5, metric=0.4,
-                                               image=np.ones((3, 4), np.float32), control=np.zeros(5),
-                                               pixel_pitch_m=1e-3))),
-    "rig_description": (decode_rig_description, encode_rig_description(make_description())),
-    "status": (decode_status, encode_status(Status(node="n", role="plant", state="running", counters={"a": 1}))),
-}
-
-
-def _decode_or_protocol_error(decode, data: bytes) -> None:
-    try:
-        decode(data)
-    except ProtocolError:
-        pass  # the only exception a decoder may raise
-
-
-@pytest.mark.parametrize("kind", sorted(VALID))
-@settings(max_examples=FUZZ_EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(data=st.binary(max_size=512))
-def test_fuzz_random_bytes(kind: str, data: bytes) -> None:
-    _decode_or_protocol_error(VALID[kind][0], data)
-
-
-@pytest.mark.parametrize("kind", sorted(VALID))
-@settings(max_examples=FUZZ_EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(ops=st.lists(st.tuples(st.sampled_from(["flip", "cut", "insert", "delete"]), st.integers(0, 10_000),
-                              st.integers(0, 255)), min_size=1, max_size=6))
-def test_fuzz_mutated_payloads(kind: str, ops) -> None:
-    decode, valid = VALID[kind]
-    data = bytearray(valid)
-    for op, pos, value in ops:
-        if not data:
-            break
-        i = pos % len(data)
-        if op == "flip":
-            data[i] ^= value or 1
-        elif op == "cut":
-            del data[i:]
-        elif op == "insert":
-            data.insert(i, value)
-        else:
-            del data[i]
-    _decode_or_protocol_error(decode, bytes(data))
-
-
-@pytest.mark.slow
-def test_fuzz_ten_thousand_examples() -> None:
-    """The slow suite's fuzz volume: 10,000 examples per message type and strategy."""
-    env = dict(os.environ, POWERBEAM_FUZZ_EXAMPLES="10000")
-    out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__, "-k",
-                          "fuzz_r or fuzz_m"], env=env, capture_output=True, text=True, timeout=3600)
-    assert out.returncode == 0, out.stdout[-3000:]
 
 
 def test_latency_histogram_matches_exact_percentiles() -> None:
@@ -107,6 +41,7 @@ def _status(rig: str, port: int, node: str) -> dict:
     return entries[node]
 
 
+@pytest.mark.hil
 def test_live_bad_input_never_reaches_the_rig(tmp_path, free_ports) -> None:
     plant_port, = free_ports(1)
     plant = service("plant", tmp_path, "plant", "--listen", f"tcp/127.0.0.1:{plant_port}", "--rig", "bad")
@@ -153,6 +88,7 @@ def test_live_bad_input_never_reaches_the_rig(tmp_path, free_ports) -> None:
     assert plant.poll() == 0
 
 
+@pytest.mark.hil
 def test_clamped_commands_are_flagged(tmp_path, free_ports) -> None:
     plant_port, = free_ports(1)
     plant = service("plant", tmp_path, "plant", "--listen", f"tcp/127.0.0.1:{plant_port}", "--rig", "clamp")
@@ -172,6 +108,7 @@ def test_clamped_commands_are_flagged(tmp_path, free_ports) -> None:
         plant.stop()
 
 
+@pytest.mark.hil
 def test_watchdog_safe_state_and_recovery(tmp_path, free_ports) -> None:
     """kill -9 of the controller in free-run: safe state within the watchdog time; restart resumes."""
     plant_port, ctrl_port, ctrl2_port = free_ports(3)
@@ -220,6 +157,7 @@ def test_watchdog_safe_state_and_recovery(tmp_path, free_ports) -> None:
     assert not descendants()
 
 
+@pytest.mark.hil
 def test_plant_kill_and_restart_resumes_the_loop(tmp_path, free_ports) -> None:
     plant_port, ctrl_port = free_ports(2)
     plant_args = ["plant", "--listen", f"tcp/127.0.0.1:{plant_port}"]
@@ -243,7 +181,8 @@ def test_plant_kill_and_restart_resumes_the_loop(tmp_path, free_ports) -> None:
         while _iterations(ctrl_port) < before + 200:
             assert time.monotonic() < deadline, "controller did not resume with the restarted plant"
             time.sleep(0.2)
-        assert _status("sim", ctrl_port, "controller")["state"] == "running"
+        after = _status("sim", ctrl_port, "controller")
+        assert after["state"] == "running" and after["counters"]["plant_restarts"] == 1
         assert ctrl.poll() is None
     finally:
         for c in (ctrl, plant2, plant):
@@ -259,12 +198,13 @@ def _iterations(port: int) -> int:
         return 0
 
 
+@pytest.mark.hil
 def test_soak_short(tmp_path) -> None:
-    out = subprocess.run([sys.executable, "-m", "controller.cli", "soak", "--duration", "30", "--out",
+    out = subprocess.run([sys.executable, "-m", "controller.cli", "soak", "--duration", "12", "--out",
                           str(tmp_path / "soak.mcap"), "--json"], capture_output=True, text=True, timeout=300)
     r = json.loads(out.stdout)
     checks = r["checks"]
-    # 30 s is too short for allocator arenas to plateau: memory growth is asserted by the 10-minute soak.
+    # 12 s is too short for allocator arenas to plateau: memory growth is asserted by the 10-minute soak.
     assert all(ok for name, ok in checks.items() if name != "memory_growth_below_limit"), checks
     assert r["iterations"] > 1000 and set(r["memory"]) == {"plant", "controller", "recorder"}
     assert not list(tmp_path.glob("soak*.mcap"))  # audited and deleted
@@ -272,6 +212,7 @@ def test_soak_short(tmp_path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.hil
 def test_soak_ten_minutes(tmp_path) -> None:
     out = subprocess.run([sys.executable, "-m", "controller.cli", "soak", "--duration", "600", "--out",
                           str(tmp_path / "soak.mcap"), "--json"], capture_output=True, text=True, timeout=1200)

@@ -18,6 +18,8 @@ from protocol.messages import Command, FrameFlag, TimingMode
 from protocol.session import COMMAND_QOS, TransportConfig, loopback
 from tests.helpers import ServedMopa
 
+pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
+
 RATE_HZ, WATCHDOG_S, SLEW = 200.0, 0.05, 0.1
 DAC = 1e-3  # the driver reports the phase its DAC produced: within ~2e-4 rad of the command
 

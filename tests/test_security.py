@@ -182,6 +182,7 @@ def _plant_config(tmp_path: Path, mechanism: str) -> tuple[Path, str, dict]:
 
 
 @pytest.mark.parametrize("mechanism", ["mtls", "usrpwd"])
+@pytest.mark.hil
 def test_access_control_keeps_an_unauthorized_session_off_the_command_key(tmp_path, free_port, mechanism) -> None:
     config, proto, clients = _plant_config(tmp_path, mechanism)
     endpoint = f"{proto}/127.0.0.1:{free_port}"
@@ -237,6 +238,7 @@ def test_access_control_keeps_an_unauthorized_session_off_the_command_key(tmp_pa
 # --- the loop over mutual TLS ------------------------------------------------------------
 
 
+@pytest.mark.hil
 def test_loop_over_mutual_tls_and_clients_without_a_valid_certificate(tmp_path, free_ports) -> None:
     plant_port, ctrl_port, rec_port = free_ports(3)
     ca = Authority(tmp_path / "pki", "powerbeam-test-ca")
@@ -286,6 +288,7 @@ def test_loop_over_mutual_tls_and_clients_without_a_valid_certificate(tmp_path, 
     assert not descendants()
 
 
+@pytest.mark.hil
 def test_a_router_with_the_same_block_enforces_the_roles(tmp_path, free_ports) -> None:
     router_port, plant_port = free_ports(2)
     ca = Authority(tmp_path / "pki", "powerbeam-test-ca")

@@ -74,6 +74,43 @@ def test_subharmonic_screen_matches_its_discrete_expectation():
     assert np.all(np.abs(ratio - 1) < 0.05), ratio
 
 
+def test_aliased_fft_screen_matches_its_discrete_expectation():
+    """The infinite screen's start (PSD folded over 4 aliases): 64 screens within 5% of the folded sum.
+
+    Folding raises D(1 px) by 10% over the band-limited screen, so ignoring ``aliases`` fails this.
+    """
+    n, delta, r0, L0 = 128, 0.8 / 256, 0.1, 20.0
+    lags = np.array([1, 2, 4, 8, 16])
+    rng = np.random.default_rng(13)
+    acc = np.zeros(lags.size)
+    for _ in range(64):
+        acc += _sf_circular(phase_screen(n, delta, r0, L0, subharmonics=0, rng=rng, aliases=4), lags)
+    expected = expected_structure_function(lags * delta, n, delta, r0, L0, subharmonics=0, aliases=4)
+    assert expected[0] > 1.08 * expected_structure_function(delta, n, delta, r0, L0, subharmonics=0)[0]
+    ratio = acc / 64 / expected
+    assert np.all(np.abs(ratio - 1) < 0.05), ratio
+
+
+def test_extruded_rows_match_von_karman_theory():
+    """Only the extruded rows (2N after the start), along and across rows, 1-16 px, against the von Karman
+    structure function itself (not the generator's expectation), within 8%.
+
+    Measured (80 screens of 64^2, 128 rows each): along rows 1.01-1.02, across rows 1.01-1.05.
+    """
+    n, delta, r0, L0, reps = 64, 0.01, 0.1, 10.0, 80
+    lags = np.array([1, 2, 4, 8, 16])
+    along = np.zeros(lags.size)
+    across = np.zeros(lags.size)
+    for seed in range(reps):
+        rows = InfiniteScreen(n, delta, r0, L0, rng=500 + seed).advance(2 * n)
+        along += _sf_open(rows, lags, axes=(1,))
+        across += _sf_open(rows, lags, axes=(0,))
+    theory = structure_function_theory(lags * delta, r0, L0)
+    for name, measured in (("along", along), ("across", across)):
+        ratio = measured / reps / theory
+        assert np.all(np.abs(ratio - 1) < 0.08), (name, ratio)
+
+
 def test_bias_against_von_karman_matches_reference_table():
     """Exact generator bias for 1024 / 0.8 m, r0 = 0.2 m, L0 = 50 m vs physics.md's table (r <= G/2)."""
     n, delta, r0, L0 = 1024, 0.8 / 1024, 0.2, 50.0
@@ -243,9 +280,11 @@ def test_subharmonic_screen_paper_grid_bias_monte_carlo():
     assert np.all(np.abs(ratio - 1) < 0.05), ratio
 
 
-@pytest.mark.slow
 def test_infinite_screen_stationary_large():
-    """n = 256 with the far-row stencil: 4N rows later the structure function holds within 10% (r <= G/4)."""
+    """n = 256 with the far-row stencil: 4N rows later the structure function holds within 10% (r <= G/4).
+
+    About 2 s, in the fast suite: the stencil of far rows only exists at this size.
+    """
     n, reps = 256, 8
     lags = np.array([1, 4, 16, 64])
     first = np.zeros(lags.size)

@@ -18,44 +18,9 @@ from controller.zernike import (
     zernike_matrix,
 )
 from plant.scenarios import make_rig
-from protocol.messages import ChannelSpec, CommandKind, Geometry, ImageSpec, RigDescription, TimingMode
-
-PITCH = 0.06
-D = 0.06
-
-
-def hex19() -> np.ndarray:
-    """Centres of 19 subapertures on a hexagonal grid of 60 mm spacing (centre, ring of 6, ring of 12)."""
-    a1 = PITCH * np.array([1.0, 0.0])
-    a2 = PITCH * np.array([0.5, math.sqrt(3) / 2])
-    pts = [i * a1 + j * a2 for i in range(-2, 3) for j in range(-2, 3) if max(abs(i), abs(j), abs(i + j)) <= 2]
-    return np.array(pts)
-
-
-def hex_description(controls_per_subaperture: int = 3) -> RigDescription:
-    centres = hex19()
-    radius = float(np.max(np.hypot(centres[:, 0], centres[:, 1]))) + D / 2
-    n = len(centres)
-    names = [f"piston_{i:02d}" for i in range(n)]
-    if controls_per_subaperture == 3:
-        names += [f"tilt_x_{i:02d}" for i in range(n)] + [f"tilt_y_{i:02d}" for i in range(n)]
-    return RigDescription(
-        rig="hex19",
-        scenario="beam",
-        channels=tuple(ChannelSpec(name, "rad", -1e3, 1e3) for name in names),
-        image=ImageSpec(16, 16, 0.01, -0.08, -0.08),
-        time_step_s=5e-5,
-        timing_mode=TimingMode.LOCKSTEP,
-        geometry=Geometry(
-            subaperture_x_m=tuple(centres[:, 0]),
-            subaperture_y_m=tuple(centres[:, 1]),
-            subaperture_diameter_m=D,
-            controls_per_subaperture=controls_per_subaperture,
-            aperture_diameter_m=2 * radius,
-            wavelength_m=1.064e-6,
-            distance_m=5000.0,
-        ),
-    )
+from protocol.messages import CommandKind
+from tests.helpers import SUBAPERTURE_D as D
+from tests.helpers import hex_description
 
 
 def test_noll_ordering() -> None:

@@ -73,7 +73,7 @@ def resolve_settings(spec: RunSpec, description: RigDescription, device: str) ->
     (controller.spgd, ``tilt_scale="aperture"``): 1 for pistons (rad) and 2/d for tilts
     (rad/m), so one perturbation amplitude moves a subaperture's edge phase equally
     through its piston and its tilts. ``control="focus"`` (the ``none`` controller) holds the
-    geometric focus (controller.zernike.focus_command). AI runs sample their diagnostics
+    geometric focus (controller.registry). AI runs sample their diagnostics
     (controller.ai.diagnostics) every DIAGNOSTICS_EVERY steps unless the spec says otherwise.
     """
     from controller.experiments.definitions import DIAGNOSTICS_EVERY
@@ -82,10 +82,6 @@ def resolve_settings(spec: RunSpec, description: RigDescription, device: str) ->
     if settings.get("channel_scale") == "aperture":
         d = description.geometry.subaperture_diameter_m
         settings["channel_scale"] = [2.0 / d if c.unit == "rad/m" else 1.0 for c in description.channels]
-    if spec.controller == "none" and settings.get("control") == "focus":
-        from controller.zernike import focus_command
-
-        settings["control"] = focus_command(description).tolist()
     if spec.controller.startswith("ai"):
         if spec.train_steps is not None:
             settings["train_iterations"] = spec.train_exchanges

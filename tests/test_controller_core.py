@@ -1,0 +1,59 @@
+"""The controller's I/O-free core: matching frames to commands (stale frames) and the frame accounting
+(missed, duplicate, late frames, plant restarts) that its status counters report."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from controller.core import ControllerCore, FrameAccounting
+from controller.registry import build_controller
+from plant.scenarios import make_rig
+from protocol.messages import Frame
+
+
+def _frame(seq: int, command_seq: int, k: int) -> Frame:
+    return Frame(seq=seq, command_seq=command_seq, sim_time_s=0.0, metric=0.5,
+                 image=np.zeros((4, 4), np.float32), control=np.zeros(k), pixel_pitch_m=1e-3)
+
+
+def test_a_frame_that_does_not_answer_the_last_command_is_stale_and_changes_nothing() -> None:
+    desc = make_rig("tracking").describe()
+    core = ControllerCore(build_controller("spgd", desc, seed=1), desc)
+    first = core.start(clock=lambda: 0)
+    second = core.on_frame(_frame(1, first.seq, desc.num_channels), clock=lambda: 0)
+    assert second.seq == 2 and second.frame_seq == 1 and core.stats.iterations == 1
+    # A late answer to the first command (or one from another controller's command) is stale.
+    assert core.on_frame(_frame(2, first.seq, desc.num_channels), clock=lambda: 0) is None
+    assert core.on_frame(_frame(3, 7, desc.num_channels), clock=lambda: 0) is None
+    assert core.stale_frames == 2 and core.command_seq == 2 and core.stats.iterations == 1
+    assert core.last_command is second
+    third = core.on_frame(_frame(4, second.seq, desc.num_channels), clock=lambda: 0)
+    assert third.seq == 3 and third.frame_seq == 4 and core.stats.iterations == 2
+
+
+def test_gaps_count_as_missed_unless_skipped_as_stale() -> None:
+    acc = FrameAccounting()
+    for seq in (1, 2, 3, 6, 7):  # 4 and 5 never arrived
+        acc.observe(seq, 0, 0, 10)
+    assert (acc.missed, acc.duplicates, acc.restarts) == (2, 0, 0)
+    acc.observe(11, 0, 0, 10, skipped=3)  # 8, 9, 10 were received and skipped in free run
+    assert acc.missed == 2
+    acc.observe(15, 0, 0, 10, skipped=1)  # 12, 13, 14: one skipped, two lost
+    assert acc.missed == 4
+
+
+def test_a_repeated_frame_is_a_duplicate_and_a_smaller_number_a_restart() -> None:
+    acc = FrameAccounting()
+    for seq in (1, 2, 3, 3):  # the plant answered a resent command with its last frame
+        acc.observe(seq, 0, 0, 10)
+    assert (acc.missed, acc.duplicates, acc.restarts) == (0, 1, 0)
+    for seq in (1, 2, 3, 4):  # a new plant numbers from 1 again: one restart, nothing missed
+        acc.observe(seq, 0, 0, 10)
+    assert (acc.missed, acc.duplicates, acc.restarts) == (0, 1, 1)
+
+
+def test_a_frame_older_than_the_budget_on_arrival_is_late() -> None:
+    acc = FrameAccounting()
+    acc.observe(1, publish_time_ns=1_000, now_ns=1_500, budget_ns=500)
+    acc.observe(2, publish_time_ns=1_000, now_ns=1_501, budget_ns=500)
+    assert acc.late == 1
