@@ -12,12 +12,12 @@ import numpy as np
 import psutil
 import zenoh
 
-from controller.launcher import Child
+from powerbeam.launcher import Child
 from protocol import keys
 from protocol.messages import ChannelSpec, Geometry, ImageSpec, RigDescription, TimingMode
 from protocol.session import TransportConfig, loopback
 
-ENTRY = [sys.executable, "-m", "controller.cli"]
+ENTRY = [sys.executable, "-m", "powerbeam.cli"]
 
 
 def service(name: str, tmp: Path, *args: str) -> Child:

@@ -14,12 +14,12 @@ from controller.ai.bench import bench_description
 from controller.ai.gru import gru_sequence
 from controller.ai.learner import Learner
 from controller.ai.network import TopologySpec, build_network, parameter_count
-from controller.loop import run_inprocess
 from controller.registry import ControllerConfigError
 from controller.spgd import SCENARIO_DEFAULTS as SPGD_DEFAULTS
 from controller.spgd import SPGD, SPGDConfig
 from controller.zernike import focus_command
 from plant.scenarios import make_rig
+from powerbeam.loop import run_inprocess
 from protocol.messages import CommandKind
 from tests.helpers import hex_description
 

@@ -9,17 +9,17 @@ import time
 
 import pytest
 
-from controller.launcher import RunSpec, launch
-from controller.loop import run_inprocess
 from controller.registry import build_controller
 from plant.scenarios import make_rig
+from powerbeam.launcher import RunSpec, launch
+from powerbeam.loop import run_inprocess
 from protocol.control import ask
 from protocol.session import TransportConfig, loopback
 from tests.helpers import descendants, service
 
 pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
 
-POWERBEAM = [sys.executable, "-m", "controller.cli"]
+POWERBEAM = [sys.executable, "-m", "powerbeam.cli"]
 
 
 def test_ai_train_then_inference_on_tracking(tmp_path) -> None:

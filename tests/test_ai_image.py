@@ -22,11 +22,11 @@ import torch
 from controller.ai.diagnostics import Diagnostics
 from controller.ai.space import ControlSpace
 from controller.ai.supervised import supervised_fit
-from controller.loop import run_inprocess
 from controller.registry import build_controller
 from controller.spgd import SPGD, SPGDConfig
 from controller.zernike import focus_command
 from plant.scenarios import make_rig
+from powerbeam.loop import run_inprocess
 from protocol.messages import FrameFlag, ImageSpec
 from tests.helpers import hex_description
 

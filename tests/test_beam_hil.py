@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from controller.launcher import RunSpec, launch
+from powerbeam.launcher import RunSpec, launch
 from tests.helpers import descendants
 
 pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)

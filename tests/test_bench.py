@@ -13,7 +13,7 @@ from tests.helpers import descendants
 
 pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
 
-POWERBEAM = [sys.executable, "-m", "controller.cli"]
+POWERBEAM = [sys.executable, "-m", "powerbeam.cli"]
 FIGURES = ("rtt_p50_us", "rtt_p90_us", "rtt_p99_us", "rtt_p999_us", "rtt_max_us", "jitter_us", "iterations_per_s",
            "overruns")
 

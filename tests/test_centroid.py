@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.loop import run_inprocess
 from controller.registry import ControllerConfigError, build_controller
 from controller.zernike import focus_command
 from plant.scenarios import make_rig
+from powerbeam.loop import run_inprocess
 
 
 def _mean_j(controller_name: str, settings: dict, steps: int, **plant) -> float:

@@ -11,12 +11,12 @@ import time
 import psutil
 import pytest
 
-from controller.launcher import LaunchError, RunSpec, launch
+from powerbeam.launcher import LaunchError, RunSpec, launch
 from tests.helpers import descendants, recorded_phase_means
 
 pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
 
-POWERBEAM = [sys.executable, "-m", "controller.cli"]
+POWERBEAM = [sys.executable, "-m", "powerbeam.cli"]
 
 
 def powerbeam(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:

@@ -12,10 +12,10 @@ import zenoh
 from click.testing import CliRunner
 
 from plant.core import PlantCore
+from powerbeam.conformance_cli import conformance_command
 from protocol import codec, keys
 from protocol.codec import encode_frame, encode_rig_description, encode_status
 from protocol.conformance import format_results, run_conformance
-from protocol.conformance_cli import conformance_command
 from protocol.messages import ChannelSpec, Frame, ImageSpec, RigDescription, Status, TimingMode
 from protocol.session import FRAME_QOS, TransportConfig, loopback
 from tests.helpers import ServedMopa, descendants, service

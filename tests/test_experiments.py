@@ -1,4 +1,4 @@
-"""The paper's experiments (controller.experiments, `powerbeam experiment`) on the tiny preset.
+"""The paper's experiments (powerbeam.experiments, `powerbeam experiment`) on the tiny preset.
 
 Each experiment runs end to end in a temporary directory: MCAP recordings readable with
 recorder.reading.RecordingScan (frames, commands, rig description, phase switches, run
@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from controller.experiments import EXPERIMENTS, ExperimentError, RunSpec, runs
-from controller.experiments.cli import experiment_command
-from controller.experiments.trace import Trace
+from powerbeam.experiments import EXPERIMENTS, ExperimentError, RunSpec, runs
+from powerbeam.experiments.cli import experiment_command
+from powerbeam.experiments.trace import Trace
 from protocol.codec import decode_command, decode_frame, decode_rig_description
 from recorder.reading import RecordingScan
 from tests.helpers import recorded_phase_means

@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from controller.loop import run_inprocess
 from controller.registry import build_controller
 from plant.scenarios import make_rig
+from powerbeam.loop import run_inprocess
 from protocol import decode_command, decode_frame
 from tests.helpers import Tap, descendants, service, wait_exit
 

@@ -19,7 +19,7 @@ import time
 
 import pytest
 
-from controller.launcher import Child
+from powerbeam.launcher import Child
 from protocol import keys
 from protocol.codec import decode_frame, decode_status
 from protocol.messages import FrameFlag
@@ -89,7 +89,7 @@ class Hosts:
         self.root_links.clear()
 
     def child(self, host: str, name: str, tmp, *args: str) -> Child:
-        child = Child(name, ["ip", "netns", "exec", self.ns[host], sys.executable, "-m", "controller.cli", *args],
+        child = Child(name, ["ip", "netns", "exec", self.ns[host], sys.executable, "-m", "powerbeam.cli", *args],
                       tmp / f"{name}.log")
         child.start()
         return child
@@ -196,7 +196,7 @@ def test_link_cut_puts_the_plant_in_its_safe_state_and_the_loop_resumes(tmp_path
 def test_loop_through_a_router(tmp_path, free_ports) -> None:
     """Plant and controller as Zenoh clients of ``powerbeam router``: every message goes through it."""
     router_port, plant_port = free_ports(2)
-    router = Child("router", [sys.executable, "-m", "protocol.router_cli", "--listen", loopback(router_port)],
+    router = Child("router", [sys.executable, "-m", "powerbeam.router_cli", "--listen", loopback(router_port)],
                    tmp_path / "router.log")
     router.start()
     client = ("--zenoh-mode", "client", "--connect", loopback(router_port))

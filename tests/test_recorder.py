@@ -14,18 +14,18 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from controller.launcher import RunSpec, launch
+from powerbeam.launcher import RunSpec, launch
+from powerbeam.reevaluate import reevaluate
 from protocol import decode_command, encode_command, encode_frame
 from protocol.messages import Command, Frame
 from recorder.reading import RecordingError, RecordingScan
 from recorder.recover import recover
-from recorder.replay import reevaluate
 from recorder.report import report
 from recorder.service import fresh_path
 from recorder.writer import RecordingWriter, WriterConfig
 from tests.helpers import Tap, descendants, service, wait_exit
 
-POWERBEAM = [sys.executable, "-m", "controller.cli"]
+POWERBEAM = [sys.executable, "-m", "powerbeam.cli"]
 
 
 @pytest.fixture(scope="module")

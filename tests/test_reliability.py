@@ -200,7 +200,7 @@ def _iterations(port: int) -> int:
 
 @pytest.mark.hil
 def test_soak_short(tmp_path) -> None:
-    out = subprocess.run([sys.executable, "-m", "controller.cli", "soak", "--duration", "12", "--out",
+    out = subprocess.run([sys.executable, "-m", "powerbeam.cli", "soak", "--duration", "12", "--out",
                           str(tmp_path / "soak.mcap"), "--json"], capture_output=True, text=True, timeout=300)
     r = json.loads(out.stdout)
     checks = r["checks"]
@@ -214,7 +214,7 @@ def test_soak_short(tmp_path) -> None:
 @pytest.mark.slow
 @pytest.mark.hil
 def test_soak_ten_minutes(tmp_path) -> None:
-    out = subprocess.run([sys.executable, "-m", "controller.cli", "soak", "--duration", "600", "--out",
+    out = subprocess.run([sys.executable, "-m", "powerbeam.cli", "soak", "--duration", "600", "--out",
                           str(tmp_path / "soak.mcap"), "--json"], capture_output=True, text=True, timeout=1200)
     assert out.returncode == 0, out.stdout[-3000:]
     assert json.loads(out.stdout)["passed"]

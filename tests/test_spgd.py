@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.loop import run_inprocess
 from controller.registry import ControllerConfigError, build_controller
 from controller.spgd import SPGD, SPGDConfig
 from plant.scenarios import make_rig
+from powerbeam.loop import run_inprocess
 from protocol.messages import CommandKind
 
 

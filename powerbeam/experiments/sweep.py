@@ -13,8 +13,8 @@ import multiprocessing
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-from controller.experiments.runner import RunResult, finished, run_spec
-from controller.experiments.spec import RunSpec
+from powerbeam.experiments.runner import RunResult, finished, run_spec
+from powerbeam.experiments.spec import RunSpec
 
 _slot: int = 0
 

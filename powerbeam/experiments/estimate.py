@@ -14,9 +14,9 @@ import json
 import time
 from pathlib import Path
 
-from controller.experiments.definitions import runs
-from controller.experiments.runner import machine, plant_settings, resolve_settings
-from controller.experiments.spec import RunSpec
+from powerbeam.experiments.definitions import runs
+from powerbeam.experiments.runner import machine, plant_settings, resolve_settings
+from powerbeam.experiments.spec import RunSpec
 
 WARMUP = 8
 MEASURED = 24
@@ -32,9 +32,9 @@ def _cost_key(spec: RunSpec) -> str:
 
 def _time_mode(spec: RunSpec, device: str, training: bool) -> tuple[float, float]:
     """(set-up seconds, seconds per exchange) of ``spec``'s rig and controller, training/iterating or not."""
-    from controller.loop import run_inprocess
     from controller.registry import build_controller
     from plant.scenarios import make_rig
+    from powerbeam.loop import run_inprocess
 
     rig = make_rig(spec.scenario, preset=spec.preset, overrides=plant_settings(spec, device, None),
                    rig_name=spec.scenario, seed=spec.seed)

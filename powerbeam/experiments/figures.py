@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.experiments.analysis import Results, zernike_coefficients
-from controller.experiments.runner import RunResult
-from controller.experiments.trace import Trace
+from powerbeam.experiments.analysis import Results, zernike_coefficients
+from powerbeam.experiments.runner import RunResult
+from powerbeam.experiments.trace import Trace
 
 DPI = 110
 COLORS = {"none": "0.55", "focus": "0.3", "spgd": "tab:blue", "ai": "tab:red", "ai_inference": "tab:orange",

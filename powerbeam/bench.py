@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.launcher import Child, _entry, free_port
+from powerbeam.launcher import Child, _entry, free_port
 from protocol.codec import encode_command, encode_frame
 from protocol.messages import Command, Frame
 

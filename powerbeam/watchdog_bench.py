@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.launcher import Child, LaunchError, _entry, free_port
+from powerbeam.launcher import Child, LaunchError, _entry, free_port
 from protocol import FrameFlag, decode_frame, keys
 from protocol.session import TransportConfig
 

@@ -99,7 +99,7 @@ class RunSpec:
 
 
 def _entry() -> list[str]:
-    return [sys.executable, "-m", "controller.cli"]
+    return [sys.executable, "-m", "powerbeam.cli"]
 
 
 def launch(spec: RunSpec, *, workdir: str | None = None, on_start=None) -> dict:

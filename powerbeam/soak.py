@@ -15,7 +15,7 @@ from pathlib import Path
 
 import psutil
 
-from controller.launcher import RunSpec, launch
+from powerbeam.launcher import RunSpec, launch
 from recorder.reading import RecordingScan
 from recorder.report import SequenceCheck
 

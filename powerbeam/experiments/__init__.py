@@ -1,6 +1,6 @@
 """The paper's numerical experiments (section 3: figures 6, 8, 9, 10, 11) on the project's own plant and controllers.
 
-Each run goes through ``controller.loop.run_inprocess`` (lockstep, the frame stream of a
+Each run goes through ``powerbeam.loop.run_inprocess`` (lockstep, the frame stream of a
 two-process run) with an MCAP recording; an experiment writes PNG figures in the paper's
 layout and a ``summary.json`` of its numbers, and resumes after an interruption.
 
@@ -11,14 +11,14 @@ Modules: ``spec`` (a run as data), ``definitions`` (the experiments and their pr
 ``estimate`` (run time from measured per-exchange costs), ``cli`` (``powerbeam experiment``).
 """
 
-from controller.experiments.definitions import EXPERIMENTS, PRESETS, runs
-from controller.experiments.spec import ExperimentError, RunSpec
+from powerbeam.experiments.definitions import EXPERIMENTS, PRESETS, runs
+from powerbeam.experiments.spec import ExperimentError, RunSpec
 
 __all__ = ["EXPERIMENTS", "PRESETS", "ExperimentError", "RunSpec", "run_experiment", "runs"]
 
 
 def run_experiment(*args, **kwargs):
-    """controller.experiments.experiment.run_experiment (imported on use: it pulls in matplotlib and torch)."""
-    from controller.experiments.experiment import run_experiment as run
+    """powerbeam.experiments.experiment.run_experiment (imported on use: it pulls in matplotlib and torch)."""
+    from powerbeam.experiments.experiment import run_experiment as run
 
     return run(*args, **kwargs)

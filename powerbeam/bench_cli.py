@@ -6,7 +6,7 @@ import json
 
 import click
 
-from plant.cli import make_transport, transport_options
+from powerbeam.plant_cli import make_transport, transport_options
 
 
 def _progress(quiet: bool):
@@ -30,7 +30,7 @@ def bench_group() -> None:
 @click.option("--quiet", is_flag=True, help="no progress messages")
 def latency_command(duration, budget_us, freerun_rate, plot_path, as_json, quiet):
     """Raw Zenoh ping-pong vs the plant<->controller loop (none, SPGD), plus free-run command age."""
-    from controller.bench import bench_latency, plot_latency
+    from powerbeam.bench import bench_latency, plot_latency
 
     result = bench_latency(duration, budget_us, freerun_rate, progress=_progress(quiet),
                            keep_samples=plot_path is not None)
@@ -116,7 +116,7 @@ def recorder_bench_command(duration, compressions, as_json, quiet):
 @click.option("--json", "as_json", is_flag=True)
 def controller_bench_command(duration, device, as_json):
     """SPGD step cost (K = 57) and, when available, AI inference and training-update cost per preset."""
-    from controller.bench import bench_spgd
+    from powerbeam.bench import bench_spgd
 
     r = {"spgd": bench_spgd(seconds=duration)}
     try:
@@ -145,7 +145,7 @@ def controller_bench_command(duration, device, as_json):
 @click.option("--quiet", is_flag=True, help="no progress messages")
 def watchdog_bench_command(frame_rate, watchdog_ms, trials, as_json, quiet):
     """kill -9 of the controller in free run: time and frames to the plant's safe state (docs/reliability.md)."""
-    from controller.watchdog_bench import bench_watchdog, format_watchdog
+    from powerbeam.watchdog_bench import bench_watchdog, format_watchdog
 
     r = bench_watchdog(frame_rate, watchdog_ms, trials, progress=_progress(quiet))
     click.echo(json.dumps(r, indent=2) if as_json else format_watchdog(r))

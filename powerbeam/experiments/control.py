@@ -5,7 +5,7 @@ control SPGD applied (every later step is one APPLY of it), which is what a
 hardware SPGD controller frozen at that moment does. The AI controllers switch
 themselves with ``train_iterations``; for them (and ``none``) this wrapper only
 forwards. It also keeps the controller's first action, which
-``controller.loop.run_inprocess`` sends without passing it to its frame callback,
+``powerbeam.loop.run_inprocess`` sends without passing it to its frame callback,
 so the recording holds every command.
 """
 

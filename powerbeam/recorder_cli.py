@@ -6,7 +6,7 @@ import json
 
 import click
 
-from plant.cli import make_transport, transport_options
+from powerbeam.plant_cli import make_transport, transport_options
 from recorder.service import RecorderService, RecorderServiceConfig
 from recorder.writer import COMPRESSIONS, WriterConfig
 
@@ -100,8 +100,9 @@ def replay_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, f
                    rename_rig, wait_for, controller, seed, settings, fail_above, as_json):
     """Republish a recording onto Zenoh with its timing, or re-evaluate a controller on it (--controller)."""
     from plant.scenarios import parse_overrides
+    from powerbeam.reevaluate import reevaluate
     from recorder.reading import RecordingError
-    from recorder.replay import reevaluate, republish
+    from recorder.replay import republish
 
     if controller:
         r = reevaluate(file, controller, seed=seed, overrides=parse_overrides(settings))

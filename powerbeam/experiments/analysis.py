@@ -12,8 +12,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from controller.experiments.runner import RunResult
-from controller.experiments.trace import Trace
+from powerbeam.experiments.runner import RunResult
+from powerbeam.experiments.trace import Trace
 
 Results = dict[str, RunResult]
 

@@ -1,13 +1,13 @@
 """Running one configured experiment run in process: lockstep loop, MCAP recording, progress, resume.
 
 The rig and controller come from the project's registries (``plant.scenarios.make_rig``,
-``controller.registry.build_controller``) and run through ``controller.loop.run_inprocess``,
+``controller.registry.build_controller``) and run through ``powerbeam.loop.run_inprocess``,
 which gives exactly the frame stream of a two-process lockstep run (docs/api.md).
 Each run has its own directory with
 
 - ``recording.mcap``: every frame and command, the rig description on ``powerbeam/<rig>/info``,
-  phase switches on ``powerbeam/<rig>/phase``, run metadata (controller.experiments.recording);
-- ``trace.npz``: the APPLY-frame series the figures use (controller.experiments.trace);
+  phase switches on ``powerbeam/<rig>/phase``, run metadata (powerbeam.experiments.recording);
+- ``trace.npz``: the APPLY-frame series the figures use (powerbeam.experiments.trace);
 - ``summary.json``: written last, atomically. A run whose summary exists and holds the same
   spec is finished and is skipped (resume after an interruption); any other content of the
   directory is a run that did not finish and is redone from the start.
@@ -25,10 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.experiments.control import ExperimentController
-from controller.experiments.recording import RunRecording
-from controller.experiments.spec import RunSpec
-from controller.experiments.trace import Trace, TraceBuilder
+from powerbeam.experiments.control import ExperimentController
+from powerbeam.experiments.recording import RunRecording
+from powerbeam.experiments.spec import RunSpec
+from powerbeam.experiments.trace import Trace, TraceBuilder
 from protocol.messages import Command, FrameFlag, RigDescription
 
 SUMMARY = "summary.json"
@@ -76,7 +76,7 @@ def resolve_settings(spec: RunSpec, description: RigDescription, device: str) ->
     geometric focus (controller.registry). AI runs sample their diagnostics
     (controller.ai.diagnostics) every DIAGNOSTICS_EVERY steps unless the spec says otherwise.
     """
-    from controller.experiments.definitions import DIAGNOSTICS_EVERY
+    from powerbeam.experiments.definitions import DIAGNOSTICS_EVERY
 
     settings = dict(spec.settings)
     if settings.get("channel_scale") == "aperture":
@@ -200,9 +200,9 @@ def run_spec(
     """
     from tqdm import tqdm
 
-    from controller.loop import run_inprocess
     from controller.registry import build_controller
     from plant.scenarios import make_rig
+    from powerbeam.loop import run_inprocess
 
     directory = Path(runs_dir) / spec.name
     done = finished(directory, spec)

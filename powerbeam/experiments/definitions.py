@@ -16,7 +16,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
-from controller.experiments.spec import ExperimentError, RunSpec
+from powerbeam.experiments.spec import ExperimentError, RunSpec
 
 PRESETS = ("tiny", "fast", "paper")
 BEAM_PRESET = {"tiny": "fast", "fast": "fast", "paper": "paper"}

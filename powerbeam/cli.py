@@ -1,8 +1,9 @@
 """The ``powerbeam`` console command.
 
-Subcommands live next to what they drive: ``plant`` in plant/cli.py, the
-controller service and ``run`` (which orchestrates the processes) here. User
-errors print one line and exit non-zero; tracebacks are for bugs only.
+The root group, ``controller`` and ``run`` are here; the other verbs are in
+powerbeam/*_cli.py (plant, record/replay/report/recover, bench, conformance,
+router, security) and powerbeam/experiments/cli.py. User errors print one line
+and exit non-zero; tracebacks are for bugs only.
 """
 
 from __future__ import annotations
@@ -14,21 +15,21 @@ from pathlib import Path
 
 import click
 
-from controller.bench_cli import bench_group
-from controller.experiments.cli import experiment_command
-from controller.launcher import LaunchError, RunSpec, launch
 from controller.registry import CONTROLLERS, ControllerConfigError, build_controller
 from controller.service import ControllerService, ControllerServiceConfig
-from plant.cli import make_transport, plant_command, transport_options
 from plant.rig import RigError
 from plant.scenarios import SCENARIOS, ScenarioError, make_rig, parse_overrides
-from protocol.conformance_cli import conformance_command
+from powerbeam.bench_cli import bench_group
+from powerbeam.conformance_cli import conformance_command
+from powerbeam.experiments.cli import experiment_command
+from powerbeam.launcher import LaunchError, RunSpec, launch
+from powerbeam.plant_cli import make_transport, plant_command, transport_options
+from powerbeam.recorder_cli import record_command, recover_command, replay_command, report_command
+from powerbeam.router_cli import router_command
+from powerbeam.security_cli import security_group
 from protocol.errors import ProtocolError
 from protocol.node import NodeError
-from protocol.router_cli import router_command
-from protocol.security_cli import security_group
 from protocol.session import TransportConfigError
-from recorder.cli import record_command, recover_command, replay_command, report_command
 from recorder.reading import RecordingError
 
 USER_ERRORS = (ScenarioError, ControllerConfigError, TransportConfigError, NodeError, LaunchError, RigError,
@@ -128,7 +129,7 @@ def status_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, t
 @click.option("--json", "as_json", is_flag=True)
 def soak_command(duration, out, grid, compression, keep, as_json):
     """Long run at full rate with the recorder; then audit sequence numbers and memory growth."""
-    from controller.soak import format_soak, soak
+    from powerbeam.soak import format_soak, soak
 
     r = soak(duration, out=out, grid=grid, compression=compression, keep=keep,
              progress=lambda m: click.echo(f"[soak] {m}", err=True))

@@ -14,12 +14,12 @@ from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 
-from controller.experiments.analysis import ANALYSES
-from controller.experiments.definitions import experiment, runs
-from controller.experiments.figures import FIGURES
-from controller.experiments.runner import machine, write_json
-from controller.experiments.spec import ExperimentError
-from controller.experiments.sweep import run_all
+from powerbeam.experiments.analysis import ANALYSES
+from powerbeam.experiments.definitions import experiment, runs
+from powerbeam.experiments.figures import FIGURES
+from powerbeam.experiments.runner import machine, write_json
+from powerbeam.experiments.spec import ExperimentError
+from powerbeam.experiments.sweep import run_all
 
 SUMMARY = "summary.json"
 

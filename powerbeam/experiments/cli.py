@@ -1,6 +1,6 @@
 """``powerbeam experiment NAME``: the paper's figures 6, 8-11 (section 3) run in process, recorded and plotted.
 
-Registered in controller/cli.py with ``cli.add_command(experiment_command)``. User errors
+Registered in powerbeam/cli.py with ``cli.add_command(experiment_command)``. User errors
 (unknown experiment or preset, no CUDA, bad settings) print one line and exit 1.
 """
 
@@ -11,8 +11,8 @@ from pathlib import Path
 
 import click
 
-from controller.experiments.definitions import CONDITIONINGS, EXPERIMENTS, PRESETS
-from controller.experiments.spec import ExperimentError
+from powerbeam.experiments.definitions import CONDITIONINGS, EXPERIMENTS, PRESETS
+from powerbeam.experiments.spec import ExperimentError
 
 NAMES = (*EXPERIMENTS, "all")
 
@@ -97,8 +97,8 @@ def experiment_command(name, preset, device, seed, seeds, conditioning, train_fa
         say = (lambda m: click.echo(m, err=True)) if progress else None
         for one in names:
             if only_estimate:
-                from controller.experiments.estimate import estimate, write_estimate
-                from controller.experiments.experiment import check_device, experiment_directory
+                from powerbeam.experiments.estimate import estimate, write_estimate
+                from powerbeam.experiments.experiment import check_device, experiment_directory
 
                 check_device(device)
                 result = estimate(one, preset, seed, device, say=say, seeds=seeds, conditioning=conditioning,
@@ -109,7 +109,7 @@ def experiment_command(name, preset, device, seed, seeds, conditioning, train_fa
                            f"{result['total_s']:.0f} s = {result['total_h']:.2f} h = {result['total_days']:.2f} days "
                            f"one run after another on this machine")
                 continue
-            from controller.experiments.experiment import run_experiment
+            from powerbeam.experiments.experiment import run_experiment
 
             summary = run_experiment(one, preset=preset, seed=seed, seeds=seeds, conditioning=conditioning,
                                      train_factor=train_factor, out=Path(out), device=device, workers=workers,

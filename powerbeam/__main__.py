@@ -1,0 +1,5 @@
+"""``python -m powerbeam``: the console command."""
+
+from powerbeam.cli import main
+
+main()
