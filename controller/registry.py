@@ -9,11 +9,12 @@ from pydantic import BaseModel
 
 from controller.base import Controller, NullController
 from controller.spgd import SCENARIO_DEFAULTS, SPGD, ZERNIKE_DEFAULTS, SPGDConfig
+from protocol.errors import UserError
 from protocol.messages import RigDescription
 from protocol.settings import validate_settings
 
 
-class ControllerConfigError(ValueError):
+class ControllerConfigError(UserError, ValueError):
     """Unknown controller or invalid controller setting (one line, user-facing)."""
 
 

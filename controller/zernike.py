@@ -37,6 +37,7 @@ import numpy as np
 
 from controller.base import Action, Controller
 from controller.spgd import SPGD, SPGDConfig
+from protocol.errors import UserError
 from protocol.messages import ChannelSpec, Frame, Geometry, RigDescription
 
 TiltScaling = Literal["least_squares", "paper"]
@@ -59,7 +60,7 @@ _MODE_NAMES = {
 }
 
 
-class GeometryError(ValueError):
+class GeometryError(UserError, ValueError):
     """The rig description has no (usable) transmitter geometry for Zernike decoupling."""
 
 

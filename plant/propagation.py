@@ -35,9 +35,10 @@ from typing import Any
 import numpy as np
 
 from plant.fft import FFTBackend, get_backend
+from protocol.errors import UserError
 
 
-class SamplingError(ValueError):
+class SamplingError(UserError, ValueError):
     """The grid cannot sample this configuration (the message names the numbers)."""
 
 

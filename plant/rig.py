@@ -21,10 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protocol.errors import UserError
 from protocol.messages import CommandKind, RigDescription
 
 
-class RigError(RuntimeError):
+class RigError(UserError, RuntimeError):
     """A rig failed or was used out of its lifecycle order."""
 
 

@@ -8,10 +8,11 @@ from collections.abc import Callable
 from pydantic import BaseModel
 
 from plant.rig import EmulatedRig
+from protocol.errors import UserError
 from protocol.settings import validate_settings
 
 
-class ScenarioError(ValueError):
+class ScenarioError(UserError, ValueError):
     """Unknown scenario or preset, or an invalid scenario setting (one line, user-facing)."""
 
 

@@ -15,25 +15,18 @@ from pathlib import Path
 
 import click
 
-from controller.registry import CONTROLLERS, ControllerConfigError, build_controller
+from controller.registry import CONTROLLERS, build_controller
 from controller.service import ControllerService, ControllerServiceConfig
-from plant.rig import RigError
-from plant.scenarios import SCENARIOS, ScenarioError, make_rig, parse_overrides
+from plant.scenarios import SCENARIOS, make_rig, parse_overrides
 from powerbeam.bench_cli import bench_group
 from powerbeam.conformance_cli import conformance_command
 from powerbeam.experiments.cli import experiment_command
-from powerbeam.launcher import LaunchError, RunSpec, launch
+from powerbeam.launcher import RunSpec, launch
 from powerbeam.plant_cli import make_transport, plant_command, transport_options
 from powerbeam.recorder_cli import record_command, recover_command, replay_command, report_command
 from powerbeam.router_cli import router_command
 from powerbeam.security_cli import security_group
-from protocol.errors import ProtocolError
-from protocol.node import NodeError
-from protocol.session import TransportConfigError
-from recorder.reading import RecordingError
-
-USER_ERRORS = (ScenarioError, ControllerConfigError, TransportConfigError, NodeError, LaunchError, RigError,
-               ProtocolError, RecordingError)
+from protocol.errors import UserError
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -281,7 +274,7 @@ def main(argv: list[str] | None = None) -> None:
     except click.ClickException as exc:
         exc.show()
         sys.exit(exc.exit_code)
-    except USER_ERRORS as exc:
+    except UserError as exc:  # every package's user-facing errors (protocol.errors.UserError)
         click.echo(f"powerbeam: error: {exc}", err=True)
         sys.exit(1)
     except KeyboardInterrupt:

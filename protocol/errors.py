@@ -1,4 +1,8 @@
-"""Typed errors of the protocol layer.
+"""Typed errors of the protocol layer, and the one base of every user-facing error.
+
+:class:`UserError` is what the ``powerbeam`` command reports as one line and a non-zero exit
+(bad input, configuration, files, a peer that is missing): every package's user errors derive
+from it, so the CLI catches one type. Anything else is a bug and keeps its traceback.
 
 Every decoder failure is a :class:`ProtocolError`; its subclasses say which rule
 was broken and carry a short ``reason`` code that services use as a counter key
@@ -8,7 +12,11 @@ was broken and carry a short ``reason`` code that services use as a counter key
 from __future__ import annotations
 
 
-class ProtocolError(ValueError):
+class UserError(Exception):
+    """An error caused by the user's input or environment; its message is the whole report."""
+
+
+class ProtocolError(UserError, ValueError):
     """A message that cannot be accepted: malformed, wrong version, or invalid content."""
 
     reason = "invalid"

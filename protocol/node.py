@@ -20,11 +20,12 @@ import zenoh
 
 from protocol import keys
 from protocol.codec import encode_status
+from protocol.errors import UserError
 from protocol.messages import Status
 from protocol.session import STATUS_QOS, TransportConfig
 
 
-class NodeError(RuntimeError):
+class NodeError(UserError, RuntimeError):
     """A node could not do its job (peer missing, timeout); the message says what and why."""
 
 

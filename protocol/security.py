@@ -32,6 +32,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from protocol import keys
+from protocol.errors import UserError
 from protocol.session import TransportConfig
 
 ROLES = ("plant", "controller", "recorder", "observer", "router")
@@ -44,7 +45,7 @@ _ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "declare_querya
                  "declare_liveliness_subscriber", "liveliness_query"]
 
 
-class SecurityConfigError(ValueError):
+class SecurityConfigError(UserError, ValueError):
     """Security settings that cannot be generated (unknown role, no identities, bad name)."""
 
 

@@ -13,10 +13,12 @@ from pathlib import Path
 
 import zenoh
 
+from protocol.errors import UserError
+
 MODES = ("peer", "client", "router")
 
 
-class TransportConfigError(ValueError):
+class TransportConfigError(UserError, ValueError):
     """A transport setting that Zenoh cannot use (bad endpoint, missing file, bad mode)."""
 
 

@@ -20,10 +20,12 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 
+from protocol.errors import UserError
+
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
-class RecordingError(ValueError):
+class RecordingError(UserError, ValueError):
     """The file is missing, not an MCAP file, or has no readable content (one line, user-facing)."""
 
 

@@ -26,12 +26,13 @@ from typing import Literal
 import numpy as np
 
 from controller.zernike import GeometryError, TiltScaling, ZernikeBasis, focus_command
+from protocol.errors import UserError
 from protocol.messages import ChannelSpec, RigDescription
 
 Offset = Literal["safe", "focus"]
 
 
-class SpaceError(ValueError):
+class SpaceError(UserError, ValueError):
     """A control space this rig cannot have (unknown space or offset, wrong scale length)."""
 
 

@@ -13,8 +13,10 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 
+from protocol.errors import UserError
 
-class ExperimentError(ValueError):
+
+class ExperimentError(UserError, ValueError):
     """Unknown experiment or preset, or an invalid experiment option (one line, user-facing)."""
 
 
