@@ -57,10 +57,6 @@ class RunStats:
     recent_rtt_ns: np.ndarray = field(default_factory=lambda: np.zeros(100_000, dtype=np.int64))
     """The last 100 000 RTT samples (a ring), for histograms."""
 
-    @property
-    def metrics_available(self) -> bool:
-        return self.metric_count > 0
-
     def add_frame(self, phase: str, metric: float, probe: bool) -> None:
         stats = self.phases.get(phase)
         if stats is None:

@@ -238,11 +238,6 @@ class ZernikeBasis:
         return cls(n_z, matrix, noll, aperture_radius(geometry), tilt_scaling)
 
     @property
-    def num_modes(self) -> int:
-        """Q."""
-        return self.matrix.shape[0]
-
-    @property
     def num_channels(self) -> int:
         """K."""
         return self.matrix.shape[1]

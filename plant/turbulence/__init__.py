@@ -13,7 +13,7 @@ direction". This package makes those screens:
   Gendron, Opt. Express 14:988 (2006).
 - :class:`FrozenFlowScreen` and :class:`ExtrudedScreen`: a periodic or an
   infinite screen moved by a wind, sampled on the propagation grid at time t.
-- Path helpers: per-screen r0, plane/spherical r0, Rytov variances
+- Path helpers: per-screen r0, plane/spherical r0, the plane-wave Rytov variance
   (Andrews & Phillips, "Laser Beam Propagation through Random Media").
 
 Units: lengths in metres, spatial frequency f in cycles/m, phase in radians.
@@ -35,7 +35,6 @@ from plant.turbulence.path import (  # noqa: F401
     r0_plane,
     r0_spherical,
     rytov_variance_plane,
-    rytov_variance_spherical,
     screen_layout,
     screen_r0,
     wavenumber,
@@ -70,7 +69,6 @@ __all__ = [
     "r0_plane",
     "r0_spherical",
     "rytov_variance_plane",
-    "rytov_variance_spherical",
     "screen_r0",
     "screen_layout",
 ]

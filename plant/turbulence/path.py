@@ -33,11 +33,6 @@ def rytov_variance_plane(cn2: float, wavelength: float, distance: float) -> floa
     return 1.23 * cn2 * wavenumber(wavelength) ** (7.0 / 6.0) * distance ** (11.0 / 6.0)
 
 
-def rytov_variance_spherical(cn2: float, wavelength: float, distance: float) -> float:
-    """Spherical-wave Rytov parameter beta_0^2 = 0.50 Cn2 k^7/6 L^11/6."""
-    return 0.50 * cn2 * wavenumber(wavelength) ** (7.0 / 6.0) * distance ** (11.0 / 6.0)
-
-
 def screen_r0(cn2: float, wavelength: float, thickness: np.ndarray | float) -> np.ndarray:
     """r0 of thin screens standing for slabs of the given thickness: (0.423 k^2 Cn2 dz_i)^-3/5.
 

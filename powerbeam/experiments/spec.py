@@ -99,7 +99,3 @@ class RunSpec:
     def to_json(self) -> dict:
         """The spec as JSON values (tuples become lists), as stored in the run's summary."""
         return json.loads(json.dumps(asdict(self)))
-
-    @classmethod
-    def from_json(cls, values: dict) -> RunSpec:
-        return cls(**values)
