@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from pydantic import BaseModel
@@ -98,20 +99,42 @@ def _ai(name: str) -> Callable[[RigDescription, dict, int], Controller]:
     return build
 
 
-CONTROLLERS: dict[str, Callable[[RigDescription, dict, int], Controller]] = {
-    "none": _none,
-    "spgd": _spgd,
-    "centroid": _centroid,
-    "ai": _ai("ai"),
-    "ai-onestep": _ai("ai-onestep"),
-    "ai-spgd": _ai("ai-spgd"),
+@dataclass(frozen=True)
+class ControllerInfo:
+    """What the rest of the product needs to know about a controller, stated once (not re-derived from names)."""
+
+    build: Callable[[RigDescription, dict, int], Controller]
+    """``(description, overrides, seed) -> Controller``; raises :class:`ControllerConfigError` on bad settings."""
+    learns: bool = False
+    """A learning controller: it has training and inference phases, a network to save and load, and torch."""
+    exchanges_per_step: int = 1
+    """Command/frame exchanges per rig time step while it iterates (SPGD) or trains (AI): 2 for the two-step
+    perturbation (an APPLY and a MEASURE probe, paper section 2.1 and eq. (ts)), 1 otherwise."""
+    summary: str = ""
+
+
+CONTROLLERS: dict[str, ControllerInfo] = {
+    "none": ControllerInfo(_none, summary="no compensation: a constant command (the safe one, 'focus' or K numbers)"),
+    "spgd": ControllerInfo(_spgd, exchanges_per_step=2, summary="two-step SPGD (section 2.1), channels or Zernike"),
+    "centroid": ControllerInfo(_centroid, summary="the geometric focus plus a centroid-tilt integrator (classical)"),
+    "ai": ControllerInfo(_ai("ai"), learns=True, exchanges_per_step=2,
+                         summary="the self-learning CNN+GRU controller, two-step training (eq. ts)"),
+    "ai-onestep": ControllerInfo(_ai("ai-onestep"), learns=True, summary="the AI controller, one-step training (os)"),
+    "ai-spgd": ControllerInfo(_ai("ai-spgd"), learns=True, exchanges_per_step=2,
+                              summary="SPGD plus the AI controller combined (section 2.4)"),
 }
+
+
+def controller_info(name: str) -> ControllerInfo:
+    """The registry entry of ``name``; :class:`ControllerConfigError` for an unknown controller."""
+    info = CONTROLLERS.get(name)
+    if info is None:
+        raise ControllerConfigError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+    return info
 
 
 def build_controller(
     name: str, description: RigDescription, overrides: dict | None = None, seed: int = 0
 ) -> Controller:
     """A controller ready to be reset on ``description``; raise :class:`ControllerConfigError` on bad input."""
-    if name not in CONTROLLERS:
-        raise ControllerConfigError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
-    return CONTROLLERS[name](description, dict(overrides or {}), seed)
+    return controller_info(name).build(description, dict(overrides or {}), seed)

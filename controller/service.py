@@ -20,7 +20,7 @@ from pathlib import Path
 import zenoh
 
 from controller.core import ControllerCore, FrameAccounting
-from controller.registry import build_controller
+from controller.registry import build_controller, controller_info
 from protocol import keys
 from protocol.codec import (
     decode_control_request,
@@ -237,7 +237,7 @@ class ControllerService(Node):
             desc = self.query_info()
             self.description = desc
             overrides = dict(cfg.overrides)
-            if cfg.controller.startswith("ai") or cfg.load_path:
+            if controller_info(cfg.controller).learns or cfg.load_path:
                 # One torch thread: the plant (and the recorder) need the other cores, and idle OpenMP
                 # workers spin-wait on them between steps.
                 overrides.setdefault("threads", 1)

@@ -14,6 +14,7 @@ import json
 import time
 from pathlib import Path
 
+from controller.registry import controller_info
 from powerbeam.experiments.definitions import runs
 from powerbeam.experiments.runner import machine, plant_settings, resolve_settings
 from powerbeam.experiments.spec import RunSpec
@@ -42,10 +43,10 @@ def _time_mode(spec: RunSpec, device: str, training: bool) -> tuple[float, float
     rig.configure()
     setup = time.perf_counter() - t0
     description = rig.describe()
-    name = spec.controller if training or spec.controller.startswith("ai") else "none"
+    name = spec.controller if training or controller_info(spec.controller).learns else "none"
     settings = resolve_settings(spec, description, device) if name == spec.controller else {}
     settings.pop("train_iterations", None)
-    if name.startswith("ai") and not training:
+    if controller_info(name).learns and not training:
         settings["train_iterations"] = 0
     controller = build_controller(name, description, settings, seed=spec.seed)
     marks: list[float] = []

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from controller.registry import controller_info
 from powerbeam.experiments.control import ExperimentController
 from powerbeam.experiments.recording import RunRecording
 from powerbeam.experiments.spec import RunSpec
@@ -82,7 +83,7 @@ def resolve_settings(spec: RunSpec, description: RigDescription, device: str) ->
     if settings.get("channel_scale") == "aperture":
         d = description.geometry.subaperture_diameter_m
         settings["channel_scale"] = [2.0 / d if c.unit == "rad/m" else 1.0 for c in description.channels]
-    if spec.controller.startswith("ai"):
+    if controller_info(spec.controller).learns:
         if spec.train_steps is not None:
             settings["train_iterations"] = spec.train_exchanges
         settings.setdefault("device", device)

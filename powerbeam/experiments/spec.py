@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 
+from controller.registry import controller_info
 from protocol.errors import UserError
 
 
@@ -20,7 +21,6 @@ class ExperimentError(UserError, ValueError):
     """Unknown experiment or preset, or an invalid experiment option (one line, user-facing)."""
 
 
-TWO_STEP_CONTROLLERS = ("spgd", "ai", "ai-spgd")
 """Controllers whose iterations (SPGD) or training steps (AI, eq. (ts)) take an APPLY and a MEASURE."""
 
 
@@ -62,7 +62,7 @@ class RunSpec:
             raise ExperimentError(f"run {self.name}: steps must be >= 1, got {self.steps}")
         if self.train_steps is not None and not 0 <= self.train_steps <= self.steps:
             raise ExperimentError(f"run {self.name}: train_steps {self.train_steps} outside 0..{self.steps}")
-        if self.teacher is not None and not self.controller.startswith("ai"):
+        if self.teacher is not None and not controller_info(self.controller).learns:
             raise ExperimentError(f"run {self.name}: only an AI controller can be fitted to a teacher")
         if self.record_every < 1:
             raise ExperimentError(f"run {self.name}: record_every must be >= 1, got {self.record_every}")
@@ -75,7 +75,7 @@ class RunSpec:
     @property
     def two_step(self) -> bool:
         """Whether an iterating step takes two exchanges (APPLY + MEASURE)."""
-        return self.controller in TWO_STEP_CONTROLLERS
+        return controller_info(self.controller).exchanges_per_step == 2
 
     @property
     def probes_after_training(self) -> bool:
