@@ -6,22 +6,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel
 
 from controller.base import Controller, NullController
+from controller.settings import ControllerConfigError, validate  # noqa: F401 (re-exported)
 from controller.spgd import SCENARIO_DEFAULTS, SPGD, ZERNIKE_DEFAULTS, SPGDConfig
-from protocol.errors import UserError
 from protocol.messages import RigDescription
-from protocol.settings import validate_settings
-
-
-class ControllerConfigError(UserError, ValueError):
-    """Unknown controller or invalid controller setting (one line, user-facing)."""
-
-
-def validate(model: type[BaseModel], values: dict, what: str) -> BaseModel:
-    """Validate controller settings into a pydantic model; the first problem as a ControllerConfigError."""
-    return validate_settings(model, values, what, ControllerConfigError)
 
 
 def _none(description: RigDescription, overrides: dict, seed: int) -> Controller:

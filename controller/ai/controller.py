@@ -100,7 +100,7 @@ class AIController(Controller):
         key = (spec, c.device, c.window, c.update_every, c.optimizer, c.learning_rate, c.momentum,
                c.smoothness_gain, c.l2_gain, c.image_norm, c.credit, c.init, c.zero_init_output, c.output_init_gain)
         if self.learner is None or self.learner.spec != spec:
-            from controller.registry import ControllerConfigError
+            from controller.settings import ControllerConfigError
 
             try:
                 self.learner = self._build_learner(spec)

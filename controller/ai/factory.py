@@ -23,7 +23,7 @@ def scenario_key(description: RigDescription) -> str | None:
 
 def ai_config(name: str, description: RigDescription, overrides: dict, seed: int) -> AIConfig:
     """Validated settings of controller ``name`` on a rig: scenario defaults for the strategy, then ``overrides``."""
-    from controller.registry import ControllerConfigError, validate
+    from controller.settings import ControllerConfigError, validate
 
     if name not in AI_CONTROLLERS:
         raise ControllerConfigError(f"unknown AI controller {name!r}; choose one of {', '.join(AI_CONTROLLERS)}")
@@ -47,10 +47,10 @@ def ai_config(name: str, description: RigDescription, overrides: dict, seed: int
 def build_ai_controller(name: str, description: RigDescription, overrides: dict, seed: int) -> Controller:
     """An :class:`AIController` for registry name ``ai``, ``ai-onestep`` or ``ai-spgd``.
 
-    Raises controller.registry.ControllerConfigError (one line) for an invalid setting,
+    Raises controller.settings.ControllerConfigError (one line) for an invalid setting,
     including a Zernike space on a rig without transmitter geometry.
     """
-    from controller.registry import ControllerConfigError
+    from controller.settings import ControllerConfigError
 
     config = ai_config(name, description, dict(overrides or {}), seed)
     try:
