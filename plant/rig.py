@@ -7,10 +7,26 @@ It has a lifecycle like the hardware interfaces of robotics control frameworks:
     ACTIVE --deactivate()--> INACTIVE --shutdown()--> FINALIZED
     any --(error)--> FAULT
 
-``apply_command`` and ``read`` are only legal while ACTIVE. Errors are raised
-as :class:`RigError` (never swallowed); the service reports them and goes to
-its fault state. The service shell (plant/service.py) does not know whether it
-drives an emulator or hardware.
+What is legal in each state (in the manner of ros2_control's ``SystemInterface``):
+
+============  ===========================================================================
+state         legal calls (the other lifecycle and control calls raise :class:`RigError`)
+============  ===========================================================================
+UNCONFIGURED  ``configure()``; ``describe()`` if the rig knows itself without its devices
+              (emulators do; a driver whose limits come from the hardware raises);
+              ``shutdown()`` (runs the shutdown hook only)
+INACTIVE      ``describe()``, ``activate()``, ``shutdown()``; ``deactivate()`` is a no-op
+ACTIVE        ``describe()``, ``apply_command()``, ``read()``, ``deactivate()`` (safe state,
+              laser off), ``shutdown()`` (deactivates first)
+FAULT         ``describe()``, ``shutdown()`` (still runs the deactivate hook: laser off; an
+              error there is raised after finalizing)
+FINALIZED     ``shutdown()`` again is a no-op; every lifecycle and control call raises
+============  ===========================================================================
+
+``deactivate()`` outside ACTIVE is a no-op. A hook that raises puts the rig in FAULT; the error propagates as :class:`RigError`
+(never swallowed) and the service reports it and goes to its fault state. The
+service shell (plant/service.py) does not know whether it drives an emulator or
+hardware. Nothing is opened or allocated before ``configure()``.
 """
 
 from __future__ import annotations

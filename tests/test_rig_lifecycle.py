@@ -113,3 +113,55 @@ def test_a_failing_configure_faults_without_activating():
     assert rig.state is RigState.FAULT and not rig.laser_on
     rig.shutdown()
     assert rig.state is RigState.FINALIZED
+
+
+# The table in plant/rig.py's docstring: per state, which lifecycle and control calls are legal.
+CALLS = {
+    "configure": lambda r: r.configure(),
+    "activate": lambda r: r.activate(),
+    "apply_command": lambda r: r.apply_command(np.zeros(1)),
+    "read": lambda r: r.read(),
+}
+LEGAL = {
+    RigState.UNCONFIGURED: {"configure"},
+    RigState.INACTIVE: {"activate"},
+    RigState.ACTIVE: {"apply_command", "read"},
+    RigState.FAULT: set(),
+    RigState.FINALIZED: set(),
+}
+
+
+def _in_state(state: RigState) -> FaultyRig:
+    if state is RigState.UNCONFIGURED:
+        return FaultyRig()
+    if state is RigState.INACTIVE:
+        rig = FaultyRig()
+        rig.configure()
+        return rig
+    if state is RigState.FAULT:
+        rig = _active("read")
+        with pytest.raises(RigError):
+            rig.read()
+        rig.fail = None
+        return rig
+    rig = _active()
+    if state is RigState.FINALIZED:
+        rig.shutdown()
+    return rig
+
+
+@pytest.mark.parametrize("state", list(LEGAL), ids=lambda s: s.value)
+@pytest.mark.parametrize("call", sorted(CALLS))
+def test_the_state_table_of_the_rig_docstring(state: RigState, call: str) -> None:
+    rig = _in_state(state)
+    assert rig.state is state
+    if call in LEGAL[state]:
+        CALLS[call](rig)
+    else:
+        with pytest.raises(RigError, match=f"{call}\\(\\) needs state"):
+            CALLS[call](rig)
+        assert rig.state is state  # an illegal call changes nothing
+    rig.describe()  # legal in every state for a rig that knows itself
+    rig.deactivate()  # a no-op outside ACTIVE, never an error
+    rig.shutdown()
+    assert rig.state is RigState.FINALIZED and not rig.laser_on
