@@ -95,19 +95,33 @@ def test_failed_child_is_named_and_others_stopped() -> None:
     assert not descendants()
 
 
+def _default_sigint() -> None:
+    # A suite started as a background job of a non-interactive shell inherits SIGINT ignored, and an
+    # ignored signal stays ignored across exec: give the run the terminal's default, as a user's has.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_stops_everything() -> None:
     proc = subprocess.Popen(POWERBEAM + ["run", "--iterations", "100000000"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
     parent = psutil.Process(proc.pid)
-    deadline = time.monotonic() + 30
-    while len(parent.children()) < 2 and time.monotonic() < deadline:
-        time.sleep(0.1)
-    kids = parent.children(recursive=True)
-    assert len(kids) >= 2
-    time.sleep(2.0)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=30)
-    assert proc.returncode == 130, err
-    assert "Traceback" not in err
-    gone, alive = psutil.wait_procs(kids, timeout=10)
-    assert not alive
+    kids: list[psutil.Process] = []
+    try:
+        deadline = time.monotonic() + 30
+        while len(parent.children()) < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        kids = parent.children(recursive=True)
+        assert len(kids) >= 2
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 130, err
+        assert "Traceback" not in err
+        gone, alive = psutil.wait_procs(kids, timeout=10)
+        assert not alive
+    finally:  # never leave a 10^8-iteration run behind to load the rest of the suite
+        for p in [*kids, parent]:
+            try:
+                p.kill()
+            except psutil.NoSuchProcess:
+                pass
