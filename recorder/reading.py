@@ -74,6 +74,8 @@ class RecordingScan:
                 try:
                     record = next(it)
                 except StopIteration:
+                    # A clean end: the reader has consumed the closing magic after the footer too.
+                    self.good_bytes = fh.tell()
                     break
                 except (McapError, EOFError, struct.error, ValueError, OSError) as exc:
                     self.stop_reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__

@@ -52,6 +52,14 @@ def _messages_before(chunks, offset: int) -> int:
     return int(max(ends) // 1_000_000) if ends else 0
 
 
+def test_a_complete_file_has_no_lost_bytes(recording):
+    """Every byte of a complete recording is read, the closing magic included (it was reported lost)."""
+    path, payloads, _ = recording
+    scan = RecordingScan(path)
+    assert len(list(scan.messages([TOPIC]))) == len(payloads)
+    assert scan.complete and scan.lost_bytes == 0 and scan.good_bytes == path.stat().st_size
+
+
 @pytest.mark.parametrize("where", ["mid-chunk", "chunk-boundary", "zero-tail", "corrupt-middle"])
 def test_recovered_messages_are_the_written_prefix(recording, tmp_path, where):
     path, payloads, chunks = recording
