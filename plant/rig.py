@@ -23,10 +23,11 @@ FAULT         ``describe()``, ``shutdown()`` (still runs the deactivate hook: la
 FINALIZED     ``shutdown()`` again is a no-op; every lifecycle and control call raises
 ============  ===========================================================================
 
-``deactivate()`` outside ACTIVE is a no-op. A hook that raises puts the rig in FAULT; the error propagates as :class:`RigError`
-(never swallowed) and the service reports it and goes to its fault state. The
-service shell (plant/service.py) does not know whether it drives an emulator or
-hardware. Nothing is opened or allocated before ``configure()``.
+``deactivate()`` outside ACTIVE is a no-op. A hook that raises puts the rig in FAULT;
+the error propagates as :class:`RigError` (never swallowed) and the service reports
+it and goes to its fault state. The service shell (plant/service.py) does not know
+whether it drives an emulator or hardware. Nothing is opened or allocated before
+``configure()``.
 """
 
 from __future__ import annotations

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from powerbeam.launcher import Child, _entry, free_port
+from powerbeam.launcher import Child, free_port, powerbeam_argv
 from protocol.codec import encode_command, encode_frame
 from protocol.messages import Command, Frame
 
@@ -60,9 +60,9 @@ def _wait(children: list[Child], main: Child, timeout_s: float) -> None:
 def _raw_case(tmp: Path, duration_s: float, sizes: tuple[int, int], rig: str) -> tuple[dict, list[float]]:
     ep = f"tcp/127.0.0.1:{free_port()}"
     out = tmp / "raw.json"
-    pong = Child("pong", _entry() + ["bench", "pong", "--rig", rig, "--listen", ep, "--bytes", str(sizes[1])],
+    pong = Child("pong", powerbeam_argv() + ["bench", "pong", "--rig", rig, "--listen", ep, "--bytes", str(sizes[1])],
                  tmp / "pong.log")
-    ping = Child("ping", _entry() + ["bench", "ping", "--rig", rig, "--connect", ep, "--bytes", str(sizes[0]),
+    ping = Child("ping", powerbeam_argv() + ["bench", "ping", "--rig", rig, "--connect", ep, "--bytes", str(sizes[0]),
                                      "--duration", str(duration_s), "--out", str(out)], tmp / "ping.log")
     children = [pong, ping]
     try:
@@ -80,10 +80,10 @@ def _loop_case(tmp: Path, name: str, controller: str, duration_s: float, rig: st
                mode: str = "lockstep", frame_rate: float = 1000.0) -> tuple[dict, list[float], dict]:
     plant_ep, ctrl_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     summary, samples, plant_summary = tmp / f"{name}.json", tmp / f"{name}_rtt.json", tmp / f"{name}_plant.json"
-    plant = Child(f"{name}-plant", _entry() + ["plant", "--rig", rig, "--listen", plant_ep, "--mode", mode,
+    plant = Child(f"{name}-plant", powerbeam_argv() + ["plant", "--rig", rig, "--listen", plant_ep, "--mode", mode,
                                                "--frame-rate", str(frame_rate), "--budget-us", str(budget_us),
                                                "--summary", str(plant_summary)], tmp / f"{name}_plant.log")
-    ctrl = Child(f"{name}-controller", _entry() + [
+    ctrl = Child(f"{name}-controller", powerbeam_argv() + [
         "controller", "--rig", rig, "--listen", ctrl_ep, "--connect", plant_ep, "--controller", controller,
         "--iterations", "0", "--duration", str(duration_s), "--warmup", "200", "--budget-us", str(budget_us),
         "--summary", str(summary), "--samples", str(samples), "--quiet"], tmp / f"{name}_controller.log")

@@ -100,7 +100,8 @@ class RunSpec:
         return {k: v for k, v in self.__dict__.items() if k not in ("extra_controller_args", "timeout_s")}
 
 
-def _entry() -> list[str]:
+def powerbeam_argv() -> list[str]:
+    """How a child process starts the ``powerbeam`` command: this interpreter, the installed package."""
     return [sys.executable, "-m", "powerbeam.cli"]
 
 
@@ -118,13 +119,13 @@ def launch(spec: RunSpec, *, workdir: str | None = None, on_start=None) -> dict:
     if spec.zenoh_config:
         common += ["--zenoh-config", spec.zenoh_config]
 
-    plant_argv = _entry() + ["plant", *common, "--listen", plant_ep, "--scenario", spec.scenario,
+    plant_argv = powerbeam_argv() + ["plant", *common, "--listen", plant_ep, "--scenario", spec.scenario,
                              "--seed", str(spec.seed), "--mode", spec.mode, "--frame-rate", str(spec.frame_rate_hz)]
     if spec.preset:
         plant_argv += ["--preset", spec.preset]
     for s in spec.plant_settings:
         plant_argv += ["--set", s]
-    controller_argv = _entry() + ["controller", *common, "--listen", controller_ep, "--connect", plant_ep,
+    controller_argv = powerbeam_argv() + ["controller", *common, "--listen", controller_ep, "--connect", plant_ep,
                                   "--controller", spec.controller, "--iterations", str(spec.iterations),
                                   "--seed", str(spec.seed), "--summary", str(summary_path), "--quiet"]
     if spec.budget_us is not None:
@@ -135,7 +136,7 @@ def launch(spec: RunSpec, *, workdir: str | None = None, on_start=None) -> dict:
 
     children = [Child("plant", plant_argv, tmp / "plant.log")]
     if spec.record:
-        recorder_argv = _entry() + ["record", *common, "--listen", recorder_ep, "--connect", plant_ep,
+        recorder_argv = powerbeam_argv() + ["record", *common, "--listen", recorder_ep, "--connect", plant_ep,
                                     "--connect", controller_ep, "--expect", "plant", "--expect", "controller",
                                     "--out", spec.out, "--compression",
                                     spec.compression, "--summary", str(recording_path),

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from powerbeam.launcher import Child, LaunchError, _entry, free_port
+from powerbeam.launcher import Child, LaunchError, free_port, powerbeam_argv
 from protocol import FrameFlag, decode_frame, keys
 from protocol.session import TransportConfig
 
@@ -68,11 +68,12 @@ def _trial(tmp: Path, index: int, frame_rate_hz: float, watchdog_ms: float, run_
     rig = f"wd{index}"
     plant_ep, ctrl_ep = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
     common = ["--rig", rig]
-    plant = Child("plant", _entry() + ["plant", *common, "--listen", plant_ep, "--mode", "freerun",
+    plant = Child("plant", powerbeam_argv() + ["plant", *common, "--listen", plant_ep, "--mode", "freerun",
                                        "--frame-rate", str(frame_rate_hz), "--watchdog-ms", str(watchdog_ms)],
                   tmp / f"plant{index}.log")
-    controller = Child("controller", _entry() + ["controller", *common, "--listen", ctrl_ep, "--connect", plant_ep,
-                                                 "--controller", "spgd", "--iterations", "0", "--quiet"],
+    controller = Child("controller", powerbeam_argv() + ["controller", *common, "--listen", ctrl_ep,
+                                                         "--connect", plant_ep, "--controller", "spgd",
+                                                         "--iterations", "0", "--quiet"],
                        tmp / f"controller{index}.log")
     observer = None
     try:
