@@ -285,7 +285,7 @@ class ControllerService(Node):
         cfg = self.config
         budget_ns = int(self.budget_us * 1000)
         k = desc.num_channels
-        shape = (desc.image.height, desc.image.width)
+        shape = desc.image_shape
         freerun = desc.timing_mode is TimingMode.FREERUN
         watchdog = threading.Thread(target=self._watchdog, name="controller-watchdog", daemon=True)
         watchdog.start()

@@ -51,6 +51,12 @@ class Child:
     def poll(self) -> int | None:
         return self.process.poll() if self.process else None
 
+    def check_running(self) -> None:
+        """Raise :class:`LaunchError` (naming the child and its last line) if it has exited."""
+        code = self.poll()
+        if code is not None:
+            raise LaunchError(f"{self.name} exited early (exit {code}): {self.last_words() or 'no output'}")
+
     def last_words(self) -> str:
         try:
             lines = [ln for ln in self.log_path.read_text(errors="replace").splitlines() if ln.strip()]
@@ -160,10 +166,8 @@ def launch(spec: RunSpec, *, workdir: str | None = None, on_start=None) -> dict:
                     raise LaunchError(f"controller failed (exit {code}): {controller.last_words() or 'no output'}")
                 break
             for child in children:
-                if child is not controller and child.poll() is not None:
-                    raise LaunchError(
-                        f"{child.name} exited early (exit {child.poll()}): {child.last_words() or 'no output'}"
-                    )
+                if child is not controller:
+                    child.check_running()
             if time.monotonic() > deadline:
                 raise LaunchError(f"run did not finish within {spec.timeout_s:g} s (see logs in {tmp})")
             time.sleep(0.05)

@@ -37,7 +37,7 @@ def reevaluate(path: str | Path, controller: str, *, seed: int | None = None, ov
         # Decoded with the rig's K and image shape: a truncated command is not a valid shorter one.
         k = description.num_channels
         if leaf == "frame":
-            frame = decode_frame(data, channels=k, image_shape=(description.image.height, description.image.width))
+            frame = decode_frame(data, channels=k, image_shape=description.image_shape)
             if frame.command_seq == core.command_seq:
                 cmd = core.on_frame(frame, clock=lambda: 0)
                 produced[cmd.seq] = cmd

@@ -56,9 +56,7 @@ def _wait(condition: Callable[[], bool], timeout_s: float, what: str, children: 
     deadline = time.monotonic() + timeout_s
     while not condition():
         for child in children:
-            if child.poll() is not None:
-                raise LaunchError(f"{child.name} exited early (exit {child.poll()}): "
-                                  f"{child.last_words() or 'no output'}")
+            child.check_running()
         if time.monotonic() > deadline:
             raise LaunchError(f"{what} within {timeout_s:g} s")
         time.sleep(0.01)

@@ -152,6 +152,11 @@ class RigDescription:
         return len(self.channels)
 
     @property
+    def image_shape(self) -> tuple[int, int]:
+        """(height, width) of every frame's image: what ``decode_frame(image_shape=...)`` checks."""
+        return (self.image.height, self.image.width)
+
+    @property
     def lower_limits(self) -> np.ndarray:
         return np.array([c.min for c in self.channels], dtype=np.float64)
 

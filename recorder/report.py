@@ -80,7 +80,7 @@ def analyse(scan: RecordingScan) -> RecordingAnalysis:
         d = a.description
         if d is None:
             return {}
-        return {"channels": d.num_channels, "image_shape": (d.image.height, d.image.width)}
+        return {"channels": d.num_channels, "image_shape": d.image_shape}
 
     def take(leaf: str, data: bytes) -> None:
         try:

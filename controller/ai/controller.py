@@ -43,7 +43,7 @@ def topology_for(config: AIConfig, description: RigDescription, space: ControlSp
     """The network widths of section 2.2 for a rig: K outputs in the controller's space, 10K / 6K by default."""
     d = space.dimension
     extra = 1 + d + (d if config.algorithm == "ai_spgd" else 0)
-    shape = (description.image.height, description.image.width)
+    shape = description.image_shape
     pools = auto_pools(min(shape)) if config.pool_sizes == "auto" else tuple(config.pool_sizes)
     scaled = config.input_scaling == "scaled"
     return TopologySpec(

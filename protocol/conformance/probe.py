@@ -145,7 +145,7 @@ class _Probe:
         now = time.monotonic()
         d = self._desc
         try:
-            f = decode_frame(payload, channels=d.num_channels, image_shape=(d.image.height, d.image.width))
+            f = decode_frame(payload, channels=d.num_channels, image_shape=d.image_shape)
             digest = b""
             if self._digests:
                 h = hashlib.blake2b(digest_size=16)
