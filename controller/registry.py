@@ -40,8 +40,22 @@ def _none(description: RigDescription, overrides: dict, seed: int) -> Controller
 
 
 def _spgd(description: RigDescription, overrides: dict, seed: int) -> Controller:
-    """SPGD on the channels, or in Zernike space (``space=zernike``, ``zernike_order``; section 2.6)."""
+    """SPGD on the channels, or in Zernike space (``space=zernike``, ``zernike_order``; section 2.6); held
+    after ``hold_after`` exchanges (controller.hold) when given."""
     overrides = dict(overrides)
+    hold_after = overrides.pop("hold_after", None)
+    if hold_after is not None and not (isinstance(hold_after, int) and not isinstance(hold_after, bool)
+                                       and hold_after >= 0):
+        raise ControllerConfigError(f"spgd setting hold_after: an exchange count >= 0, not {hold_after!r}")
+    spgd = _spgd_itself(description, overrides, seed)
+    if hold_after is None:
+        return spgd
+    from controller.hold import HoldAfter
+
+    return HoldAfter(spgd, hold_after)
+
+
+def _spgd_itself(description: RigDescription, overrides: dict, seed: int) -> Controller:
     space = overrides.pop("space", "channels")
     order = overrides.pop("zernike_order", 4)
     defaults = (ZERNIKE_DEFAULTS if space == "zernike" else SCENARIO_DEFAULTS).get(description.scenario, {})

@@ -9,15 +9,15 @@ next command is published. Every iteration is timed against a compute budget
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import queue
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import zenoh
+from pydantic import BaseModel, ConfigDict, Field
 
 from controller.core import ControllerCore, FrameAccounting
 from controller.registry import build_controller, controller_info
@@ -35,38 +35,43 @@ from protocol.node import Node, NodeError
 from protocol.session import COMMAND_QOS, CONTROL_REPLY_ENCODING, TransportConfig
 
 
-@dataclass(frozen=True)
-class ControllerServiceConfig:
+class ControllerServiceConfig(BaseModel):
+    """Which controller the service runs and how (frozen; ``powerbeam controller --config`` reads it as JSON)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
     rig: str = keys.DEFAULT_RIG
     node: str = "controller"
     controller: str = "spgd"
-    overrides: dict = dataclasses.field(default_factory=dict)
-    seed: int = 0
-    iterations: int | None = 1000
+    """A name of controller.registry.CONTROLLERS (checked when the service builds it)."""
+    overrides: dict[str, Any] = Field(default_factory=dict)
+    """Controller settings over its defaults for the rig (the ``--set KEY=VALUE`` of ``powerbeam controller``)."""
+    seed: int = Field(0, ge=0)
+    iterations: int | None = Field(1000, ge=1)
     """Loop iterations (command/frame exchanges) to run; None = until stopped."""
-    budget_us: float | None = None
+    budget_us: float | None = Field(None, gt=0)
     """Compute budget per iteration (frame received -> next command encoded); None: 500 us, or 2500 us
     for learning controllers (whose network inference alone takes about a millisecond)."""
     wait_for: tuple[str, ...] = ()
     """Nodes besides the plant that must be alive before the loop starts (e.g. the recorder)."""
-    wait_timeout_s: float = 30.0
-    frame_timeout_s: float = 1.0
+    wait_timeout_s: float = Field(30.0, ge=0)
+    frame_timeout_s: float = Field(1.0, gt=0)
     """Resend the last command when no frame answered it within this time (the loop is then broken)."""
-    give_up_s: float = 0.0
+    give_up_s: float = Field(0.0, ge=0)
     """Fail when no frame at all arrived for this long; 0 = wait for the plant forever (and say so in status)."""
-    duration_s: float | None = None
+    duration_s: float | None = Field(None, gt=0)
     """Stop after this many seconds of loop (whichever comes first with ``iterations``)."""
-    warmup_iterations: int = 0
+    warmup_iterations: int = Field(0, ge=0)
     """Iterations at the start left out of the latency statistics."""
     samples_path: str | None = None
     """Write every RTT sample (ns) as JSON here (for histograms)."""
-    status_period_s: float = 1.0
+    status_period_s: float = Field(1.0, gt=0)
     summary_path: str | None = None
     load_path: str | None = None
     """Start from a saved learning controller (its config and weights) instead of a fresh one."""
     save_path: str | None = None
     """Save the learning controller's state here when the run ends."""
-    transport: TransportConfig = dataclasses.field(default_factory=TransportConfig)
+    transport: TransportConfig = Field(default_factory=TransportConfig)
 
 
 class ControllerService(Node):

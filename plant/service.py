@@ -11,12 +11,13 @@ the latest accepted command (the rig's safe command until the first one).
 from __future__ import annotations
 
 import dataclasses
+import enum
 import json
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
+from pydantic import BaseModel, ConfigDict, Field
 
 from plant.core import PlantCore
 from plant.rig import Rig
@@ -29,25 +30,35 @@ from protocol.node import Node
 from protocol.session import FRAME_QOS, INFO_ENCODING, TransportConfig
 
 
-@dataclass(frozen=True)
-class PlantServiceConfig:
+class SafeAction(enum.StrEnum):
+    """What the plant's safe state applies."""
+
+    SAFE = "safe"
+    """The rig's safe command (for hardware: laser disabled)."""
+    HOLD = "hold"
+    """Keep the last valid command."""
+
+
+class PlantServiceConfig(BaseModel):
+    """How the plant service runs a rig (frozen; ``powerbeam plant --config`` reads it as JSON)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
     rig: str = keys.DEFAULT_RIG
     node: str = "plant"
     mode: TimingMode = TimingMode.LOCKSTEP
-    frame_rate_hz: float = 1000.0
+    frame_rate_hz: float = Field(1000.0, gt=0)
     """Free-run frame rate (wall clock); simulated time still advances one time step per frame."""
-    status_period_s: float = 1.0
-    budget_us: float = 500.0
+    status_period_s: float = Field(1.0, gt=0)
+    budget_us: float = Field(500.0, gt=0)
     """Free-run: a frame counts as answered in time if a command answering it arrives within this budget."""
-    watchdog_s: float | None = None
+    watchdog_s: float | None = Field(None, gt=0)
     """Free-run: enter the safe state when no valid command arrived for this long (default: 5 frame periods,
     at least 20 ms).
     Lockstep: after this long without a command the plant reports ``waiting`` (default 1 s)."""
-    safe_action: str = "safe"
-    """What the safe state applies: ``safe`` = the rig's safe command (for hardware: laser disabled),
-    ``hold`` = keep the last valid command."""
+    safe_action: SafeAction = SafeAction.SAFE
     summary_path: str | None = None
-    transport: TransportConfig = dataclasses.field(default_factory=TransportConfig)
+    transport: TransportConfig = Field(default_factory=TransportConfig)
 
 
 class PlantService(Node):
@@ -73,8 +84,6 @@ class PlantService(Node):
         self.last_trip_delay_s: float | None = None
         self._last_command_time = time.monotonic()
         self._got_command = False
-        if config.safe_action not in ("safe", "hold"):
-            raise ValueError(f"safe action {config.safe_action!r}: choose safe or hold")
         if config.watchdog_s is not None:
             self.watchdog_s = config.watchdog_s
         else:
@@ -268,7 +277,7 @@ class PlantService(Node):
             else:
                 frame_flags = flags | FrameFlag.HELD
             if self._state in ("safe", "waiting"):
-                applied = safe if (self.config.safe_action == "safe" or not self._got_command) else control
+                applied = safe if (self.config.safe_action is SafeAction.SAFE or not self._got_command) else control
                 frame_flags = (frame_flags & ~FrameFlag.PROBE) | FrameFlag.SAFE_STATE
                 core.guard.settle(applied)
             else:

@@ -6,7 +6,7 @@ import json
 
 import click
 
-from powerbeam.plant_cli import make_transport, transport_options
+from powerbeam.options import make_transport, transport_options
 
 
 def _progress(quiet: bool):

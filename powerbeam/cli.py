@@ -14,15 +14,18 @@ import sys
 from pathlib import Path
 
 import click
+from click.core import ParameterSource
 
-from controller.registry import CONTROLLERS, build_controller
+from controller.registry import CONTROLLERS
 from controller.service import ControllerService, ControllerServiceConfig
-from plant.scenarios import SCENARIOS, make_rig, parse_overrides
+from plant.scenarios import SCENARIOS, parse_overrides
 from powerbeam.bench_cli import bench_group
+from powerbeam.config import RunConfig, apply_overrides, load_run_config, route_settings
 from powerbeam.conformance_cli import conformance_command
 from powerbeam.experiments.cli import experiment_command
-from powerbeam.launcher import RunSpec, launch
-from powerbeam.plant_cli import make_transport, plant_command, transport_options
+from powerbeam.launcher import launch
+from powerbeam.options import config_option, make_transport, service_model, transport_options
+from powerbeam.plant_cli import plant_command
 from powerbeam.recorder_cli import record_command, recover_command, replay_command, report_command
 from powerbeam.router_cli import router_command
 from powerbeam.security_cli import security_group
@@ -75,23 +78,25 @@ for command in (record_command, replay_command, report_command, recover_command,
               help="start from a saved AI controller (its config and weights)")
 @click.option("--save", "save_path", type=click.Path(dir_okay=False), default=None,
               help="save the AI controller (weights + config) when the run ends")
-def controller_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, name, iterations, seed, budget_us,
-                       wait_for, wait_timeout, node, settings, summary_path, as_json, quiet, duration, warmup,
-                       samples_path, train_iterations, load_path, save_path):
+@config_option("controller (controller.service.ControllerServiceConfig)")
+@click.pass_context
+def controller_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, name, iterations, seed,
+                       budget_us, wait_for, wait_timeout, node, settings, summary_path, as_json, quiet, duration,
+                       warmup, samples_path, train_iterations, load_path, save_path, config_path):
     """Run a controller against a live plant until it has done --iterations."""
-    overrides = parse_overrides(settings)
-    if train_iterations is not None:
-        overrides["train_iterations"] = train_iterations
-    service = ControllerService(
-        ControllerServiceConfig(
+    if config_path:
+        config = service_model(ctx, ControllerServiceConfig, config_path)
+    else:
+        overrides = parse_overrides(settings)
+        if train_iterations is not None:
+            overrides["train_iterations"] = train_iterations
+        config = ControllerServiceConfig(
             rig=rig, node=node, controller=name, overrides=overrides, seed=seed, load_path=load_path,
-            save_path=save_path,
-            iterations=iterations or None, budget_us=budget_us, wait_for=tuple(wait_for),
+            save_path=save_path, iterations=iterations or None, budget_us=budget_us, wait_for=tuple(wait_for),
             wait_timeout_s=wait_timeout, summary_path=summary_path, duration_s=duration,
             warmup_iterations=warmup, samples_path=samples_path,
-            transport=make_transport(listen, connect, zenoh_config, zenoh_mode),
-        )
-    )
+            transport=make_transport(listen, connect, zenoh_config, zenoh_mode))
+    service = ControllerService(config)
     service.parent_pid = parent_pid
     service.install_signal_handlers()
     summary = service.run_until_stopped(service.run)
@@ -158,7 +163,21 @@ def control_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, 
         raise SystemExit(1)
 
 
+RUN_FLAGS = {
+    "scenario": "plant.scenario", "preset": "plant.preset", "mode": "plant.mode", "frame_rate": "plant.frame_rate_hz",
+    "name": "controller.name", "iterations": "controller.exchanges", "budget_us": "controller.budget_us",
+    "train_iterations": "controller.train_exchanges", "duration": "controller.duration_s",
+    "load_path": "controller.load", "save_path": "controller.save",
+    "seed": "seed", "rig": "rig", "zenoh_config": "zenoh_config", "timeout": "timeout_s",
+    "out": "recorder.out", "compression": "recorder.compression",
+}
+"""``powerbeam run`` flag -> the RunConfig field it sets (given on the command line, it overrides --config)."""
+
+
 @cli.command("run")
+@click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="a RunConfig as TOML or JSON (docs/api.md, powerbeam.config; every experiment run directory has "
+                   "one); flags and --set given here override it")
 @click.option("--scenario", type=click.Choice(sorted(SCENARIOS)), default="tracking", show_default=True)
 @click.option("--preset", default=None, help="scenario preset (beam: fast | paper)")
 @click.option("--controller", "name", type=click.Choice(sorted(CONTROLLERS)), default="spgd", show_default=True)
@@ -177,6 +196,8 @@ def control_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, 
               help="Zenoh config file passed to every process")
 @click.option("--timeout", type=click.FloatRange(min=1), default=600.0, show_default=True,
               help="give up after this many seconds")
+@click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="stop after this many seconds of loop (whichever comes first with --iterations)")
 @click.option("--out", "-o", default="run.mcap", show_default=True, help="MCAP recording of the run")
 @click.option("--no-record", is_flag=True, help="do not start the recorder")
 @click.option("--compression", type=click.Choice(["none", "lz4", "zstd"]), default="none", show_default=True,
@@ -188,31 +209,20 @@ def control_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, 
 @click.option("--save", "save_path", type=click.Path(dir_okay=False), default=None,
               help="AI controllers: save the network when the run ends")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
-def run_command(scenario, preset, name, iterations, seed, mode, frame_rate, budget_us, rig, settings, zenoh_config,
-                timeout, out, no_record, compression, train_iterations, load_path, save_path, as_json):
+@click.pass_context
+def run_command(ctx, config_path, settings, no_record, as_json, **flags):
     """Run plant and controller as separate processes over Zenoh on loopback, then print a summary."""
-    plant_settings, controller_settings = [], []
-    for item in settings:
-        target, dot, rest = item.partition(".")
-        if target == "plant" and dot:
-            plant_settings.append(rest)
-        elif target == "controller" and dot:
-            controller_settings.append(rest)
-        else:
-            raise click.BadParameter(f"{item!r} must start with plant. or controller.", param_hint="--set")
-    if train_iterations is not None:
-        controller_settings.append(f"train_iterations={train_iterations}")
-    # Validate here so a typo fails at once with one line, before any process starts
-    # (building an emulated rig is cheap; its expensive set-up happens in configure()).
-    rig_preview = make_rig(scenario, preset=preset, overrides=parse_overrides(plant_settings), rig_name=rig, seed=seed)
-    build_controller(name, rig_preview.describe(), parse_overrides(controller_settings), seed)
-    spec = RunSpec(scenario=scenario, preset=preset, controller=name, iterations=iterations, seed=seed, mode=mode,
-                   frame_rate_hz=frame_rate, budget_us=budget_us, rig=rig, plant_settings=plant_settings,
-                   controller_settings=controller_settings, zenoh_config=zenoh_config, timeout_s=timeout,
-                   record=not no_record, out=out, compression=compression,
-                   extra_controller_args=(["--load", str(Path(load_path).resolve())] if load_path else [])
-                   + (["--save", str(Path(save_path).resolve())] if save_path else []))
-    summary = launch(spec)
+    config = load_run_config(config_path) if config_path else RunConfig()
+    given = {RUN_FLAGS[k]: v for k, v in flags.items()
+             if ctx.get_parameter_source(k) is ParameterSource.COMMANDLINE}
+    if no_record:
+        given["recorder.enabled"] = False
+    for key in ("controller.load", "controller.save"):
+        if given.get(key):
+            given[key] = str(Path(given[key]).resolve())
+    config = apply_overrides(config, given, route_settings(settings))
+    config.check()
+    summary = launch(config)
     click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
 
 

@@ -7,7 +7,7 @@ import json
 
 import click
 
-from powerbeam.plant_cli import make_transport, transport_options
+from powerbeam.options import make_transport, transport_options
 from protocol.conformance import format_results, run_conformance
 
 

@@ -1,7 +1,8 @@
 """``powerbeam run``: plant, controller (and recorder) as separate OS processes.
 
-The launcher picks free loopback ports, starts every service as a child process
-in Zenoh peer mode with explicit endpoints and multicast scouting off, lets the
+The launcher picks free loopback ports, hands every service its configuration
+(powerbeam.config.RunConfig's per-service model) as a file, starts it as a child
+process in Zenoh peer mode with explicit endpoints and multicast scouting off, lets the
 controller gate the loop on the liveliness of the others, waits for the
 controller's summary, stops the rest cleanly, and reports any child that
 failed by name with the last line it printed.
@@ -17,10 +18,12 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
+from powerbeam.config import RunConfig
 from protocol.errors import UserError
+from protocol.session import TransportConfig
 
 
 class LaunchError(UserError, RuntimeError):
@@ -77,88 +80,48 @@ class Child:
             p.wait()
 
 
-@dataclass
-class RunSpec:
-    """What ``powerbeam run`` starts."""
-
-    scenario: str = "tracking"
-    preset: str | None = None
-    controller: str = "spgd"
-    iterations: int = 3000
-    seed: int = 0
-    mode: str = "lockstep"
-    frame_rate_hz: float = 1000.0
-    budget_us: float | None = None
-    rig: str = "sim"
-    plant_settings: list[str] = field(default_factory=list)
-    controller_settings: list[str] = field(default_factory=list)
-    zenoh_config: str | None = None
-    timeout_s: float = 600.0
-    record: bool = True
-    out: str = "run.mcap"
-    compression: str = "none"
-    """Chunk compression of the recording; ``none`` keeps up with the fastest loop (docs/benchmarks.md)."""
-    rotate_mb: float | None = None
-    extra_controller_args: list[str] = field(default_factory=list)
-
-    def run_config(self) -> dict:
-        """What is stored in the recording's run_config metadata."""
-        return {k: v for k, v in self.__dict__.items() if k not in ("extra_controller_args", "timeout_s")}
-
-
 def powerbeam_argv() -> list[str]:
     """How a child process starts the ``powerbeam`` command: this interpreter, the installed package."""
     return [sys.executable, "-m", "powerbeam.cli"]
 
 
-def launch(spec: RunSpec, *, workdir: str | None = None, on_start=None) -> dict:
-    """Run plant and controller as child processes and return the controller's summary.
+def launch(config: RunConfig, *, workdir: str | None = None, on_start=None) -> dict:
+    """Run plant, controller (and recorder) of ``config`` as child processes; return the controller's summary.
 
-    Raises :class:`LaunchError` if a child fails or the run exceeds ``timeout_s``.
+    Each child gets its service's frozen model as a JSON file in ``workdir`` (``plant.json``,
+    ``controller.json``, ``recorder.json``: ``powerbeam plant --config plant.json``), next to its log.
+    Raises :class:`LaunchError` if a child fails or the run exceeds ``config.timeout_s``.
     """
     tmp = Path(workdir or tempfile.mkdtemp(prefix="powerbeam-run-"))
     tmp.mkdir(parents=True, exist_ok=True)
     plant_ep, controller_ep, recorder_ep = (f"tcp/127.0.0.1:{free_port()}" for _ in range(3))
     summary_path = tmp / "summary.json"
     recording_path = tmp / "recording.json"
-    common = ["--rig", spec.rig, "--parent-pid", str(os.getpid())]
-    if spec.zenoh_config:
-        common += ["--zenoh-config", spec.zenoh_config]
+    record = config.recorder.enabled
 
-    plant_argv = powerbeam_argv() + ["plant", *common, "--listen", plant_ep, "--scenario", spec.scenario,
-                             "--seed", str(spec.seed), "--mode", spec.mode, "--frame-rate", str(spec.frame_rate_hz)]
-    if spec.preset:
-        plant_argv += ["--preset", spec.preset]
-    for s in spec.plant_settings:
-        plant_argv += ["--set", s]
-    controller_argv = powerbeam_argv() + ["controller", *common, "--listen", controller_ep, "--connect", plant_ep,
-                                  "--controller", spec.controller, "--iterations", str(spec.iterations),
-                                  "--seed", str(spec.seed), "--summary", str(summary_path), "--quiet"]
-    if spec.budget_us is not None:
-        controller_argv += ["--budget-us", str(spec.budget_us)]
-    for s in spec.controller_settings:
-        controller_argv += ["--set", s]
-    controller_argv += spec.extra_controller_args
+    def transport(listen: str, *connect: str) -> TransportConfig:
+        return TransportConfig(listen=(listen,), connect=connect, config_file=config.zenoh_config)
 
-    children = [Child("plant", plant_argv, tmp / "plant.log")]
-    if spec.record:
-        recorder_argv = powerbeam_argv() + ["record", *common, "--listen", recorder_ep, "--connect", plant_ep,
-                                    "--connect", controller_ep, "--expect", "plant", "--expect", "controller",
-                                    "--out", spec.out, "--compression",
-                                    spec.compression, "--summary", str(recording_path),
-                                    "--run-config", json.dumps(spec.run_config())]
-        if spec.rotate_mb:
-            recorder_argv += ["--rotate-mb", str(spec.rotate_mb)]
-        children.append(Child("recorder", recorder_argv, tmp / "recorder.log"))
-        controller_argv += ["--wait-for", "recorder"]
-    controller = Child("controller", controller_argv, tmp / "controller.log")
-    children.append(controller)
+    models = {"plant": config.plant_config(transport(plant_ep)),
+              "controller": config.controller_config(transport(controller_ep, plant_ep), str(summary_path),
+                                                     wait_for=("recorder",) if record else ())}
+    if record:
+        models["recorder"] = config.recorder_config(transport(recorder_ep, plant_ep, controller_ep),
+                                                    str(recording_path), expect=("plant", "controller"))
+    children = []
+    for name, model in models.items():
+        path = tmp / f"{name}.json"
+        path.write_text(model.model_dump_json(indent=2))
+        argv = powerbeam_argv() + [name if name != "recorder" else "record", "--config", str(path),
+                                   "--parent-pid", str(os.getpid())]
+        children.append(Child(name, argv + (["--quiet"] if name == "controller" else []), tmp / f"{name}.log"))
+    controller = next(c for c in children if c.name == "controller")
     try:
         for child in children:
             child.start()
         if on_start:
             on_start(children)
-        deadline = time.monotonic() + spec.timeout_s
+        deadline = time.monotonic() + config.timeout_s
         while True:
             code = controller.poll()
             if code is not None:
@@ -169,14 +132,14 @@ def launch(spec: RunSpec, *, workdir: str | None = None, on_start=None) -> dict:
                 if child is not controller:
                     child.check_running()
             if time.monotonic() > deadline:
-                raise LaunchError(f"run did not finish within {spec.timeout_s:g} s (see logs in {tmp})")
+                raise LaunchError(f"run did not finish within {config.timeout_s:g} s (see logs in {tmp})")
             time.sleep(0.05)
     finally:
         # Controller first (it may still be publishing), then the plant, the recorder last (it drains).
         for child in sorted(children, key=lambda c: ["controller", "plant", "recorder"].index(c.name)):
             child.stop(timeout_s=10.0 if child.name == "recorder" else 5.0)
     summary = json.loads(summary_path.read_text())
-    if spec.record:
+    if record:
         recorder = next(c for c in children if c.name == "recorder")
         if recorder.poll() != 0 or not recording_path.exists():
             raise LaunchError(f"recorder failed (exit {recorder.poll()}): {recorder.last_words() or 'no output'}")

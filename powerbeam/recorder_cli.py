@@ -6,9 +6,9 @@ import json
 
 import click
 
-from powerbeam.plant_cli import make_transport, transport_options
+from powerbeam.options import config_option, make_transport, service_model, transport_options
 from recorder.service import RecorderService, RecorderServiceConfig
-from recorder.writer import COMPRESSIONS, WriterConfig
+from recorder.writer import COMPRESSIONS, Compression, WriterConfig
 
 
 @click.command("record")
@@ -29,24 +29,30 @@ from recorder.writer import COMPRESSIONS, WriterConfig
 @click.option("--node", default="recorder", show_default=True, help="node name")
 @click.option("--expect", multiple=True, metavar="NODE",
               help="announce only once this node has registered the recording subscription (repeatable)")
-@click.option("--run-config", default=None, hidden=True, help="JSON stored as run_config metadata")
 @click.option("--summary", "summary_path", type=click.Path(dir_okay=False), default=None,
               help="write the recording summary as JSON to this file")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
-def record_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, path, compression, chunk_interval,
-                   preview_hz, rotate_s, rotate_mb, node, expect, run_config, summary_path, as_json):
+@click.option("--quiet", is_flag=True, help="print nothing (use with --summary)")
+@config_option("recorder (recorder.service.RecorderServiceConfig)")
+@click.pass_context
+def record_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, path, compression, chunk_interval,
+                   preview_hz, rotate_s, rotate_mb, node, expect, summary_path, as_json, quiet, config_path):
     """Record everything under powerbeam/<rig>/** to MCAP until stopped (Ctrl-C)."""
-    writer = WriterConfig(compression=compression, chunk_interval_s=chunk_interval, preview_hz=preview_hz,
-                          rotate_s=rotate_s, rotate_bytes=int(rotate_mb * 1e6) if rotate_mb else None)
-    service = RecorderService(RecorderServiceConfig(
-        rig=rig, node=node, path=path, writer=writer, expect=tuple(expect),
-        run_config=json.loads(run_config) if run_config else {},
-        summary_path=summary_path, transport=make_transport(listen, connect, zenoh_config, zenoh_mode),
-    ))
+    if config_path:
+        config = service_model(ctx, RecorderServiceConfig, config_path)
+    else:
+        writer = WriterConfig(compression=Compression(compression), chunk_interval_s=chunk_interval,
+                              preview_hz=preview_hz, rotate_s=rotate_s,
+                              rotate_bytes=int(rotate_mb * 1e6) if rotate_mb else None)
+        config = RecorderServiceConfig(
+            rig=rig, node=node, path=path, writer=writer, expect=tuple(expect), summary_path=summary_path,
+            transport=make_transport(listen, connect, zenoh_config, zenoh_mode))
+    service = RecorderService(config)
     service.parent_pid = parent_pid
     service.install_signal_handlers()
     summary = service.run_until_stopped(service.run)
-    click.echo(json.dumps(summary, indent=2) if as_json else format_recording(summary))
+    if not quiet:
+        click.echo(json.dumps(summary, indent=2) if as_json else format_recording(summary))
 
 
 def format_recording(s: dict) -> str:

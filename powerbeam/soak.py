@@ -15,7 +15,8 @@ from pathlib import Path
 
 import psutil
 
-from powerbeam.launcher import RunSpec, launch
+from powerbeam.config import parse_run_config
+from powerbeam.launcher import launch
 from recorder.reading import RecordingScan
 from recorder.report import SequenceCheck
 
@@ -65,11 +66,14 @@ def soak(duration_s: float = 600.0, *, out: str = "soak.mcap", scenario: str = "
         threading.Thread(target=_sample_memory, args=(children, stop, memory), daemon=True).start()
 
     say(f"soak: {scenario} with {controller} for {duration_s:g} s (warm-up {warmup:g} s), recording to {out}")
-    spec = RunSpec(scenario=scenario, controller=controller, iterations=0, out=out, timeout_s=duration_s + 120,
-                   compression=compression, plant_settings=[f"grid={grid}"] if scenario == "tracking" else [],
-                   extra_controller_args=["--duration", str(duration_s)], rotate_mb=1000)
+    config = parse_run_config({
+        "timeout_s": duration_s + 120,
+        "plant": {"scenario": scenario, "settings": {"grid": grid} if scenario == "tracking" else {}},
+        "controller": {"name": controller, "exchanges": 0, "duration_s": duration_s},
+        "recorder": {"out": out, "compression": compression, "rotate_mb": 1000},
+    })
     try:
-        summary = launch(spec, on_start=on_start)
+        summary = launch(config, on_start=on_start)
     finally:
         stop.set()
     recording = summary["recording"]

@@ -7,13 +7,12 @@ with the rig's access-control block (protocol/security.py) it also enforces the 
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 from collections.abc import Callable
 
 import zenoh
 
-from protocol.session import TransportConfig
+from protocol.session import TransportConfig, ZenohMode
 
 ZENOH_DEFAULT_LISTEN = "tcp/[::]:7447"
 """Where a Zenoh router listens when neither the flags nor the config file name an endpoint."""
@@ -22,7 +21,7 @@ ZENOH_DEFAULT_LISTEN = "tcp/[::]:7447"
 def run_router(transport: TransportConfig, stop: threading.Event,
                on_ready: Callable[[zenoh.Session], None] | None = None) -> None:
     """Open ``transport`` as a router session, call ``on_ready``, serve until ``stop`` is set, then close cleanly."""
-    session = dataclasses.replace(transport, mode="router").open()
+    session = transport.model_copy(update={"mode": ZenohMode.ROUTER}).open()
     try:
         if on_ready is not None:
             on_ready(session)

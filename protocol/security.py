@@ -222,7 +222,7 @@ def secure(transport: TransportConfig, *settings: Mapping[str, object]) -> Trans
     extra = merge(transport.extra, *settings)
     if not transport.listen:
         extra.setdefault("listen/endpoints", [])
-    return dataclasses.replace(transport, extra=extra)
+    return transport.model_copy(update={"extra": extra})
 
 
 def write_config(path: str | Path, *settings: Mapping[str, object], mode: str | None = None,

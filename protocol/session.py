@@ -8,25 +8,37 @@ passing ``connect``/``listen`` endpoints or a Zenoh config file.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
+from typing import Any
 
 import zenoh
+from pydantic import BaseModel, ConfigDict, Field
 
 from protocol.errors import UserError
 
-MODES = ("peer", "client", "router")
+
+class ZenohMode(StrEnum):
+    """Zenoh session modes (``ZenohMode.PEER == "peer"``)."""
+
+    PEER = "peer"
+    CLIENT = "client"
+    ROUTER = "router"
+
+
+MODES = tuple(m.value for m in ZenohMode)
 
 
 class TransportConfigError(UserError, ValueError):
     """A transport setting that Zenoh cannot use (bad endpoint, missing file, bad mode)."""
 
 
-@dataclass(frozen=True)
-class TransportConfig:
-    """Where a node listens and whom it connects to."""
+class TransportConfig(BaseModel):
+    """Where a node listens and whom it connects to (frozen: a service's transport never changes under it)."""
 
-    mode: str = "peer"
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    mode: ZenohMode = ZenohMode.PEER
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     config_file: str | None = None
@@ -36,13 +48,11 @@ class TransportConfig:
     block_close_ms: int | None = 1000
     """A link whose send queue stays blocked this long is closed (Zenoh's default is 5 s). Frames and
     commands use BLOCK congestion control, so a dead subscriber would otherwise stall the plant."""
-    extra: dict = field(default_factory=dict)
+    extra: dict[str, Any] = Field(default_factory=dict)
     """Further ``insert_json5`` settings, path -> JSON value (e.g. TLS or access control)."""
 
     def to_zenoh(self) -> zenoh.Config:
         """Build the Zenoh config; raise :class:`TransportConfigError` with a clear message if invalid."""
-        if self.mode not in MODES:
-            raise TransportConfigError(f"unknown Zenoh mode {self.mode!r}; choose one of {', '.join(MODES)}")
         try:
             if self.config_file:
                 path = Path(self.config_file)
@@ -51,7 +61,7 @@ class TransportConfig:
                 conf = zenoh.Config.from_file(str(path))
             else:
                 conf = zenoh.Config()
-            conf.insert_json5("mode", json.dumps(self.mode))
+            conf.insert_json5("mode", json.dumps(self.mode.value))
             if not self.config_file or not self.multicast_scouting:
                 conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
             if self.listen:

@@ -14,10 +14,11 @@ import dataclasses
 import json
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import zenoh
+from pydantic import BaseModel, ConfigDict, Field
 
 from protocol import keys
 from protocol.codec import decode_rig_description
@@ -28,23 +29,26 @@ from recorder.channels import RIG_DESCRIPTION
 from recorder.writer import RecordingWriter, WriterConfig, metadata_strings, software_versions
 
 
-@dataclass(frozen=True)
-class RecorderServiceConfig:
+class RecorderServiceConfig(BaseModel):
+    """What the recorder service records and how (frozen; ``powerbeam record --config`` reads it as JSON)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
     rig: str = keys.DEFAULT_RIG
     node: str = "recorder"
     path: str = "run.mcap"
-    writer: WriterConfig = dataclasses.field(default_factory=WriterConfig)
-    run_config: dict = dataclasses.field(default_factory=dict)
-    """Stored as the ``run_config`` metadata record (scenario, controller, CLI arguments)."""
-    drain_quiet_s: float = 0.3
+    writer: WriterConfig = Field(default_factory=WriterConfig)
+    run_config: dict[str, Any] = Field(default_factory=dict)
+    """Stored as the ``run_config`` metadata record (``powerbeam run``: its whole RunConfig)."""
+    drain_quiet_s: float = Field(0.3, ge=0)
     """On stop, wait until no frame or command arrived for this long (at most drain_max_s)."""
-    drain_max_s: float = 3.0
+    drain_max_s: float = Field(3.0, ge=0)
     expect: tuple[str, ...] = ()
     """Nodes that must have registered the recorder's subscription before it announces itself."""
-    expect_timeout_s: float = 30.0
+    expect_timeout_s: float = Field(30.0, ge=0)
     summary_path: str | None = None
-    status_period_s: float = 1.0
-    transport: TransportConfig = dataclasses.field(default_factory=TransportConfig)
+    status_period_s: float = Field(1.0, gt=0)
+    transport: TransportConfig = Field(default_factory=TransportConfig)
 
 
 def fresh_path(path: Path) -> Path:

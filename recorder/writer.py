@@ -15,6 +15,7 @@ file's ``recorder_summary`` metadata and returned in the summary.
 from __future__ import annotations
 
 import collections
+import enum
 import json
 import logging
 import os
@@ -25,40 +26,52 @@ from pathlib import Path
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
+from pydantic import BaseModel, ConfigDict, Field
 
 from recorder.channels import FRAME, LIVELINESS, RAW_IMAGE, ChannelKind, header_of, kind_of
 
 log = logging.getLogger("powerbeam.recorder")
 
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+"""MCAP's compression type of each :class:`Compression` value."""
 
 
-@dataclass(frozen=True)
-class WriterConfig:
-    compression: str = "none"
+class Compression(enum.StrEnum):
+    """MCAP chunk compression."""
+
+    NONE = "none"
+    LZ4 = "lz4"
+    ZSTD = "zstd"
+
+
+class Overload(enum.StrEnum):
+    """What the writer does when its queue is full."""
+
+    BLOCK = "block"
+    DROP = "drop"
+
+
+class WriterConfig(BaseModel):
+    """How the recording is written (frozen)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    compression: Compression = Compression.NONE
     """``none`` sustains ~3000 frames/s (256 KiB), zstd ~1000, lz4 ~1600 on 2 cores (docs/benchmarks.md)."""
-    chunk_size: int = 4 * 1024 * 1024
+    chunk_size: int = Field(4 * 1024 * 1024, ge=1)
     """Bytes after which a chunk is closed (whichever comes first with the interval)."""
-    chunk_interval_s: float = 1.0
+    chunk_interval_s: float = Field(1.0, gt=0)
     """A chunk is closed at least this often: the crash-safety horizon."""
-    preview_hz: float = 10.0
+    preview_hz: float = Field(10.0, ge=0)
     """Rate of foxglove.RawImage previews of the PVA frames (0 = none)."""
-    rotate_s: float | None = None
-    rotate_bytes: int | None = None
-    max_queue_bytes: int = 32 << 20
+    rotate_s: float | None = Field(None, gt=0)
+    rotate_bytes: int | None = Field(None, ge=1)
+    max_queue_bytes: int = Field(32 << 20, ge=1)
     """Queue bound (about 0.1 s of 256 KiB frames at 1 kHz): it bounds the crash horizon too."""
-    overload: str = "block"
+    overload: Overload = Overload.BLOCK
     """When the queue is full: ``block`` the receive thread (Zenoh then back-pressures the publishers, nothing
     is lost) for up to ``block_timeout_s``, then drop; or ``drop`` at once. Drops are always counted."""
-    block_timeout_s: float = 5.0
-
-    def __post_init__(self) -> None:
-        if self.compression not in COMPRESSIONS:
-            raise ValueError(f"compression {self.compression!r}: choose one of {', '.join(COMPRESSIONS)}")
-        if self.chunk_interval_s <= 0:
-            raise ValueError("chunk interval must be > 0")
-        if self.overload not in ("block", "drop"):
-            raise ValueError(f"overload policy {self.overload!r}: choose block or drop")
+    block_timeout_s: float = Field(5.0, ge=0)
 
 
 @dataclass
@@ -114,7 +127,7 @@ class RecordingWriter:
         size = len(data)
         cfg = self.config
         with self._cond:
-            if cfg.overload == "block" and not self._failed and self._queued_bytes + size > cfg.max_queue_bytes:
+            if cfg.overload is Overload.BLOCK and not self._failed and self._queued_bytes + size > cfg.max_queue_bytes:
                 deadline = time.monotonic() + cfg.block_timeout_s
                 while self._queued_bytes + size > cfg.max_queue_bytes and self._queued_bytes and not self._failed:
                     left = deadline - time.monotonic()

@@ -11,7 +11,8 @@ import pytest
 
 from controller.registry import build_controller
 from plant.scenarios import make_rig
-from powerbeam.launcher import RunSpec, launch
+from powerbeam.config import parse_run_config
+from powerbeam.launcher import launch
 from powerbeam.loop import run_inprocess
 from protocol.control import ask
 from protocol.session import TransportConfig, loopback
@@ -34,9 +35,8 @@ def test_ai_train_then_inference_on_tracking(tmp_path) -> None:
     assert phases["inference"]["mean_metric"] > 0.6  # no control: 0.42
     assert net.stat().st_size > 1000
     # The saved network holds the spot again, inference only, without any training.
-    again = launch(RunSpec(controller="ai", iterations=1500, seed=1, record=False,
-                           controller_settings=["train_iterations=0"], extra_controller_args=["--load", str(net)]),
-                   workdir=str(tmp_path / "again"))
+    again = launch(parse_run_config({"seed": 1, "recorder": {"enabled": False}, "controller": {
+        "name": "ai", "exchanges": 1500, "train_exchanges": 0, "load": str(net)}}), workdir=str(tmp_path / "again"))
     assert [p["name"] for p in again["phases"]] == ["inference"] and again["updates"] == 0
     assert again["mean_metric"] > 0.6
     assert not descendants()
@@ -45,10 +45,10 @@ def test_ai_train_then_inference_on_tracking(tmp_path) -> None:
 def test_ai_on_the_beam_plant(tmp_path) -> None:
     """Over Zenoh, with the diagnostics in the summary: the image-conditioned network's output responds to the
     image from the first frames, and its features are alive."""
-    s = launch(RunSpec(scenario="beam", preset="fast", controller="ai", iterations=300, seed=2, record=False,
-                       controller_settings=["train_iterations=200", "space=\"zernike\"", "diagnostics_every=10"],
-                       timeout_s=600),
-               workdir=str(tmp_path))
+    s = launch(parse_run_config({
+        "seed": 2, "timeout_s": 600, "plant": {"scenario": "beam", "preset": "fast"}, "recorder": {"enabled": False},
+        "controller": {"name": "ai", "exchanges": 300, "train_exchanges": 200,
+                       "settings": {"space": "zernike", "diagnostics_every": 10}}}), workdir=str(tmp_path))
     assert [p["name"] for p in s["phases"]] == ["train", "inference"]
     assert s["phases"][0]["iterations"] == 200 and s["updates"] > 0
     d = s["diagnostics"]

@@ -4,16 +4,20 @@ from __future__ import annotations
 
 import pytest
 
-from powerbeam.launcher import RunSpec, launch
+from powerbeam.config import parse_run_config
+from powerbeam.launcher import launch
 from tests.helpers import descendants
 
 pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
 
 
 def test_spgd_on_the_beam_plant_over_zenoh(tmp_path) -> None:
-    common = dict(scenario="beam", preset="fast", iterations=2000, seed=3, record=False, timeout_s=900)
-    spgd = launch(RunSpec(controller="spgd", **common), workdir=str(tmp_path / "spgd"))
-    none = launch(RunSpec(controller="none", **common), workdir=str(tmp_path / "none"))
+    def config(name: str):
+        return parse_run_config({"seed": 3, "timeout_s": 900, "plant": {"scenario": "beam", "preset": "fast"},
+                                 "controller": {"name": name, "exchanges": 2000}, "recorder": {"enabled": False}})
+
+    spgd = launch(config("spgd"), workdir=str(tmp_path / "spgd"))
+    none = launch(config("none"), workdir=str(tmp_path / "none"))
     assert spgd["scenario"] == "beam" and spgd["iterations"] == 2000
     assert none["mean_metric"] < 0.05  # collimated beamlets (u = 0) barely hit the smooth-Strehl window
     # 1000 SPGD updates from the collimated u = 0 reach J 0.535 in the second half here (seed 3; from the

@@ -11,7 +11,8 @@ import time
 import psutil
 import pytest
 
-from powerbeam.launcher import LaunchError, RunSpec, launch
+from powerbeam.config import parse_run_config
+from powerbeam.launcher import LaunchError, launch
 from tests.helpers import descendants, recorded_phase_means
 
 pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
@@ -91,7 +92,7 @@ def test_failed_child_is_named_and_others_stopped() -> None:
         threading.Thread(target=later, daemon=True).start()
 
     with pytest.raises(LaunchError, match="plant exited early"):
-        launch(RunSpec(iterations=10_000_000, timeout_s=60), on_start=kill_plant_soon)
+        launch(parse_run_config({"timeout_s": 60, "controller": {"exchanges": 10_000_000}}), on_start=kill_plant_soon)
     assert not descendants()
 
 

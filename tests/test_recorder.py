@@ -14,7 +14,8 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from powerbeam.launcher import RunSpec, launch
+from powerbeam.config import parse_run_config
+from powerbeam.launcher import launch
 from powerbeam.reevaluate import reevaluate
 from protocol import decode_command, encode_command, encode_frame
 from protocol.messages import Command, Frame
@@ -32,7 +33,8 @@ POWERBEAM = [sys.executable, "-m", "powerbeam.cli"]
 def recorded_run(tmp_path_factory) -> tuple[Path, dict]:
     tmp = tmp_path_factory.mktemp("run")
     path = tmp / "run.mcap"
-    summary = launch(RunSpec(iterations=600, seed=4, out=str(path)), workdir=str(tmp / "logs"))
+    summary = launch(parse_run_config({"seed": 4, "controller": {"exchanges": 600}, "recorder": {"out": str(path)}}),
+                     workdir=str(tmp / "logs"))
     return path, summary
 
 
@@ -70,6 +72,9 @@ def test_generic_reader_sees_everything(recorded_run) -> None:
     assert 0.99 <= np.frombuffer(p.data, np.float32).max() <= 1.0
     assert {"software", "run_config", "rig_description", "recorder_summary"} <= set(metadata)
     assert json.loads(metadata["run_config"]["seed"]) == 4
+    # The run_config metadata is the whole RunConfig the run was launched with, complete by construction.
+    run = parse_run_config(RecordingScan(path).run_config())
+    assert run == parse_run_config({"seed": 4, "controller": {"exchanges": 600}, "recorder": {"out": str(path)}})
     assert metadata["rig_description"]["scenario"] == "tracking"
     assert json.loads(metadata["recorder_summary"]["dropped"]) == 0
     assert summary["recording"]["dropped"] == 0

@@ -1,12 +1,9 @@
-"""The controller as an experiment drives it: its first command kept, its iterations switched off on schedule.
+"""The controller as an experiment drives it: its first command kept for the recording.
 
-Figure 10 (section 3.2) turns SPGD off after 1200 ms: "SPGD off" holds the last
-control SPGD applied (every later step is one APPLY of it), which is what a
-hardware SPGD controller frozen at that moment does. The AI controllers switch
-themselves with ``train_iterations``; for them (and ``none``) this wrapper only
-forwards. It also keeps the controller's first action, which
-``powerbeam.loop.run_inprocess`` sends without passing it to its frame callback,
-so the recording holds every command.
+``powerbeam.loop.run_inprocess`` sends a controller's first action without passing it to its
+frame callback; this wrapper keeps it (and when it was made), so the run's recording holds every
+command. It changes nothing else: SPGD's "off after 1200 ms" of figure 10 is the controller's own
+``hold_after`` setting (controller.hold), the AI switches itself with ``train_iterations``.
 """
 
 from __future__ import annotations
@@ -14,52 +11,37 @@ from __future__ import annotations
 import time
 
 from controller.base import Action, Controller
-from protocol.messages import CommandKind, Frame, RigDescription
+from protocol.messages import Frame, RigDescription
 
 
 class ExperimentController(Controller):
-    """Forwards to ``inner``; after ``off_after`` exchanges (at the next APPLY) holds that control."""
+    """Forwards to ``inner``; keeps its first action."""
 
-    def __init__(self, inner: Controller, off_after: int | None = None) -> None:
+    def __init__(self, inner: Controller) -> None:
         super().__init__()
         self.inner = inner
         self.name = inner.name
         self.learns = inner.learns
-        self.off_after = off_after
         self.first_action: Action | None = None
         self.first_action_ns = 0
-        self.held: Action | None = None
-        self.exchanges = 0
 
     def reset(self, description: RigDescription) -> None:
         super().reset(description)
         self.inner.reset(description)
-        self.held = None
-        self.exchanges = 0
 
     def start(self) -> Action:
         self.first_action = self.inner.start()
         self.first_action_ns = time.time_ns()
-        if self.off_after == 0:
-            self.held = Action(self.first_action.control.copy(), CommandKind.APPLY)
         return self.first_action
 
     def step(self, frame: Frame) -> Action:
-        if self.held is not None:
-            return self.held
-        self.exchanges += 1
         action = self.inner.step(frame)
         self.updates = self.inner.updates
-        # Switch at a step boundary: a pending probe (MEASURE) is still answered first.
-        if self.off_after is not None and self.exchanges >= self.off_after and action.kind is CommandKind.APPLY:
-            self.held = Action(action.control.copy(), CommandKind.APPLY)
         return action
 
     @property
     def phase(self) -> str:
-        if self.off_after is None:
-            return self.inner.phase
-        return "hold" if self.held is not None else "iterate"
+        return self.inner.phase
 
     @property
     def training(self) -> bool:

@@ -4,7 +4,7 @@ Output layout under ``out``::
 
     <preset>/<experiment>/summary.json     the numbers, the paper's, run list, times, machine
     <preset>/<experiment>/<figure>.png     figures in the paper's layout
-    <preset>/<experiment>/runs/<run>/      recording.mcap, trace.npz, summary.json of each run
+    <preset>/<experiment>/runs/<run>/      recording.mcap, trace.npz, config.toml, summary.json of each run
 """
 
 from __future__ import annotations

@@ -8,6 +8,9 @@ Each run has its own directory with
 - ``recording.mcap``: every frame and command, the rig description on ``powerbeam/<rig>/info``,
   phase switches on ``powerbeam/<rig>/phase``, run metadata (powerbeam.experiments.recording);
 - ``trace.npz``: the APPLY-frame series the figures use (powerbeam.experiments.trace);
+- ``config.toml`` (``config.json`` if a setting is None, which TOML cannot hold): the run as a
+  powerbeam.config.RunConfig, so ``powerbeam run --config <run dir>/config.toml`` re-runs it over Zenoh
+  (in lockstep its frames are the recording's, bit for bit);
 - ``summary.json``: written last, atomically. A run whose summary exists and holds the same
   spec is finished and is skipped (resume after an interruption); any other content of the
   directory is a run that did not finish and is redone from the start.
@@ -26,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from controller.registry import controller_info
+from powerbeam.config import RunConfig, parse_run_config, toml_representable, write_run_config
 from powerbeam.experiments.control import ExperimentController
 from powerbeam.experiments.recording import RunRecording
 from powerbeam.experiments.spec import RunSpec
@@ -37,6 +41,7 @@ TRACE = "trace.npz"
 RECORDING = "recording.mcap"
 DIAGNOSTICS = "diagnostics.json"
 NETWORK = "network.pt"
+CONFIGS = ("config.toml", "config.json")
 PROGRESS_EVERY = 200
 """Exchanges between progress-bar refreshes (a refresh costs ~50 us; an exchange 0.1-150 ms)."""
 
@@ -74,8 +79,11 @@ def resolve_settings(spec: RunSpec, description: RigDescription, device: str) ->
     (controller.spgd, ``tilt_scale="aperture"``): 1 for pistons (rad) and 2/d for tilts
     (rad/m), so one perturbation amplitude moves a subaperture's edge phase equally
     through its piston and its tilts. ``control="focus"`` (the ``none`` controller) holds the
-    geometric focus (controller.registry). AI runs sample their diagnostics
-    (controller.ai.diagnostics) every DIAGNOSTICS_EVERY steps unless the spec says otherwise.
+    geometric focus (controller.registry). SPGD with ``train_steps`` holds its control after them
+    (``hold_after``, controller.hold). AI runs train for ``train_steps`` (``train_iterations``), run
+    their network on ``device`` with one torch thread (so a re-run over Zenoh computes the same bits),
+    and sample their diagnostics (controller.ai.diagnostics) every DIAGNOSTICS_EVERY steps unless the
+    spec says otherwise.
     """
     from powerbeam.experiments.definitions import DIAGNOSTICS_EVERY
 
@@ -83,10 +91,13 @@ def resolve_settings(spec: RunSpec, description: RigDescription, device: str) ->
     if settings.get("channel_scale") == "aperture":
         d = description.geometry.subaperture_diameter_m
         settings["channel_scale"] = [2.0 / d if c.unit == "rad/m" else 1.0 for c in description.channels]
+    if spec.controller == "spgd" and spec.train_steps is not None:
+        settings["hold_after"] = spec.train_exchanges
     if controller_info(spec.controller).learns:
         if spec.train_steps is not None:
             settings["train_iterations"] = spec.train_exchanges
         settings.setdefault("device", device)
+        settings.setdefault("threads", 1)
         settings.setdefault("diagnostics_every", DIAGNOSTICS_EVERY.get(spec.scenario, 0))
     return settings
 
@@ -130,6 +141,23 @@ def fit_to_teacher(spec: RunSpec, controller, description: RigDescription, runs_
                             tilt_map=controller.space.tilt_map(description), **spec.fit)
     controller.save(directory / NETWORK)
     return {"teacher": spec.teacher, "teacher_mean_metric": summary["mean_metric"], **report}
+
+
+def as_run_config(spec: RunSpec, plant: dict, settings: dict) -> RunConfig:
+    """The run as a RunConfig of ``powerbeam run`` (lockstep; the recorder writes ``run.mcap``)."""
+    controller = dict(settings)
+    train = controller.pop("train_iterations", None)
+    return parse_run_config({
+        "rig": spec.scenario, "seed": spec.seed,
+        "plant": {"scenario": spec.scenario, "preset": spec.preset, "settings": plant},
+        "controller": {"name": spec.controller, "exchanges": spec.exchanges, "train_exchanges": train,
+                       "load": NETWORK if spec.teacher else None, "settings": controller},
+    }, f"run {spec.name}")
+
+
+def write_config(config: RunConfig, directory: Path) -> Path:
+    """``config.toml``, or ``config.json`` when a setting is None (TOML has no null)."""
+    return write_run_config(config, directory / CONFIGS[0 if toml_representable(config) else 1])
 
 
 def plant_settings(spec: RunSpec, device: str, threads: int | None) -> dict:
@@ -210,7 +238,7 @@ def run_spec(
     if done is not None:
         return RunResult(spec, done, directory, skipped=True)
     directory.mkdir(parents=True, exist_ok=True)
-    for stale in (SUMMARY, TRACE, RECORDING, DIAGNOSTICS, NETWORK):
+    for stale in (SUMMARY, TRACE, RECORDING, DIAGNOSTICS, NETWORK, *CONFIGS):
         (directory / stale).unlink(missing_ok=True)
     import torch
 
@@ -218,15 +246,17 @@ def run_spec(
     # FFTW threads and the recorder's writer made a fast-beam AI exchange 4x slower on 2 cores.
     torch.set_num_threads(threads or 1)
 
-    rig = make_rig(spec.scenario, preset=spec.preset, overrides=plant_settings(spec, device, threads),
-                   rig_name=spec.scenario, seed=spec.seed)
+    plant = plant_settings(spec, device, threads)
+    rig = make_rig(spec.scenario, preset=spec.preset, overrides=plant, rig_name=spec.scenario, seed=spec.seed)
     description = rig.describe()
     settings = resolve_settings(spec, description, device)
+    config = as_run_config(spec, plant, settings)
+    config_path = write_config(config, directory)
     inner = build_controller(spec.controller, description, settings, seed=spec.seed)
     fitted = fit_to_teacher(spec, inner, description, runs_dir, directory) if spec.teacher else None
-    off_after = spec.train_exchanges if spec.controller == "spgd" and spec.train_steps is not None else None
-    controller = ExperimentController(inner, off_after)
-    run_config = {"spec": spec.to_json(), "controller_settings": settings, "device": device, "threads": threads}
+    controller = ExperimentController(inner)
+    run_config = {"spec": spec.to_json(), "controller_settings": settings, "device": device, "threads": threads,
+                  "run": config.model_dump(mode="json")}
     recording = RunRecording(directory / RECORDING, description, run_config)
     builder = TraceBuilder(description, spec.steps)
     step_s = description.time_step_s
@@ -302,7 +332,7 @@ def run_spec(
         "recording": {"file": RECORDING, "messages": recorded["messages"], "bytes": recorded["bytes"],
                       "dropped": recorded["dropped"], "errors": recorded["errors"],
                       "frames_every": spec.record_every},
-        "files": {"recording": RECORDING, "trace": TRACE},
+        "files": {"recording": RECORDING, "trace": TRACE, "config": config_path.name},
     }
     if report is not None:
         summary["diagnostics"] = report["summary"]

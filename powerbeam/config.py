@@ -1,0 +1,313 @@
+"""The typed configuration of a run: :class:`RunConfig`, what ``powerbeam run`` starts, as one frozen model.
+
+A RunConfig is data. ``powerbeam run --config FILE`` reads it from TOML (written by hand) or JSON, the
+command's flags and ``--set`` override it (:func:`apply_overrides`, :func:`route_settings`: the one place
+``--set`` is parsed and routed), the recording's ``run_config`` metadata is its whole dump, and every
+experiment run directory holds the RunConfig that re-runs it over Zenoh (``config.toml``).
+
+The launcher derives each service's own frozen model from it (:meth:`RunConfig.plant_config`,
+:meth:`~RunConfig.controller_config`, :meth:`~RunConfig.recorder_config`) and hands it to the child process
+as a JSON file: ``powerbeam plant --config plant.json``. What the launcher owns (endpoints, summary paths,
+the parent pid) is added there and is not part of a RunConfig.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from controller.service import ControllerServiceConfig
+from plant.rig import Rig
+from plant.service import PlantServiceConfig, SafeAction
+from protocol.errors import UserError
+from protocol.messages import TimingMode
+from protocol.session import TransportConfig
+from recorder.service import RecorderServiceConfig
+from recorder.writer import Compression, WriterConfig
+
+
+class ConfigError(UserError, ValueError):
+    """A configuration file or override that cannot be used (one line, user-facing)."""
+
+
+class Scenario(enum.StrEnum):
+    """The emulated rigs of plant.scenarios.SCENARIOS."""
+
+    TRACKING = "tracking"
+    BEAM = "beam"
+
+
+class ControllerName(enum.StrEnum):
+    """The controllers of controller.registry.CONTROLLERS."""
+
+    NONE = "none"
+    SPGD = "spgd"
+    CENTROID = "centroid"
+    AI = "ai"
+    AI_ONESTEP = "ai-onestep"
+    AI_SPGD = "ai-spgd"
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class PlantConfig(_Frozen):
+    """What ``powerbeam plant --config`` runs: a rig (an emulated scenario or a driver) and its service."""
+
+    scenario: Scenario = Scenario.TRACKING
+    preset: str | None = None
+    """The scenario's preset (beam: ``fast`` | ``paper``)."""
+    seed: int = Field(0, ge=0)
+    settings: dict[str, Any] = Field(default_factory=dict)
+    """Scenario settings over the preset (plant.beam.BeamConfig / plant.tracking.TrackingConfig fields), or
+    the driver's constructor keywords."""
+    driver: str | None = None
+    """``module:Class`` of a hardware driver (a plant.rig.Rig subclass) instead of the scenario."""
+    service: PlantServiceConfig = Field(default_factory=PlantServiceConfig)
+
+    def build_rig(self) -> Rig:
+        """The (unconfigured) rig; ScenarioError / RigError (one line) on bad settings."""
+        if self.driver:
+            from plant.drivers import load_driver
+
+            return load_driver(self.driver, rig_name=self.service.rig, settings=dict(self.settings))
+        from plant.scenarios import make_rig
+
+        return make_rig(self.scenario.value, preset=self.preset, overrides=dict(self.settings),
+                        rig_name=self.service.rig, seed=self.seed)
+
+
+class RunPlant(_Frozen):
+    """The plant of a run."""
+
+    scenario: Scenario = Scenario.TRACKING
+    preset: str | None = None
+    mode: TimingMode = TimingMode.LOCKSTEP
+    frame_rate_hz: float = Field(1000.0, gt=0)
+    """Free-run frame rate."""
+    watchdog_s: float | None = Field(None, gt=0)
+    """Free run: the safe state after this long without a valid command (default: 5 frame periods, >= 20 ms)."""
+    safe_action: SafeAction = SafeAction.SAFE
+    settings: dict[str, Any] = Field(default_factory=dict)
+    """Scenario settings over the preset (``--set plant.KEY=VALUE``)."""
+
+
+class RunController(_Frozen):
+    """The controller of a run."""
+
+    name: ControllerName = ControllerName.SPGD
+    exchanges: int = Field(3000, ge=0)
+    """Command/frame exchanges (an SPGD update takes two); 0: until ``duration_s`` or stopped."""
+    train_exchanges: int | None = Field(None, ge=0)
+    """Learning controllers: train for this many exchanges, then infer (the AI's ``train_iterations``)."""
+    budget_us: float | None = Field(None, gt=0)
+    """Compute budget per exchange (default: 500 us, 2500 us for learning controllers)."""
+    duration_s: float | None = Field(None, gt=0)
+    """Stop after this many seconds of loop (whichever comes first with ``exchanges``)."""
+    load: str | None = None
+    """Start from a saved AI controller (a relative path in a config file is relative to that file)."""
+    save: str | None = None
+    """Save the AI controller when the run ends (relative: to the config file, as ``load``)."""
+    settings: dict[str, Any] = Field(default_factory=dict)
+    """Controller settings over its defaults for the rig (``--set controller.KEY=VALUE``)."""
+
+    def overrides(self) -> dict[str, Any]:
+        """The settings the controller is built with (``train_exchanges`` is the AI's ``train_iterations``)."""
+        out = dict(self.settings)
+        if self.train_exchanges is not None:
+            out["train_iterations"] = self.train_exchanges
+        return out
+
+
+class RunRecorder(_Frozen):
+    """The recorder of a run."""
+
+    enabled: bool = True
+    out: str = "run.mcap"
+    """MCAP file (an existing one is never overwritten: run.1.mcap, ...)."""
+    compression: Compression = Compression.NONE
+    """``none`` keeps up with the fastest loop (docs/benchmarks.md)."""
+    rotate_mb: float | None = Field(None, gt=0)
+    """Start a new file after this many MB."""
+
+
+class RunConfig(_Frozen):
+    """What ``powerbeam run`` starts: plant, controller and recorder on one rig, with one seed."""
+
+    rig: str = "sim"
+    seed: int = Field(0, ge=0)
+    """Seed of the rig (screens, noise) and of the controller (perturbations, weights)."""
+    zenoh_config: str | None = None
+    """Zenoh JSON5 config file passed to every process (endpoints on loopback are added)."""
+    timeout_s: float = Field(600.0, gt=0)
+    plant: RunPlant = Field(default_factory=RunPlant)
+    controller: RunController = Field(default_factory=RunController)
+    recorder: RunRecorder = Field(default_factory=RunRecorder)
+
+    def plant_config(self, transport: TransportConfig, summary_path: str | None = None) -> PlantConfig:
+        """The plant service's model."""
+        p = self.plant
+        return PlantConfig(
+            scenario=p.scenario, preset=p.preset, seed=self.seed, settings=p.settings,
+            service=PlantServiceConfig(rig=self.rig, mode=p.mode, frame_rate_hz=p.frame_rate_hz,
+                                       watchdog_s=p.watchdog_s, safe_action=p.safe_action,
+                                       summary_path=summary_path, transport=transport))
+
+    def controller_config(self, transport: TransportConfig, summary_path: str | None = None,
+                          wait_for: tuple[str, ...] = ()) -> ControllerServiceConfig:
+        """The controller service's model."""
+        c = self.controller
+        return ControllerServiceConfig(
+            rig=self.rig, controller=c.name.value, overrides=c.overrides(), seed=self.seed,
+            iterations=c.exchanges or None, budget_us=c.budget_us, duration_s=c.duration_s, wait_for=wait_for,
+            summary_path=summary_path, load_path=_absolute(c.load), save_path=_absolute(c.save),
+            transport=transport)
+
+    def recorder_config(self, transport: TransportConfig, summary_path: str | None = None,
+                        expect: tuple[str, ...] = ()) -> RecorderServiceConfig:
+        """The recorder service's model; its ``run_config`` metadata is this whole RunConfig."""
+        r = self.recorder
+        return RecorderServiceConfig(
+            rig=self.rig, path=r.out, expect=expect, summary_path=summary_path, transport=transport,
+            writer=WriterConfig(compression=r.compression,
+                                rotate_bytes=int(r.rotate_mb * 1e6) if r.rotate_mb else None),
+            run_config=self.model_dump(mode="json"))
+
+    def check(self) -> None:
+        """Build the rig and the controller once (cheap: the rig's expensive set-up is in configure()),
+        so a bad setting fails at once with one line, before any process starts."""
+        from controller.registry import build_controller
+
+        rig = self.plant_config(TransportConfig()).build_rig()
+        build_controller(self.controller.name.value, rig.describe(), self.controller.overrides(), self.seed)
+
+
+def _absolute(path: str | None) -> str | None:
+    return str(Path(path).resolve()) if path else None
+
+
+def _first_error(exc: ValidationError, where: str) -> ConfigError:
+    first = exc.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"])
+    return ConfigError(f"{where}: {loc + ': ' if loc else ''}{first['msg']}")
+
+
+def parse_run_config(values: dict, where: str = "run config") -> RunConfig:
+    """A RunConfig from plain values; ConfigError naming the first bad field otherwise."""
+    try:
+        return RunConfig.model_validate(values)
+    except ValidationError as exc:
+        raise _first_error(exc, where) from None
+
+
+def read_config_file(path: str | Path) -> dict:
+    """The values of a TOML (``.toml``) or JSON file; ConfigError (one line) if unreadable."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"cannot read config file {path}: {exc.strerror or exc}") from None
+    try:
+        values = tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid {'TOML' if path.suffix.lower() == '.toml' else 'JSON'}: {exc}") \
+            from None
+    if not isinstance(values, dict):
+        raise ConfigError(f"{path}: a config file holds a table (JSON object), not {type(values).__name__}")
+    return values
+
+
+def load_run_config(path: str | Path) -> RunConfig:
+    """A RunConfig from a TOML or JSON file; relative ``controller.load``/``save`` are taken relative to it."""
+    path = Path(path)
+    config = parse_run_config(read_config_file(path), str(path))
+    updates = {}
+    for key in ("load", "save"):
+        value = getattr(config.controller, key)
+        if value and not Path(value).is_absolute():
+            updates[key] = str((path.parent / value).resolve())
+    if updates:
+        config = config.model_copy(update={"controller": config.controller.model_copy(update=updates)})
+    if config.controller.load and not Path(config.controller.load).is_file():
+        raise ConfigError(f"{path}: controller.load: no such file {config.controller.load}")
+    return config
+
+
+def _drop_none(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _drop_none(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list):
+        return [_drop_none(v) for v in value]
+    return value
+
+
+def _has_none(value: Any) -> bool:
+    if value is None:
+        return True
+    if isinstance(value, dict):
+        return any(_has_none(v) for v in value.values())
+    if isinstance(value, list):
+        return any(_has_none(v) for v in value)
+    return False
+
+
+def toml_representable(config: RunConfig) -> bool:
+    """TOML has no null: a config with a ``None`` inside a settings table must be written as JSON."""
+    return not any(_has_none(section.settings) for section in (config.plant, config.controller))
+
+
+def write_run_config(config: RunConfig, path: str | Path) -> Path:
+    """Write ``config`` as TOML (``.toml``; unset fields left out) or JSON, atomically; returns the path."""
+    import tomli_w
+
+    path = Path(path)
+    values = config.model_dump(mode="json")
+    if path.suffix.lower() == ".toml":
+        if not toml_representable(config):
+            raise ConfigError(f"{path}: a setting is None, which TOML cannot hold; write JSON instead")
+        text = tomli_w.dumps(_drop_none(values))
+    else:
+        text = json.dumps(values, indent=2)
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(text)
+    tmp.replace(path)
+    return path
+
+
+def route_settings(items: list[str] | tuple[str, ...]) -> dict[str, dict]:
+    """``--set plant.KEY=V`` / ``controller.KEY=V`` into ``{"plant": {...}, "controller": {...}}``.
+
+    Values are JSON when they parse as JSON, else strings. The one place ``--set`` is routed.
+    """
+    from plant.scenarios import parse_overrides
+
+    out: dict[str, dict] = {"plant": {}, "controller": {}}
+    for item in items:
+        target, dot, rest = item.partition(".")
+        if target not in out or not dot:
+            raise ConfigError(f"--set {item!r}: must start with plant. or controller.")
+        out[target].update(parse_overrides([rest]))
+    return out
+
+
+def apply_overrides(config: RunConfig, updates: dict[str, Any], settings: dict[str, dict] | None = None) -> RunConfig:
+    """``config`` with dotted-path ``updates`` (``controller.exchanges``: 100) and extra settings merged
+    over each section's ``settings``; validated again as a whole."""
+    values = config.model_dump(mode="json")
+    for dotted, value in updates.items():
+        node = values
+        *parents, leaf = dotted.split(".")
+        for key in parents:
+            node = node[key]
+        if leaf not in node:
+            raise ConfigError(f"unknown run config field {dotted!r}")
+        node[leaf] = value
+    for section, extra in (settings or {}).items():
+        values[section]["settings"] = {**values[section]["settings"], **extra}
+    return parse_run_config(values)

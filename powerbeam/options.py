@@ -1,0 +1,59 @@
+"""Click options and helpers shared by the CLI verbs: transport, ``--config FILE`` of a service."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+from click.core import ParameterSource
+from pydantic import BaseModel, ValidationError
+
+from powerbeam.config import ConfigError, read_config_file
+from protocol.session import TransportConfig
+
+PRESENTATION = ("config_path", "parent_pid", "quiet", "as_json")
+"""Options that may go with ``--config``: they choose how a service prints, not what it does."""
+
+
+def transport_options(default_listen: tuple[str, ...] = (), default_connect: tuple[str, ...] = ()):
+    """Click options shared by every service: Zenoh endpoints, mode, config file."""
+
+    def decorate(fn):
+        fn = click.option("--parent-pid", type=int, default=None, hidden=True)(fn)
+        fn = click.option("--zenoh-mode", type=click.Choice(["peer", "client", "router"]), default="peer",
+                          show_default=True, help="Zenoh session mode")(fn)
+        fn = click.option("--zenoh-config", type=click.Path(exists=True, dir_okay=False), default=None,
+                          help="Zenoh JSON5 config file (endpoints, TLS, access control); flags below override it")(fn)
+        fn = click.option("--connect", "connect", multiple=True, default=default_connect, show_default=True,
+                          help="endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable)")(fn)
+        fn = click.option("--listen", "listen", multiple=True, default=default_listen, show_default=True,
+                          help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")(fn)
+        fn = click.option("--rig", default="sim", show_default=True, help="rig name: keys are powerbeam/<rig>/...")(fn)
+        return fn
+
+    return decorate
+
+
+def make_transport(listen, connect, zenoh_config, zenoh_mode) -> TransportConfig:
+    return TransportConfig(mode=zenoh_mode, listen=tuple(listen), connect=tuple(connect), config_file=zenoh_config)
+
+
+def config_option(what: str):
+    """``--config FILE``: the service's whole configuration as JSON (what ``powerbeam run`` writes)."""
+    return click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False), default=None,
+                        help=f"the {what} configuration as a JSON (or TOML) file ({what} model in docs/api.md); "
+                             "no other option but --json/--quiet may be given with it")
+
+
+def service_model(ctx: click.Context, model: type[BaseModel], path: str) -> BaseModel:
+    """The ``model`` in ``path``; a UsageError if other options were given with ``--config``."""
+    given = [p for p in ctx.command.params if p.name not in PRESENTATION
+             and ctx.get_parameter_source(p.name) in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT)]
+    if given:
+        names = ", ".join("/".join(p.opts) for p in given)
+        raise click.UsageError(f"--config gives the whole configuration; it cannot be combined with {names}")
+    try:
+        return model.model_validate(read_config_file(path))
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        raise ConfigError(f"{Path(path)}: {'.'.join(str(p) for p in first['loc'])}: {first['msg']}") from None
