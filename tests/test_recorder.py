@@ -73,7 +73,10 @@ def test_generic_reader_sees_everything(recorded_run) -> None:
     assert {"software", "run_config", "rig_description", "recorder_summary"} <= set(metadata)
     assert json.loads(metadata["run_config"]["seed"]) == 4
     # The run_config metadata is the whole RunConfig the run was launched with, complete by construction.
-    run = parse_run_config(RecordingScan(path).run_config())
+    scan = RecordingScan(path)
+    for _ in scan.messages(["*/info"]):
+        pass
+    run = parse_run_config(scan.run_config())
     assert run == parse_run_config({"seed": 4, "controller": {"exchanges": 600}, "recorder": {"out": str(path)}})
     assert metadata["rig_description"]["scenario"] == "tracking"
     assert json.loads(metadata["recorder_summary"]["dropped"]) == 0
