@@ -9,7 +9,6 @@ next command is published. Every iteration is timed against a compute budget
 
 from __future__ import annotations
 
-import json
 import queue
 import threading
 import time
@@ -30,8 +29,9 @@ from protocol.codec import (
     encode_control_reply,
 )
 from protocol.errors import ProtocolError
+from protocol.files import write_json
 from protocol.messages import ControlReply, ControlRequest, RigDescription, TimingMode
-from protocol.node import Node, NodeError
+from protocol.node import Node, NodeError, NodeState, RateMeter
 from protocol.session import COMMAND_QOS, CONTROL_REPLY_ENCODING, TransportConfig
 
 
@@ -87,8 +87,7 @@ class ControllerService(Node):
         self.frames = FrameAccounting()
         self.loop_breaks = 0
         self.loop_broken = False
-        self._rate_mark = (time.monotonic(), 0)
-        self._iteration_rate = 0.0
+        self.exchange_rate = RateMeter()
         self._requests: queue.SimpleQueue = queue.SimpleQueue()
         self._last_activity = time.monotonic()
         self._plant_present = threading.Event()
@@ -111,7 +110,7 @@ class ControllerService(Node):
             "loop_breaks": self.loop_breaks,
         }
         gauges = dict(self.core.controller.status())
-        gauges["iteration_rate_hz"] = self._iteration_rate
+        gauges["iteration_rate_hz"] = self.exchange_rate.rate
         if stats.metric_count:
             gauges["metric"] = stats.last_metric
         return counters, gauges
@@ -119,11 +118,7 @@ class ControllerService(Node):
     def update_rates(self) -> None:
         if self.core is None:
             return
-        now = time.monotonic()
-        t0, n0 = self._rate_mark
-        if now > t0:
-            self._iteration_rate = (self.core.stats.iterations - n0) / (now - t0)
-        self._rate_mark = (now, self.core.stats.iterations)
+        self.exchange_rate.update(self.core.stats.iterations)
 
     def query_info(self, timeout_s: float = 5.0) -> RigDescription:
         """Ask the plant's ``info`` queryable for the rig description."""
@@ -208,14 +203,14 @@ class ControllerService(Node):
         if not self.loop_broken:
             self.loop_broken = True
             self.loop_breaks += 1
-            self.state = "waiting"
+            self.state = NodeState.WAITING
             self.errors.append(f"loop broken: {why}")
             self.core.controller.on_loop_broken()
 
     def _restore_loop(self) -> None:
         if self.loop_broken:
             self.loop_broken = False
-            self.state = "running"
+            self.state = NodeState.RUNNING
             self.core.controller.on_loop_restored()
 
     def _watchdog(self) -> None:
@@ -230,15 +225,15 @@ class ControllerService(Node):
         cfg = self.config
         session = self.open()
         try:
-            frames = session.declare_subscriber(keys.frame(self.rig_name), zenoh.handlers.FifoChannel(1024))
-            commands = session.declare_publisher(keys.command(self.rig_name), **COMMAND_QOS)
+            frames = self.declare(
+                session.declare_subscriber(keys.frame(self.rig_name), zenoh.handlers.FifoChannel(1024)))
+            commands = self.declare(session.declare_publisher(keys.command(self.rig_name), **COMMAND_QOS))
             self.wake_on_stop(keys.frame(self.rig_name))
-            plant_watch = session.liveliness().declare_subscriber(
-                keys.alive(self.rig_name, "plant"), self._watch_plant, history=True
-            )
+            self.declare(session.liveliness().declare_subscriber(
+                keys.alive(self.rig_name, "plant"), self._watch_plant, history=True))
             self.announce()
             self.wait_for_nodes(["plant", *cfg.wait_for], cfg.wait_timeout_s)
-            control = session.declare_queryable(keys.control(self.rig_name, self.name), self._on_control_query)
+            self.declare(session.declare_queryable(keys.control(self.rig_name, self.name), self._on_control_query))
             desc = self.query_info()
             self.description = desc
             overrides = dict(cfg.overrides)
@@ -253,15 +248,13 @@ class ControllerService(Node):
                 controller = build_controller(cfg.controller, desc, overrides, cfg.seed)
             self.core = core = ControllerCore(controller, desc)
             self.budget_us = cfg.budget_us if cfg.budget_us is not None else (2500.0 if controller.learns else 500.0)
-            self.state = "running"
+            self.state = NodeState.RUNNING
             summary = self._loop(frames, commands, core, desc)
             self._serve_requests()
             if cfg.save_path:
                 core.controller.save(cfg.save_path)
-            control.undeclare()
-            plant_watch.undeclare()
         finally:
-            self.state = "stopped"
+            self.state = NodeState.STOPPED
             self.close()
         summary.update(
             controller=cfg.controller,
@@ -283,7 +276,7 @@ class ControllerService(Node):
         if report is not None:
             summary["diagnostics"] = report["summary"]
         if cfg.summary_path:
-            Path(cfg.summary_path).write_text(json.dumps(summary, indent=2))
+            write_json(cfg.summary_path, summary)
         return summary
 
     def _loop(self, frames, commands, core: ControllerCore, desc: RigDescription) -> dict:
@@ -367,5 +360,5 @@ class ControllerService(Node):
         measured = core.stats.iterations - min(cfg.warmup_iterations, core.stats.iterations)
         summary["iterations_per_s"] = measured / wall if wall > 0 else 0.0
         if cfg.samples_path:
-            Path(cfg.samples_path).write_text(json.dumps({"rtt_us": core.stats.recent_rtt_us()}))
+            write_json(cfg.samples_path, {"rtt_us": core.stats.recent_rtt_us()}, indent=None)
         return summary

@@ -186,6 +186,8 @@ def make_beam_rig(preset: str = "paper", **overrides: Any) -> BeamRig:
 class BeamRig(EmulatedRig):
     """The emulated power-beaming rig of paper section 3.2 (fiber array, turbulent path, PVA)."""
 
+    config_model = BeamConfig
+
     def __init__(self, config: BeamConfig | None = None) -> None:
         self.config = config or BeamConfig()
         super().__init__(self.config.time_step_s)

@@ -7,6 +7,7 @@ same seed produce the same frame stream bit for bit.
 
 from __future__ import annotations
 
+import enum
 import time
 
 import numpy as np
@@ -14,6 +15,17 @@ import numpy as np
 from plant.rig import Rig
 from plant.safety import CommandGuard
 from protocol.messages import Command, CommandKind, Frame, FrameFlag, RigDescription
+
+
+class CommandVerdict(enum.StrEnum):
+    """What a command's sequence number says (docs/protocol.md, section 4)."""
+
+    FRESH = "fresh"
+    """The next command: applied."""
+    DUPLICATE = "duplicate"
+    """The last accepted one again (a controller resending after a timeout): answered with the last frame."""
+    STALE = "stale"
+    """Older than the last accepted one: ignored."""
 
 
 class PlantCore:
@@ -42,9 +54,9 @@ class PlantCore:
         restarted controller is accepted whatever came before.
         """
         verdict = self.classify(command)
-        if verdict == "duplicate":
+        if verdict is CommandVerdict.DUPLICATE:
             return self.last_frame
-        if verdict == "stale":
+        if verdict is CommandVerdict.STALE:
             return None
         control, flags = self.guard.admit(command.control)
         self.rig.apply_command(control, command.kind)
@@ -53,21 +65,21 @@ class PlantCore:
             flags |= FrameFlag.PROBE
         return self.measure(flags, clock)
 
-    def classify(self, command: Command) -> str:
-        """``fresh``, ``duplicate`` (the last accepted seq again) or ``stale`` (older), counted.
+    def classify(self, command: Command) -> CommandVerdict:
+        """The command's :class:`CommandVerdict` (duplicates and stale ones counted).
 
         Command 1 answering no frame starts a new stream (a new or restarted controller) and
         is fresh whatever came before (docs/protocol.md, section 4).
         """
         if command.seq == self.last_command_seq and self.frame_seq:
             self.duplicates += 1
-            return "duplicate"
+            return CommandVerdict.DUPLICATE
         if command.seq == 1 and command.frame_seq == 0:
             self.last_command_seq = 0
         elif command.seq < self.last_command_seq:
             self.stale += 1
-            return "stale"
-        return "fresh"
+            return CommandVerdict.STALE
+        return CommandVerdict.FRESH
 
     def hold(self, control: np.ndarray, flags: int, *, clock=time.time_ns) -> Frame:
         """Free-run tick: apply ``control`` (already admitted) as the next step and measure."""

@@ -28,6 +28,11 @@ the error propagates as :class:`RigError` (never swallowed) and the service repo
 it and goes to its fault state. The service shell (plant/service.py) does not know
 whether it drives an emulator or hardware. Nothing is opened or allocated before
 ``configure()``.
+
+One constructor convention: a rig is built from one pydantic configuration object that carries
+its ``rig_name`` (``TrackingRig(TrackingConfig(...))``, ``BeamRig(BeamConfig(...))``,
+``ExampleMopaRig(MopaConfig(...))``); its class names that model in ``config_model``, which is
+how the scenarios and ``plant.drivers.load_driver`` build one from ``--set`` settings.
 """
 
 from __future__ import annotations
@@ -68,6 +73,9 @@ class Measurement:
 
 class Rig(abc.ABC):
     """Base class of emulated and hardware rigs; subclasses implement the ``_on_*`` hooks."""
+
+    config_model: type | None = None
+    """The pydantic model a rig is built from (``Rig(config_model(rig_name=..., **settings))``)."""
 
     def __init__(self) -> None:
         self._state = RigState.UNCONFIGURED

@@ -21,8 +21,8 @@ def _tracking(preset: str | None, overrides: dict, rig_name: str, seed: int) -> 
 
     if preset not in (None, "default", "paper", "fast"):
         raise ScenarioError(f"tracking has no preset {preset!r} (it has one configuration: the paper's)")
-    config = _validate(TrackingConfig, {"seed": seed, **overrides}, "tracking")
-    return TrackingRig(config, rig_name=rig_name)
+    config = _validate(TrackingConfig, {"seed": seed, "rig_name": rig_name, **overrides}, "tracking")
+    return TrackingRig(config)
 
 
 def _beam(preset: str | None, overrides: dict, rig_name: str, seed: int) -> EmulatedRig:

@@ -12,21 +12,20 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import json
 import time
-from pathlib import Path
 
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
-from plant.core import PlantCore
+from plant.core import CommandVerdict, PlantCore
 from plant.rig import Rig
 from protocol import keys
 from protocol.codec import decode_command, encode_frame, encode_rig_description
 from protocol.errors import ProtocolError
+from protocol.files import write_json
 from protocol.latency import LatencyHistogram
 from protocol.messages import CommandKind, FrameFlag, RigDescription, TimingMode
-from protocol.node import Node
+from protocol.node import Node, NodeState, RateMeter
 from protocol.session import FRAME_QOS, INFO_ENCODING, TransportConfig
 
 
@@ -71,8 +70,7 @@ class PlantService(Node):
         self.core: PlantCore | None = None
         self.description: RigDescription | None = None
         self.frames_published = 0
-        self._rate_mark = (time.monotonic(), 0)
-        self._frame_rate = 0.0
+        self.frame_rate = RateMeter()
         self.command_age = LatencyHistogram()
         self.compute = LatencyHistogram()
         """Lockstep: command bytes received -> frame handed to Zenoh (decode, guard, apply, measure, encode)."""
@@ -92,16 +90,16 @@ class PlantService(Node):
             self.watchdog_s = max(5.0 / config.frame_rate_hz, 0.02) if config.mode is TimingMode.FREERUN else 1.0
 
     @property
-    def state(self) -> str:
+    def state(self) -> NodeState:
         """running / waiting / safe / fault / stopped (lockstep: waiting when no command came lately)."""
-        if (self._state == "running" and self.config.mode is TimingMode.LOCKSTEP
+        if (self._state is NodeState.RUNNING and self.config.mode is TimingMode.LOCKSTEP
                 and time.monotonic() - self._last_command_time > self.watchdog_s):
-            return "waiting"
+            return NodeState.WAITING
         return self._state
 
     @state.setter
-    def state(self, value: str) -> None:
-        self._state = value
+    def state(self, value: NodeState) -> None:
+        self._state = NodeState(value)
 
     # --- status ------------------------------------------------------------------------
 
@@ -113,15 +111,11 @@ class PlantService(Node):
             counters["commands_duplicate"] = self.core.duplicates
             counters["commands_stale"] = self.core.stale
             counters["watchdog_trips"] = self.watchdog_trips
-        gauges["frame_rate_hz"] = self._frame_rate
+        gauges["frame_rate_hz"] = self.frame_rate.rate
         return counters, gauges
 
     def update_rates(self) -> None:
-        now = time.monotonic()
-        t0, n0 = self._rate_mark
-        if now > t0:
-            self._frame_rate = (self.frames_published - n0) / (now - t0)
-        self._rate_mark = (now, self.frames_published)
+        self.frame_rate.update(self.frames_published)
 
     # --- main loop -----------------------------------------------------------------------
 
@@ -139,16 +133,17 @@ class PlantService(Node):
         self.core = PlantCore(self.rig)
         session = self.open()
         try:
-            self._frames = session.declare_publisher(keys.frame(self.rig_name), **FRAME_QOS)
-            self._commands = session.declare_subscriber(keys.command(self.rig_name), zenoh.handlers.FifoChannel(1024))
+            self._frames = self.declare(session.declare_publisher(keys.frame(self.rig_name), **FRAME_QOS))
+            self._commands = self.declare(
+                session.declare_subscriber(keys.command(self.rig_name), zenoh.handlers.FifoChannel(1024)))
             self.wake_on_stop(keys.command(self.rig_name))
 
             def answer_info(query: zenoh.Query) -> None:
                 payload = encode_rig_description(dataclasses.replace(desc, state=self.state))
                 query.reply(keys.info(self.rig_name), payload, encoding=INFO_ENCODING)
 
-            self._info = session.declare_queryable(keys.info(self.rig_name), answer_info)
-            self.state = "waiting"
+            self.declare(session.declare_queryable(keys.info(self.rig_name), answer_info))
+            self.state = NodeState.WAITING
             self._last_command_time = time.monotonic() - self.watchdog_s
             self.announce()
             if self.config.mode is TimingMode.LOCKSTEP:
@@ -156,11 +151,11 @@ class PlantService(Node):
             else:
                 self._run_freerun()
         finally:
-            self.state = "stopped"
+            self.state = NodeState.STOPPED
             self.rig.shutdown()
             self.close()
             if self.config.summary_path:
-                Path(self.config.summary_path).write_text(json.dumps(self.summary(), indent=2))
+                write_json(self.config.summary_path, self.summary())
 
     def summary(self) -> dict:
         """Counters, and in free-run the command age at application and the fraction answered in time."""
@@ -208,7 +203,7 @@ class PlantService(Node):
             command = self._decode(payload)
             if command is None:
                 continue
-            self.state = "running"
+            self.state = NodeState.RUNNING
             self._last_command_time = time.monotonic()
             frame = core.handle(command)
             if frame is not None:
@@ -237,7 +232,7 @@ class PlantService(Node):
             if payload == self.wake_token:
                 continue
             command = self._decode(payload)
-            if command is None or core.classify(command) != "fresh":
+            if command is None or core.classify(command) is not CommandVerdict.FRESH:
                 continue
             core.last_command_seq = command.seq
             latest = command
@@ -266,17 +261,17 @@ class PlantService(Node):
                 self._account_age(command)
                 self._last_command_time = now
                 self._got_command = True
-                self.state = "running"
+                self.state = NodeState.RUNNING
                 frame_flags = flags
-            elif self._state == "running" and now - self._last_command_time > self.watchdog_s:
+            elif self._state is NodeState.RUNNING and now - self._last_command_time > self.watchdog_s:
                 self.watchdog_trips += 1
                 self.last_trip_delay_s = now - self._last_command_time
-                self.state = "safe"
+                self.state = NodeState.SAFE
                 self.errors.append(f"watchdog: no valid command for {self.last_trip_delay_s * 1e3:.1f} ms")
                 frame_flags = flags | FrameFlag.HELD
             else:
                 frame_flags = flags | FrameFlag.HELD
-            if self._state in ("safe", "waiting"):
+            if self._state in (NodeState.SAFE, NodeState.WAITING):
                 applied = safe if (self.config.safe_action is SafeAction.SAFE or not self._got_command) else control
                 frame_flags = (frame_flags & ~FrameFlag.PROBE) | FrameFlag.SAFE_STATE
                 core.guard.settle(applied)

@@ -33,6 +33,7 @@ class TrackingConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
+    rig_name: str = Field("sim", description="the rig's name (keys powerbeam/<rig>/...)")
     grid: int = Field(256, ge=8, le=4096, description="pixels per side")
     half_width: float = Field(5.0, gt=0, description="the grid spans [-half_width, half_width]^2")
     beta1: float = Field(0.4, gt=0, description="spot radius beta_1 of equation (I)")
@@ -59,10 +60,12 @@ class TrackingRig(EmulatedRig):
 
     scenario = "tracking"
 
-    def __init__(self, config: TrackingConfig | None = None, rig_name: str = "sim") -> None:
+    config_model = TrackingConfig
+
+    def __init__(self, config: TrackingConfig | None = None) -> None:
         self.config = config or TrackingConfig()
         super().__init__(self.config.time_step_s)
-        self.rig_name = rig_name
+        self.rig_name = self.config.rig_name
         c = self.config
         self.pixel_pitch = 2 * c.half_width / c.grid
         # Pixel centres: x_i = -half_width + (i + 1/2) pitch, the same along y (rows).
@@ -75,7 +78,7 @@ class TrackingRig(EmulatedRig):
             else GaussianTrajectory(c.sigma, c.correlation_time_s, c.time_step_s / 2, c.seed)
         )
         self._description = RigDescription(
-            rig=rig_name,
+            rig=self.rig_name,
             scenario=self.scenario,
             channels=(
                 ChannelSpec("u1", "1", -c.control_limit, c.control_limit, 0.0),

@@ -96,10 +96,7 @@ def controller_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, pare
             wait_timeout_s=wait_timeout, summary_path=summary_path, duration_s=duration,
             warmup_iterations=warmup, samples_path=samples_path,
             transport=make_transport(listen, connect, zenoh_config, zenoh_mode))
-    service = ControllerService(config)
-    service.parent_pid = parent_pid
-    service.install_signal_handlers()
-    summary = service.run_until_stopped(service.run)
+    summary = ControllerService(config).serve(parent_pid)
     if not quiet:
         click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
 

@@ -25,6 +25,7 @@ from controller.service import ControllerServiceConfig
 from plant.rig import Rig
 from plant.service import PlantServiceConfig, SafeAction
 from protocol.errors import UserError
+from protocol.files import write_json, write_text
 from protocol.messages import TimingMode
 from protocol.session import TransportConfig
 from recorder.service import RecorderServiceConfig
@@ -271,13 +272,8 @@ def write_run_config(config: RunConfig, path: str | Path) -> Path:
     if path.suffix.lower() == ".toml":
         if not toml_representable(config):
             raise ConfigError(f"{path}: a setting is None, which TOML cannot hold; write JSON instead")
-        text = tomli_w.dumps(_drop_none(values))
-    else:
-        text = json.dumps(values, indent=2)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(text)
-    tmp.replace(path)
-    return path
+        return write_text(path, tomli_w.dumps(_drop_none(values)))
+    return write_json(path, values)
 
 
 def route_settings(items: list[str] | tuple[str, ...]) -> dict[str, dict]:

@@ -48,7 +48,4 @@ def plant_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, parent_pi
                                        safe_action=SafeAction(safe_action),
                                        watchdog_s=watchdog_ms / 1e3 if watchdog_ms else None,
                                        transport=make_transport(listen, connect, zenoh_config, zenoh_mode)))
-    service = PlantService(config.build_rig(), config.service)
-    service.parent_pid = parent_pid
-    service.install_signal_handlers()
-    service.run_until_stopped(service.run)
+    PlantService(config.build_rig(), config.service).serve(parent_pid)

@@ -47,10 +47,7 @@ def record_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, parent_p
         config = RecorderServiceConfig(
             rig=rig, node=node, path=path, writer=writer, expect=tuple(expect), summary_path=summary_path,
             transport=make_transport(listen, connect, zenoh_config, zenoh_mode))
-    service = RecorderService(config)
-    service.parent_pid = parent_pid
-    service.install_signal_handlers()
-    summary = service.run_until_stopped(service.run)
+    summary = RecorderService(config).serve(parent_pid)
     if not quiet:
         click.echo(json.dumps(summary, indent=2) if as_json else format_recording(summary))
 

@@ -10,6 +10,8 @@ can wake its own blocked receive loop with a session-local sample. Services
 from __future__ import annotations
 
 import collections
+import contextlib
+import enum
 import os
 import signal
 import threading
@@ -29,6 +31,36 @@ class NodeError(UserError, RuntimeError):
     """A node could not do its job (peer missing, timeout); the message says what and why."""
 
 
+class NodeState(enum.StrEnum):
+    """What a node reports in its status (and the plant in its rig description): docs/protocol.md."""
+
+    STARTING = "starting"
+    WAITING = "waiting"
+    """The plant: no command for a while (lockstep) ; the controller: waiting for the plant or frames."""
+    RUNNING = "running"
+    SAFE = "safe"
+    """The plant applies its safe command (free-run watchdog, or before the first valid command)."""
+    FAULT = "fault"
+    STOPPED = "stopped"
+
+
+class RateMeter:
+    """Events per second between two readings (a status gauge: frames/s, exchanges/s)."""
+
+    def __init__(self) -> None:
+        self._mark = (time.monotonic(), 0)
+        self.rate = 0.0
+
+    def update(self, count: int) -> float:
+        """The rate of ``count`` (a running total) since the last call; also kept as :attr:`rate`."""
+        now = time.monotonic()
+        t0, n0 = self._mark
+        if now > t0:
+            self.rate = (count - n0) / (now - t0)
+        self._mark = (now, count)
+        return self.rate
+
+
 class Node:
     """Session, presence, status and stop handling of one process."""
 
@@ -41,13 +73,14 @@ class Node:
         self.transport = transport
         self.status_period_s = status_period_s
         self.stop_event = threading.Event()
-        self.state = "starting"
+        self.state = NodeState.STARTING
         self.errors: collections.deque[str] = collections.deque(maxlen=20)
         """The most recent error messages (bounded: a long run must not grow)."""
         # Local wake-up samples carry this token so they are never mistaken for remote data.
         self.wake_token = b"powerbeam-wake:" + os.urandom(16)
         self.session: zenoh.Session | None = None
-        self._token = None
+        self._declarations = contextlib.ExitStack()
+        """Every Zenoh declaration of this node, undeclared in reverse order by :meth:`close`."""
         self._status_pub = None
         self._status_thread: threading.Thread | None = None
         self._status_seq = 0
@@ -59,13 +92,18 @@ class Node:
 
     def open(self) -> zenoh.Session:
         self.session = self.transport.open()
-        self._status_pub = self.session.declare_publisher(keys.status(self.rig_name, self.name), **STATUS_QOS)
+        self._status_pub = self.declare(
+            self.session.declare_publisher(keys.status(self.rig_name, self.name), **STATUS_QOS))
         # The status key is also a queryable answering the current status: `powerbeam status`
         # uses it, and a reply proves the link from this node has processed earlier declarations.
-        self._status_queryable = self.session.declare_queryable(
-            keys.status(self.rig_name, self.name), self._answer_status
-        )
+        self.declare(self.session.declare_queryable(keys.status(self.rig_name, self.name), self._answer_status))
         return self.session
+
+    def declare(self, entity):
+        """Register a Zenoh declaration (publisher, subscriber, queryable, token) to be undeclared by
+        :meth:`close`, after the declarations made after it; returns it."""
+        self._declarations.callback(entity.undeclare)
+        return entity
 
     def current_status(self) -> Status:
         counters, gauges = self.status_snapshot()
@@ -104,7 +142,7 @@ class Node:
     def announce(self) -> None:
         """Declare the liveliness token and start the status thread (call when ready to serve)."""
         assert self.session is not None
-        self._token = self.session.liveliness().declare_token(keys.alive(self.rig_name, self.name))
+        self.declare(self.session.liveliness().declare_token(keys.alive(self.rig_name, self.name)))
         self._status_thread = threading.Thread(target=self._status_loop, name=f"{self.name}-status", daemon=True)
         self._status_thread.start()
 
@@ -117,11 +155,12 @@ class Node:
                 self.publish_status()
             except Exception:
                 pass
-            if self._token is not None:
-                self._token.undeclare()
-            self._status_queryable.undeclare()
-            self.session.close()
-            self.session = None
+            self._status_pub = None
+            try:
+                self._declarations.close()
+            finally:
+                self.session.close()
+                self.session = None
 
     def install_signal_handlers(self) -> None:
         """SIGINT/SIGTERM request a clean stop (only from the main thread)."""
@@ -131,6 +170,17 @@ class Node:
 
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
+
+    def serve(self, parent_pid: int | None = None) -> object:
+        """What a service command does: stop cleanly on SIGINT/SIGTERM (and when ``parent_pid``, the
+        launcher, goes away), run the service's ``run()`` and return its result (a summary)."""
+        self.parent_pid = parent_pid
+        self.install_signal_handlers()
+        return self.run_until_stopped(self.run)
+
+    def run(self) -> object:
+        """The service's job; services override it."""
+        raise NotImplementedError
 
     def run_until_stopped(self, fn: Callable[[], object]) -> object:
         """Run ``fn`` in a worker thread while the main thread stays free for signals.

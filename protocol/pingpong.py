@@ -9,14 +9,13 @@ real receiver must, and do nothing else.
 
 from __future__ import annotations
 
-import json
 import time
-from pathlib import Path
 
 import numpy as np
 import zenoh
 
 from protocol import keys
+from protocol.files import write_json
 from protocol.latency import latency_summary
 from protocol.node import Node
 from protocol.session import COMMAND_QOS, FRAME_QOS, TransportConfig
@@ -91,5 +90,5 @@ def run_ping(rig: str, transport: TransportConfig, ping_bytes: int, duration_s: 
     summary.update(iterations=int(samples.size), iterations_per_s=samples.size / wall if wall > 0 else 0.0,
                    overruns=0, ping_bytes=ping_bytes)
     if out:
-        Path(out).write_text(json.dumps({"summary": summary, "rtt_us": (samples / 1e3).tolist()}))
+        write_json(out, {"summary": summary, "rtt_us": (samples / 1e3).tolist()}, indent=None)
     return summary

@@ -23,7 +23,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from protocol import keys
 from protocol.codec import decode_rig_description
 from protocol.errors import ProtocolError
-from protocol.node import Node
+from protocol.files import write_json
+from protocol.node import Node, NodeState
 from protocol.session import TransportConfig
 from recorder.channels import RIG_DESCRIPTION
 from recorder.writer import RecordingWriter, WriterConfig, metadata_strings, software_versions
@@ -146,25 +147,22 @@ class RecorderService(Node):
         self.writer = RecordingWriter(self.path, cfg.writer, metadata)
         session = self.open()
         try:
-            subs = [
-                session.declare_subscriber(keys.everything(self.rig_name), self._on_sample),
-                session.liveliness().declare_subscriber(keys.alive(self.rig_name), self._on_liveliness, history=True),
-            ]
+            self.declare(session.declare_subscriber(keys.everything(self.rig_name), self._on_sample))
+            self.declare(session.liveliness().declare_subscriber(keys.alive(self.rig_name), self._on_liveliness,
+                                                                 history=True))
             if cfg.expect:
                 self.wait_for_status_replies(list(cfg.expect), cfg.expect_timeout_s)
-            self.state = "running"
+            self.state = NodeState.RUNNING
             self.announce()
             self.stop_event.wait()
             # Drain: whatever the plant and controller published before the stop is still arriving.
             deadline = time.monotonic() + cfg.drain_max_s
             while time.monotonic() - self._last_data < cfg.drain_quiet_s and time.monotonic() < deadline:
                 time.sleep(0.02)
-            for sub in subs:
-                sub.undeclare()
         finally:
-            self.state = "stopped"
+            self.state = NodeState.STOPPED
             self.close()
         summary = self.writer.close()
         if cfg.summary_path:
-            Path(cfg.summary_path).write_text(json.dumps(summary, indent=2))
+            write_json(cfg.summary_path, summary)
         return summary

@@ -1,14 +1,17 @@
 """Hardware drivers: :class:`~plant.rig.Rig` subclasses that front real devices.
 
-A driver is named ``module:Class`` (e.g. ``plant.drivers.example_mopa:ExampleMopaRig``)
-and built with ``Class(rig_name=..., **settings)``, the settings being the plant's
-``--set KEY=VALUE`` pairs. docs/hardware.md walks through writing one; the worked
-skeleton is :mod:`plant.drivers.example_mopa`.
+A driver is named ``module:Class`` (e.g. ``plant.drivers.example_mopa:ExampleMopaRig``).
+Like every rig (plant.rig.Rig: one constructor convention), it is built from one pydantic
+configuration, its class attribute ``config_model``: ``Class(Class.config_model(rig_name=...,
+**settings))``, the settings being the plant's ``--set KEY=VALUE`` pairs. docs/hardware.md
+walks through writing one; the worked skeleton is :mod:`plant.drivers.example_mopa`.
 """
 
 from __future__ import annotations
 
 import importlib
+
+from pydantic import BaseModel
 
 from plant.rig import Rig, RigError
 
@@ -25,8 +28,11 @@ def load_driver(spec: str, *, rig_name: str = "sim", settings: dict | None = Non
     cls = getattr(module, class_name, None)
     if not (isinstance(cls, type) and issubclass(cls, Rig)):
         raise RigError(f"{spec!r} is not a plant.rig.Rig subclass")
+    model = getattr(cls, "config_model", None)
+    if not (isinstance(model, type) and issubclass(model, BaseModel) and "rig_name" in model.model_fields):
+        raise RigError(f"{spec!r} has no config_model (a pydantic model with a rig_name field) to build it from")
     try:
-        return cls(rig_name=rig_name, **(settings or {}))
+        return cls(model.model_validate({**(settings or {}), "rig_name": rig_name}))
     except RigError:
         raise
     except (TypeError, ValueError) as exc:  # unknown or invalid settings (pydantic errors are ValueErrors)

@@ -42,6 +42,7 @@ class MopaConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
+    rig_name: str = Field("sim", description="the rig's name (keys powerbeam/<rig>/...; the plant's --rig)")
     card_device: str = "sim://phase-card-0"
     camera_device: str = "sim://pva-camera-0"
     rings: int = Field(1, ge=1, le=3, description="hexagonal rings of fibers: 7, 19 or 37 fibers")
@@ -97,11 +98,12 @@ class ExampleMopaRig(Rig):
 
     scenario = "example_mopa"
 
-    def __init__(self, rig_name: str = "sim", **settings) -> None:
+    config_model = MopaConfig
+
+    def __init__(self, config: MopaConfig | None = None) -> None:
         super().__init__()
-        self.rig_name = rig_name
-        self.config = MopaConfig.model_validate(settings)
-        c = self.config
+        self.config = c = config or MopaConfig()
+        self.rig_name = c.rig_name
         # Stand-in only: the SDK objects below would be built from device addresses alone.
         self._bench = OpticalBench(rings=c.rings, pitch_m=c.pitch_m, beamlet_radius_m=c.beamlet_radius_m,
                                    wavelength_m=c.wavelength_m, distance_m=c.distance_m, grid=c.grid,

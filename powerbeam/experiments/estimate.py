@@ -18,6 +18,7 @@ from controller.registry import controller_info
 from powerbeam.experiments.definitions import runs
 from powerbeam.experiments.runner import machine, plant_settings, resolve_settings
 from powerbeam.experiments.spec import RunSpec
+from protocol.files import write_json
 
 WARMUP = 8
 MEASURED = 24
@@ -97,5 +98,4 @@ def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=Non
 def write_estimate(directory: Path, result: dict) -> Path:
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / "estimate.json"
-    path.write_text(json.dumps(result, indent=2))
-    return path
+    return write_json(path, result)

@@ -17,9 +17,10 @@ from pathlib import Path
 from powerbeam.experiments.analysis import ANALYSES
 from powerbeam.experiments.definitions import experiment, runs
 from powerbeam.experiments.figures import FIGURES
-from powerbeam.experiments.runner import machine, write_json
+from powerbeam.experiments.runner import machine
 from powerbeam.experiments.spec import ExperimentError
 from powerbeam.experiments.sweep import run_all
+from protocol.files import write_json
 
 SUMMARY = "summary.json"
 

@@ -34,6 +34,7 @@ from powerbeam.experiments.control import ExperimentController
 from powerbeam.experiments.recording import RunRecording
 from powerbeam.experiments.spec import RunSpec
 from powerbeam.experiments.trace import Trace, TraceBuilder
+from protocol.files import write_json
 from protocol.messages import Command, FrameFlag, RigDescription
 
 SUMMARY = "summary.json"
@@ -201,13 +202,6 @@ def phase_windows(trace: Trace, time_step_s: float) -> list[dict]:
             "mean_metric": float(np.mean(trace.metric[a:b], dtype=np.float64)),
         })
     return out
-
-
-def write_json(path: Path, values: dict) -> None:
-    """Write ``values`` as JSON atomically (a reader sees the old file or the new one, never half)."""
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(values, indent=2))
-    tmp.replace(path)
 
 
 def _time_text(t: float, step: float) -> str:
