@@ -71,7 +71,7 @@ def _spgd_itself(description: RigDescription, overrides: dict, seed: int) -> Con
         return SPGD(config)
     if space != "zernike":
         raise ControllerConfigError(f"spgd setting space: 'channels' or 'zernike', not {space!r}")
-    from controller.zernike import zernike_spgd
+    from controller.spgd import zernike_spgd
 
     try:
         return zernike_spgd(description, config, int(order))

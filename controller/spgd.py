@@ -23,6 +23,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from controller.base import Action, Controller
+from controller.perturbation import PerturbationSchedule, perturbation_rng
+from controller.space import ControlSpace, aperture_scale
+from controller.zernike import TiltScaling, ZernikeBasis
 from protocol.messages import CommandKind, Frame, RigDescription
 
 
@@ -64,14 +67,17 @@ ZERNIKE_DEFAULTS: dict[str, dict] = {
 
 
 class SPGD(Controller):
-    """Two-step SPGD on the rig's K channels; all buffers preallocated at reset."""
+    """Two-step SPGD on the rig's K channels; all buffers preallocated at reset.
+
+    The schedules and draws are the shared :class:`~controller.perturbation.PerturbationSchedule`.
+    """
 
     name = "spgd"
 
     def __init__(self, config: SPGDConfig | None = None) -> None:
         super().__init__()
         self.config = config or SPGDConfig()
-        self._rng = np.random.default_rng(np.random.SeedSequence([self.config.seed, 0x5B6D]))
+        self._rng = perturbation_rng(self.config.seed)
 
     def reset(self, description: RigDescription) -> None:
         super().reset(description)
@@ -80,18 +86,26 @@ class SPGD(Controller):
         if c.channel_scale is not None and len(c.channel_scale) != k:
             raise ValueError(f"channel_scale has {len(c.channel_scale)} values, the rig has K = {k}")
         self.scale = np.ones(k) if c.channel_scale is None else np.asarray(c.channel_scale, dtype=np.float64)
-        d = description.geometry.subaperture_diameter_m
-        if c.tilt_scale == "aperture" and d > 0:
-            tilts = np.array([ch.unit == "rad/m" for ch in description.channels])
-            self.scale = np.where(tilts, self.scale * 2.0 / d, self.scale)
+        if c.tilt_scale == "aperture":
+            self.scale = self.scale * aperture_scale(description)
+        self.schedule = PerturbationSchedule(a_sigma=c.a_sigma, b_sigma=c.b_sigma, mu=c.mu, a_gamma=c.a_gamma,
+                                             b_gamma=c.b_gamma, distribution=c.perturbation, dimension=k,
+                                             rng=self._rng, scale=self.scale)
         self.u = self.start_control(description)
-        self.du = np.zeros(k)
         self._probe = np.zeros(k)
-        self._draw = np.zeros(k)
         self.metric = 0.0
-        self.sigma = 0.0
         self.gamma = 0.0
         self._awaiting_probe = False
+
+    @property
+    def du(self) -> np.ndarray:
+        """The last perturbation du_t."""
+        return self.schedule.du
+
+    @property
+    def sigma(self) -> float:
+        """The last perturbation amplitude sigma_t."""
+        return self.schedule.sigma if hasattr(self, "schedule") else 0.0
 
     def start_control(self, description: RigDescription) -> np.ndarray:
         """u_0: the safe command or the geometric focus (``offset``)."""
@@ -105,38 +119,15 @@ class SPGD(Controller):
         self._awaiting_probe = False
         return Action(self.u.copy(), CommandKind.APPLY)
 
-    def perturbation_amplitude(self, metric: float) -> float:
-        """sigma_t = a_sigma (1 - J_t)^mu + b_sigma (1 - J clipped at 0: quadrature can give J = 1 + 1e-16)."""
-        c = self.config
-        return c.a_sigma * max(1.0 - metric, 0.0) ** c.mu + c.b_sigma
-
-    def gain(self, metric: float) -> float:
-        """gamma_t = a_gamma (1 - J_t) + b_gamma."""
-        c = self.config
-        return c.a_gamma * max(1.0 - metric, 0.0) + c.b_gamma
-
-    def draw_perturbation(self, sigma: float) -> np.ndarray:
-        """du_t: zero-mean, uncorrelated, amplitude sigma * s_k (uniform or Bernoulli)."""
-        if self.config.perturbation == "uniform":
-            self._rng.random(out=self._draw)
-            np.multiply(self._draw, 2.0, out=self._draw)
-            np.subtract(self._draw, 1.0, out=self._draw)
-        else:
-            self._rng.random(out=self._draw)
-            np.sign(self._draw - 0.5, out=self._draw)
-        np.multiply(self._draw, sigma * self.scale, out=self.du)
-        return self.du
-
     def step(self, frame: Frame) -> Action:
         if not self._awaiting_probe:
             self.metric = frame.metric
-            self.sigma = self.perturbation_amplitude(self.metric)
-            self.draw_perturbation(self.sigma)
-            np.add(self.u, self.du, out=self._probe)
+            du = self.schedule.draw_at(self.metric)
+            np.add(self.u, du, out=self._probe)
             self._awaiting_probe = True
             return Action(self._probe.copy(), CommandKind.MEASURE)
         d_metric = frame.metric - self.metric
-        self.gamma = self.gain(self.metric)
+        self.gamma = self.schedule.gain(self.metric)
         self.u += self.gamma * d_metric * self.du
         self.updates += 1
         self._awaiting_probe = False
@@ -144,3 +135,52 @@ class SPGD(Controller):
 
     def status(self) -> dict[str, float]:
         return {"sigma": self.sigma, "gamma": self.gamma, "updates": float(self.updates)}
+
+
+class ZernikeSPGD(SPGD):
+    """SPGD (section 2.1) on Zernike coefficients u_Z, emitting u = u_0 + u_Z R (section 2.6).
+
+    The schedules, perturbations and ``channel_scale`` (length Q here) act on the Q coefficients;
+    the commands sent to the rig are in its K channels, through the same
+    :class:`~controller.space.ControlSpace` the AI controller works in (u_0: ``offset``).
+    """
+
+    name = "spgd"
+
+    def __init__(
+        self, config: SPGDConfig | None = None, zernike_order: int = 4, tilt_scaling: TiltScaling = "least_squares"
+    ) -> None:
+        super().__init__(config)
+        self.zernike_order = zernike_order
+        self.tilt_scaling: TiltScaling = tilt_scaling
+        self.space: ControlSpace | None = None
+
+    @property
+    def basis(self):
+        """The Zernike basis R of the space."""
+        return self.space.basis if self.space is not None else None
+
+    def reset(self, description: RigDescription) -> None:
+        self.space = ControlSpace(description, "zernike", zernike_order=self.zernike_order,
+                                  tilt_scaling=self.tilt_scaling, offset=self.config.offset)
+        super().reset(self.space.description)
+        self.description = description
+
+    def start_control(self, description: RigDescription) -> np.ndarray:
+        """The coefficients start at 0; ``offset`` is the rig command they are added to."""
+        return np.zeros(description.num_channels)
+
+    def _to_rig(self, action: Action) -> Action:
+        return Action(self.space.to_rig(action.control), action.kind)
+
+    def start(self) -> Action:
+        return self._to_rig(super().start())
+
+    def step(self, frame: Frame) -> Action:
+        return self._to_rig(super().step(frame))
+
+
+def zernike_spgd(description: RigDescription, config: SPGDConfig, zernike_order: int = 4) -> Controller:
+    """SPGD in Zernike space for a rig; raises :class:`GeometryError` when the rig has no geometry."""
+    ZernikeBasis.from_description(description, zernike_order)
+    return ZernikeSPGD(config, zernike_order)

@@ -35,10 +35,8 @@ from typing import Literal
 
 import numpy as np
 
-from controller.base import Action, Controller
-from controller.spgd import SPGD, SPGDConfig
 from protocol.errors import UserError
-from protocol.messages import ChannelSpec, Frame, Geometry, RigDescription
+from protocol.messages import ChannelSpec, Geometry, RigDescription
 
 TiltScaling = Literal["least_squares", "paper"]
 
@@ -262,48 +260,3 @@ class ZernikeBasis:
         """
         channels = tuple(ChannelSpec(f"zernike_{j:02d}_{mode_name(j)}", "rad", -math.inf, math.inf) for j in self.noll)
         return replace(description, channels=channels)
-
-
-class ZernikeSPGD(SPGD):
-    """SPGD (section 2.1) on Zernike coefficients u_Z, emitting u = safe + u_Z R (section 2.6).
-
-    The SPGD schedules, perturbations and ``channel_scale`` (length Q here) act on the
-    Q coefficients; the commands sent to the rig are in its K channels.
-    """
-
-    name = "spgd"
-
-    def __init__(
-        self, config: SPGDConfig | None = None, zernike_order: int = 4, tilt_scaling: TiltScaling = "least_squares"
-    ) -> None:
-        super().__init__(config)
-        self.zernike_order = zernike_order
-        self.tilt_scaling: TiltScaling = tilt_scaling
-        self.basis: ZernikeBasis | None = None
-
-    def reset(self, description: RigDescription) -> None:
-        self.basis = ZernikeBasis.from_description(description, self.zernike_order, self.tilt_scaling)
-        super().reset(self.basis.coefficient_description(description))
-        self.description = description
-        self._offset = focus_command(description) if self.config.offset == "focus" else description.safe_command
-        self._command = np.zeros(description.num_channels)
-
-    def start_control(self, description: RigDescription) -> np.ndarray:
-        """The coefficients start at 0; ``offset`` moves the rig command they are added to."""
-        return np.zeros(description.num_channels)
-
-    def _to_rig(self, action: Action) -> Action:
-        self.basis.to_channels(action.control, out=self._command)
-        return Action(self._command + self._offset, action.kind)
-
-    def start(self) -> Action:
-        return self._to_rig(super().start())
-
-    def step(self, frame: Frame) -> Action:
-        return self._to_rig(super().step(frame))
-
-
-def zernike_spgd(description: RigDescription, config: SPGDConfig, zernike_order: int = 4) -> Controller:
-    """SPGD in Zernike space for a rig; raises :class:`GeometryError` when the rig has no geometry."""
-    ZernikeBasis.from_description(description, zernike_order)
-    return ZernikeSPGD(config, zernike_order)

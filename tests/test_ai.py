@@ -132,9 +132,9 @@ def test_expected_update_follows_the_true_gradient_of_a_smooth_metric() -> None:
         learner.reset_state()
         learner.load_image(image)
         learner.set_extra(0.5, np.zeros(3))
-        sigma = ctl.helper.perturbation_amplitude(metric(u0))
-        du = ctl.helper.draw_perturbation(sigma)
-        weight = ctl.update_weight(ctl.helper.gain(metric(u0)), metric(u0 + du) - metric(u0), sigma)
+        sigma = ctl.perturbations.amplitude(metric(u0))
+        du = ctl.perturbations.draw(sigma)
+        weight = ctl.update_weight(ctl.perturbations.gain(metric(u0)), metric(u0 + du) - metric(u0), sigma)
         assert learner.record(du, weight)
         with torch.no_grad():
             mean_change += torch.cat([(p - b).flatten() for p, b in zip(net.parameters(), before, strict=True)])

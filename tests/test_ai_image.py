@@ -20,9 +20,9 @@ import pytest
 import torch
 
 from controller.ai.diagnostics import Diagnostics
-from controller.ai.space import ControlSpace
 from controller.ai.supervised import supervised_fit
 from controller.registry import build_controller
+from controller.space import ControlSpace
 from controller.spgd import SPGD, SPGDConfig
 from controller.zernike import focus_command
 from plant.scenarios import make_rig

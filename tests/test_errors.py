@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from controller.ai.space import SpaceError
 from controller.registry import ControllerConfigError
+from controller.space import SpaceError
 from controller.zernike import GeometryError
 from plant.propagation import SamplingError
 from plant.rig import RigError

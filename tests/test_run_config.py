@@ -161,7 +161,7 @@ def test_an_experiment_run_reruns_over_zenoh_from_its_config(tmp_path: Path) -> 
     config_path = result.directory / "config.toml"
     config = load_run_config(config_path)
     assert config.controller.name == "ai" and config.controller.train_exchanges == spec.train_exchanges
-    assert config.controller.settings["channel_scale"][0] == 1.0  # "aperture" resolved to K numbers
+    assert config.controller.settings["channel_scale"] == "aperture"
     out = subprocess.run([*POWERBEAM, "run", "--config", str(config_path), "--out", str(tmp_path / "again.mcap"),
                           "--json"], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr

@@ -56,7 +56,7 @@ def test_two_step_sequence_and_update_rule() -> None:
 def test_perturbation_statistics(kind: str) -> None:
     spgd = SPGD(SPGDConfig(perturbation=kind, channel_scale=[1.0, 2.0], seed=11))
     spgd.reset(make_rig("tracking").describe())
-    draws = np.array([spgd.draw_perturbation(0.5).copy() for _ in range(20000)])
+    draws = np.array([spgd.schedule.draw(0.5).copy() for _ in range(20000)])
     assert np.abs(draws.mean(axis=0)).max() < 0.02
     assert np.abs(draws).max(axis=0) == pytest.approx([0.5, 1.0], rel=1e-3)
     if kind == "bernoulli":

@@ -7,11 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from controller.spgd import SPGDConfig
+from controller.spgd import SPGDConfig, ZernikeSPGD
 from controller.zernike import (
     GeometryError,
     ZernikeBasis,
-    ZernikeSPGD,
     mode_count,
     noll_to_nm,
     zernike,

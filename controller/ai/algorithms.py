@@ -1,6 +1,6 @@
 """The AI controller's inference-and-training algorithms (paper sections 2.3 and 2.4) as lockstep exchanges.
 
-x denotes the controller's coordinates (controller.ai.space); every command sent is
+x denotes the controller's coordinates (controller.space); every command sent is
 u = to_rig(x). One "step" is one time step t of the paper.
 
 - :class:`TwoStep`, eq. (ts). Training on: APPLY x_t -> (I_t, J_t); MEASURE x_t + du_t
@@ -53,7 +53,8 @@ class TwoStep:
             self._awaiting_probe = False
             d_metric = frame.metric - self.metric
             gamma = ctl.gain(self.metric)
-            ctl.learner.record(ctl.helper.du, ctl.update_weight(gamma, d_metric, ctl.helper.sigma, self.metric))
+            p = ctl.perturbations
+            ctl.learner.record(p.du, ctl.update_weight(gamma, d_metric, p.sigma, self.metric))
             return self._advance()
         self.metric = frame.metric
         if ctl.config.feedback == "applied":
@@ -62,8 +63,7 @@ class TwoStep:
         ctl.learner.load_image(frame.image)
         ctl.learner.set_extra(self.metric, self.x)
         if ctl.begin_step():
-            ctl.helper.sigma = ctl.helper.perturbation_amplitude(self.metric)
-            du = ctl.helper.draw_perturbation(ctl.helper.sigma)
+            du = ctl.perturbations.draw_at(self.metric)
             self._awaiting_probe = True
             return Action(ctl.space.to_rig(self.x + du), CommandKind.MEASURE)
         return self._advance()
@@ -102,7 +102,7 @@ class OneStep:
         ctl.learner.set_extra(frame.metric, self.x)
         if ctl.step_training and not self._first:
             gamma = ctl.gain(frame.metric)
-            weight = ctl.update_weight(gamma, frame.metric - self.metric, ctl.helper.sigma, self.metric)
+            weight = ctl.update_weight(gamma, frame.metric - self.metric, ctl.perturbations.sigma, self.metric)
             ctl.learner.record(self.w - self.x_previous, weight)
         ctl.end_step()
         self._first = False
@@ -114,8 +114,7 @@ class OneStep:
         x_next = ctl.infer()
         self.x_previous, self.x = self.x, x_next
         if ctl.begin_step():
-            ctl.helper.sigma = ctl.helper.perturbation_amplitude(self.metric)
-            self.w = self.x + ctl.helper.draw_perturbation(ctl.helper.sigma)
+            self.w = self.x + ctl.perturbations.draw_at(self.metric)
         else:
             self.w = self.x.copy()
         return Action(ctl.space.to_rig(self.w), CommandKind.APPLY)
@@ -132,32 +131,32 @@ class CombinedSPGD:
 
     def start(self) -> Action:
         self._awaiting_probe = False
-        w = self.ctl.helper.start().control
+        w = self.ctl.spgd.start().control
         return Action(self.ctl.space.to_rig(w + self.v), CommandKind.APPLY)
 
     def step(self, frame: Frame) -> Action:
         ctl = self.ctl
-        helper = ctl.helper
+        spgd = ctl.spgd
         if self._awaiting_probe:
             self._awaiting_probe = False
-            w_next = helper.step(frame).control  # SPGD's update of w
+            w_next = spgd.step(frame).control  # SPGD's update of w
             ctl.learner.set_extra(self.metric, self.v, w_next)
             if ctl.step_training:
                 d_metric = frame.metric - self.metric
-                weight = ctl.update_weight(ctl.gain(self.metric), d_metric, helper.sigma, self.metric)
-                ctl.learner.record(helper.du, weight)
+                weight = ctl.update_weight(ctl.gain(self.metric), d_metric, spgd.sigma, self.metric)
+                ctl.learner.record(spgd.du, weight)
             return self._advance(w_next)
         self.metric = frame.metric
         if ctl.config.feedback == "applied":
-            self.v = ctl.space.from_rig(frame.control) - helper.u
+            self.v = ctl.space.from_rig(frame.control) - spgd.u
         ctl.learner.load_image(frame.image)
         training = ctl.begin_step()
         if training or ctl.config.ai_spgd_inference == "spgd":
-            probe = helper.step(frame).control  # w_t + du_t
+            probe = spgd.step(frame).control  # w_t + du_t
             self._awaiting_probe = True
             return Action(ctl.space.to_rig(probe + self.v), CommandKind.MEASURE)
-        ctl.learner.set_extra(self.metric, self.v, helper.u)
-        return self._advance(helper.u.copy())
+        ctl.learner.set_extra(self.metric, self.v, spgd.u)
+        return self._advance(spgd.u.copy())
 
     def _advance(self, w: np.ndarray) -> Action:
         self.v = self.ctl.infer()

@@ -95,10 +95,12 @@ class AIConfig(BaseModel):
     space: Literal["channels", "zernike"] = "channels"
     zernike_order: int = Field(4, ge=1, le=10, description="N_Z; Q = (N_Z + 1)(N_Z + 2)/2 - 1")
     tilt_scaling: Literal["least_squares", "paper"] = "least_squares"
-    channel_scale: list[float] | None = Field(None, description="s_k of x = (u - u_0)/s (channels space)")
+    channel_scale: list[float] | Literal["aperture"] | None = Field(
+        None, description="s_k of x = (u - u_0)/s (channels space): K numbers, or 'aperture' (1 for pistons, 2/d "
+        "for tilts: controller.space.aperture_scale)")
     offset: Literal["safe", "focus"] = Field(
         "safe", description="u_0, the command at x = 0: the rig's safe command (u_0 = 0 of section 2.3) or the "
-        "geometric focus on the target (controller.ai.space)")
+        "geometric focus on the target (controller.space)")
 
     # --- training schedule ---
     train_iterations: int | None = Field(

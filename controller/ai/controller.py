@@ -26,8 +26,9 @@ from controller.ai.config import AIConfig, auto_pools
 from controller.ai.diagnostics import Diagnostics
 from controller.ai.learner import Learner
 from controller.ai.network import TopologySpec, describe_topology, parameter_count
-from controller.ai.space import ControlSpace
 from controller.base import Action, Controller
+from controller.perturbation import PerturbationSchedule, perturbation_rng
+from controller.space import ControlSpace
 from controller.spgd import SPGD, SPGDConfig
 from protocol.messages import Frame, RigDescription
 
@@ -112,16 +113,18 @@ class AIController(Controller):
         self._learner_key = key
         self.learner.reset_state()
         self.learner.updates = 0
-        # The helper draws the perturbations (sigma schedule) and, in the combined mode, runs SPGD on w with
-        # SPGD's own gain schedule (section 2.4); the network's update weight uses the AI's gamma (gain()).
-        a_gamma, b_gamma = self._spgd_gains(description)
-        self.helper = SPGD(
-            SPGDConfig(
-                a_sigma=c.a_sigma, b_sigma=c.b_sigma, mu=c.mu, a_gamma=a_gamma, b_gamma=b_gamma,
-                perturbation=c.perturbation, seed=c.seed,
-            )
-        )
-        self.helper.reset(self.space.description)
+        # The shared schedule of section 2.1 (controller.perturbation) draws the perturbations and gives the
+        # network's update weight gamma (gain()). The combined mode (section 2.4) runs SPGD on w instead, with
+        # SPGD's own gain schedule; its draws are then the perturbations the network learns from.
+        self.perturbations = PerturbationSchedule(
+            a_sigma=c.a_sigma, b_sigma=c.b_sigma, mu=c.mu, a_gamma=c.a_gamma, b_gamma=c.b_gamma,
+            distribution=c.perturbation, dimension=self.space.dimension, rng=perturbation_rng(c.seed))
+        self.spgd: SPGD | None = None
+        if c.algorithm == "ai_spgd":
+            a_gamma, b_gamma = self._spgd_gains(description)
+            self.spgd = SPGD(SPGDConfig(a_sigma=c.a_sigma, b_sigma=c.b_sigma, mu=c.mu, a_gamma=a_gamma,
+                                        b_gamma=b_gamma, perturbation=c.perturbation, seed=c.seed))
+            self.spgd.reset(self.space.description)
         self.diagnostics: Diagnostics | None = None
         self.learner.diagnostics = None
         if c.diagnostics_every > 0:
@@ -146,8 +149,7 @@ class AIController(Controller):
 
     def gain(self, metric: float) -> float:
         """gamma_t = a_gamma (1 - J_t) + b_gamma of eqs. (ts), (os): the network's update weight."""
-        c = self.config
-        return c.a_gamma * max(1.0 - metric, 0.0) + c.b_gamma
+        return self.perturbations.gain(metric)
 
     def _build_learner(self, spec: TopologySpec, network=None) -> Learner:
         c = self.config
@@ -248,6 +250,13 @@ class AIController(Controller):
 
     # --- reporting, persistence ------------------------------------------------------------------
 
+    @property
+    def perturbation_amplitude(self) -> float:
+        """sigma of the last perturbation (SPGD's on w in the combined mode)."""
+        if self.spgd is not None:
+            return self.spgd.sigma
+        return self.perturbations.sigma if hasattr(self, "perturbations") else 0.0
+
     def parameter_count(self) -> int:
         """P, the number of trainable weights (after :meth:`reset`)."""
         return parameter_count(self._network())
@@ -261,7 +270,7 @@ class AIController(Controller):
             "training": float(self._training),
             "updates": float(self.updates),
             "exchanges": float(self.exchanges),
-            "sigma": float(self.helper.sigma) if hasattr(self, "helper") else 0.0,
+            "sigma": float(self.perturbation_amplitude),
             "learning_rate": float(self.config.learning_rate),
         }
         if self.learner is not None:
@@ -269,7 +278,7 @@ class AIController(Controller):
             if self.learner.update.last_objective is not None:
                 out["objective"] = float(self.learner.update.last_objective)
         if self.config.algorithm == "ai_spgd" and self.learner is not None:
-            out["spgd_updates"] = float(self.helper.updates)
+            out["spgd_updates"] = float(self.spgd.updates)
         if getattr(self, "diagnostics", None) is not None:
             out.update(self.diagnostics.latest())
         return out

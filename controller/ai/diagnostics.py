@@ -39,7 +39,7 @@ import math
 import numpy as np
 import torch
 
-from controller.ai.space import ControlSpace
+from controller.space import ControlSpace
 from protocol.messages import RigDescription
 
 PHASES = ("train", "inference")

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from controller.ai.config import SCENARIO_DEFAULTS, TOPOLOGY_PRESETS, AIConfig
 from controller.ai.controller import AIController
-from controller.ai.space import ControlSpace
 from controller.base import Controller
+from controller.space import ControlSpace
 from protocol.messages import RigDescription
 
 AI_CONTROLLERS: dict[str, str] = {"ai": "two_step", "ai-onestep": "one_step", "ai-spgd": "ai_spgd"}

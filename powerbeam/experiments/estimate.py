@@ -45,7 +45,7 @@ def _time_mode(spec: RunSpec, device: str, training: bool) -> tuple[float, float
     setup = time.perf_counter() - t0
     description = rig.describe()
     name = spec.controller if training or controller_info(spec.controller).learns else "none"
-    settings = resolve_settings(spec, description, device) if name == spec.controller else {}
+    settings = resolve_settings(spec, device) if name == spec.controller else {}
     settings.pop("train_iterations", None)
     if controller_info(name).learns and not training:
         settings["train_iterations"] = 0

@@ -73,14 +73,12 @@ def finished(directory: Path, spec: RunSpec) -> dict | None:
     return summary if summary.get("spec") == spec.to_json() else None
 
 
-def resolve_settings(spec: RunSpec, description: RigDescription, device: str) -> dict:
-    """The controller settings of a spec for its rig.
+def resolve_settings(spec: RunSpec, device: str) -> dict:
+    """The controller settings of a spec.
 
-    ``channel_scale="aperture"`` gives the AI controller's channels the scale SPGD uses
-    (controller.spgd, ``tilt_scale="aperture"``): 1 for pistons (rad) and 2/d for tilts
-    (rad/m), so one perturbation amplitude moves a subaperture's edge phase equally
-    through its piston and its tilts. ``control="focus"`` (the ``none`` controller) holds the
-    geometric focus (controller.registry). SPGD with ``train_steps`` holds its control after them
+    ``channel_scale="aperture"`` (the AI's own setting, controller.space.aperture_scale) gives its
+    channels the scale SPGD uses: 1 for pistons and 2/d for tilts. ``control="focus"`` (the ``none``
+    controller) holds the geometric focus (controller.registry). SPGD with ``train_steps`` holds its control after them
     (``hold_after``, controller.hold). AI runs train for ``train_steps`` (``train_iterations``), run
     their network on ``device`` with one torch thread (so a re-run over Zenoh computes the same bits),
     and sample their diagnostics (controller.ai.diagnostics) every DIAGNOSTICS_EVERY steps unless the
@@ -89,9 +87,6 @@ def resolve_settings(spec: RunSpec, description: RigDescription, device: str) ->
     from powerbeam.experiments.definitions import DIAGNOSTICS_EVERY
 
     settings = dict(spec.settings)
-    if settings.get("channel_scale") == "aperture":
-        d = description.geometry.subaperture_diameter_m
-        settings["channel_scale"] = [2.0 / d if c.unit == "rad/m" else 1.0 for c in description.channels]
     if spec.controller == "spgd" and spec.train_steps is not None:
         settings["hold_after"] = spec.train_exchanges
     if controller_info(spec.controller).learns:
@@ -243,7 +238,7 @@ def run_spec(
     plant = plant_settings(spec, device, threads)
     rig = make_rig(spec.scenario, preset=spec.preset, overrides=plant, rig_name=spec.scenario, seed=spec.seed)
     description = rig.describe()
-    settings = resolve_settings(spec, description, device)
+    settings = resolve_settings(spec, device)
     config = as_run_config(spec, plant, settings)
     config_path = write_config(config, directory)
     inner = build_controller(spec.controller, description, settings, seed=spec.seed)

@@ -1,7 +1,9 @@
-"""The space the AI controller works in, and its map to the rig's K channels.
+"""The space a controller works in (SPGD in Zernike space, every AI algorithm), and its map to the
+rig's K channels.
 
 - ``channels``: normalized channels x = (u - u_0) / s, u = u_0 + s * x (s the
-  per-channel scale, 1 by default), so one perturbation amplitude sigma suits all channels;
+  per-channel scale, 1 by default, or ``"aperture"``: :func:`aperture_scale`), so one
+  perturbation amplitude sigma suits all channels;
 - ``zernike``: Q Zernike coefficients x = u_Z, u = u_0 + u_Z R (section 2.6).
 
 The offset u_0 (the control at x = 0) is the rig's safe command (``offset="safe"``,
@@ -36,6 +38,21 @@ class SpaceError(UserError, ValueError):
     """A control space this rig cannot have (unknown space or offset, wrong scale length)."""
 
 
+def aperture_scale(description: RigDescription) -> np.ndarray:
+    """Per-channel scale 1 for pistons (rad) and 2/d for tilts (rad/m, d the subaperture diameter).
+
+    A tilt t tilts a subaperture's phase by t d / 2 at its edge, so with this scale one
+    perturbation amplitude moves the edge phase equally through a piston and a tilt (SPGD's
+    ``tilt_scale="aperture"``, the AI's ``channel_scale="aperture"``). Without a geometry
+    (d = 0) every channel keeps scale 1.
+    """
+    d = description.geometry.subaperture_diameter_m
+    tilts = np.array([c.unit == "rad/m" for c in description.channels], dtype=bool)
+    if d <= 0:
+        return np.ones(description.num_channels)
+    return np.where(tilts, 2.0 / d, 1.0)
+
+
 class ControlSpace:
     """x (length D) -> rig command u (length K) and back; also the D-channel description the SPGD helper runs on."""
 
@@ -43,7 +60,7 @@ class ControlSpace:
         self,
         description: RigDescription,
         space: str = "channels",
-        channel_scale: list[float] | None = None,
+        channel_scale: list[float] | str | None = None,
         zernike_order: int = 4,
         tilt_scaling: TiltScaling = "least_squares",
         offset: Offset = "safe",
@@ -68,6 +85,10 @@ class ControlSpace:
             # Least-squares inverse of R, once: u -> u_Z for applied (clamped) commands.
             self._fit = np.linalg.pinv(self.basis.matrix)
         elif space == "channels":
+            if isinstance(channel_scale, str):
+                if channel_scale != "aperture":
+                    raise SpaceError(f"channel_scale {channel_scale!r}: K numbers or 'aperture'")
+                channel_scale = aperture_scale(description).tolist()
             if channel_scale is not None and len(channel_scale) != k:
                 raise SpaceError(f"channel_scale has {len(channel_scale)} values, the rig has K = {k}")
             self.scale = np.ones(k) if channel_scale is None else np.asarray(channel_scale, dtype=np.float64)
