@@ -41,12 +41,15 @@ class ControllerServiceConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     rig: str = keys.DEFAULT_RIG
+    """The rig's name: its keys are ``powerbeam/<rig>/...``."""
     node: str = "controller"
+    """Node name (liveliness, status and control keys)."""
     controller: str = "spgd"
     """A name of controller.registry.CONTROLLERS (checked when the service builds it)."""
     overrides: dict[str, Any] = Field(default_factory=dict)
     """Controller settings over its defaults for the rig (the ``--set KEY=VALUE`` of ``powerbeam controller``)."""
     seed: int = Field(0, ge=0)
+    """Seed of the controller (perturbations, network weights)."""
     iterations: int | None = Field(1000, ge=1)
     """Loop iterations (command/frame exchanges) to run; None = until stopped."""
     budget_us: float | None = Field(None, gt=0)
@@ -55,6 +58,7 @@ class ControllerServiceConfig(BaseModel):
     wait_for: tuple[str, ...] = ()
     """Nodes besides the plant that must be alive before the loop starts (e.g. the recorder)."""
     wait_timeout_s: float = Field(30.0, ge=0)
+    """Fail when the plant (or a ``wait_for`` node) is not alive within this long."""
     frame_timeout_s: float = Field(1.0, gt=0)
     """Resend the last command when no frame answered it within this time (the loop is then broken)."""
     give_up_s: float = Field(0.0, ge=0)
@@ -66,12 +70,15 @@ class ControllerServiceConfig(BaseModel):
     samples_path: str | None = None
     """Write every RTT sample (ns) as JSON here (for histograms)."""
     status_period_s: float = Field(1.0, gt=0)
+    """Seconds between status messages."""
     summary_path: str | None = None
+    """Write the run summary here as JSON (atomically) when the run ends."""
     load_path: str | None = None
     """Start from a saved learning controller (its config and weights) instead of a fresh one."""
     save_path: str | None = None
     """Save the learning controller's state here when the run ends."""
     transport: TransportConfig = Field(default_factory=TransportConfig)
+    """Zenoh endpoints and mode."""
 
 
 class ControllerService(Node):

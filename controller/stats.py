@@ -4,6 +4,18 @@ Long and endless runs must not grow: latencies go into a log-bucketed
 histogram (HdrHistogram-style, 1% resolution, exact count/mean/RMS/max); the
 metric series is kept exactly for the first 65 536 values and beyond that as
 block sums of 256 values.
+
+The run summary (``powerbeam run --json``, ``run_inprocess(...).summary``, the controller
+service's summary file): ``iterations`` (command/frame exchanges), ``updates`` (controller
+updates), ``mean_metric``, ``final_metric``, ``mean_metric_second_half`` (metric of frames
+measured under APPLY, i.e. the controller's control state; SPGD probe frames are excluded),
+``phases`` (list of ``{name, iterations, mean_metric}``), ``iterations_per_s``, ``wall_s``,
+``rtt_p50_us``, ``rtt_p90_us``, ``rtt_p99_us``, ``rtt_p999_us``, ``rtt_max_us``, ``rtt_mean_us``,
+``jitter_us`` (RMS of the RTT), ``compute_p50_us`` ... (frame received -> command published),
+``overruns`` (exchanges over ``budget_us``); the service adds ``stale_frames``,
+``protocol_errors``, ``resends``, ``frames_missed``, ``duplicate_frames``, ``late_frames``,
+``plant_restarts``, ``loop_breaks``, ``controller``, ``scenario``, ``mode``, ``seed`` and, for an
+AI run with diagnostics on, ``diagnostics``.
 """
 
 from __future__ import annotations

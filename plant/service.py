@@ -44,11 +44,15 @@ class PlantServiceConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     rig: str = keys.DEFAULT_RIG
+    """The rig's name: its keys are ``powerbeam/<rig>/...``."""
     node: str = "plant"
+    """Node name (liveliness and status keys)."""
     mode: TimingMode = TimingMode.LOCKSTEP
+    """``lockstep``: one frame per accepted command; ``freerun``: frames at ``frame_rate_hz``."""
     frame_rate_hz: float = Field(1000.0, gt=0)
     """Free-run frame rate (wall clock); simulated time still advances one time step per frame."""
     status_period_s: float = Field(1.0, gt=0)
+    """Seconds between status messages."""
     budget_us: float = Field(500.0, gt=0)
     """Free-run: a frame counts as answered in time if a command answering it arrives within this budget."""
     watchdog_s: float | None = Field(None, gt=0)
@@ -56,8 +60,11 @@ class PlantServiceConfig(BaseModel):
     at least 20 ms).
     Lockstep: after this long without a command the plant reports ``waiting`` (default 1 s)."""
     safe_action: SafeAction = SafeAction.SAFE
+    """What the safe state applies."""
     summary_path: str | None = None
+    """Write the plant's summary (counters, free-run command age) here as JSON on exit."""
     transport: TransportConfig = Field(default_factory=TransportConfig)
+    """Zenoh endpoints and mode."""
 
 
 class PlantService(Node):

@@ -62,15 +62,18 @@ class PlantConfig(_Frozen):
     """What ``powerbeam plant --config`` runs: a rig (an emulated scenario or a driver) and its service."""
 
     scenario: Scenario = Scenario.TRACKING
+    """The emulated rig (plant.scenarios.SCENARIOS); ignored with a ``driver``."""
     preset: str | None = None
     """The scenario's preset (beam: ``fast`` | ``paper``)."""
     seed: int = Field(0, ge=0)
+    """Seed of the emulated rig (turbulence screens, trajectory)."""
     settings: dict[str, Any] = Field(default_factory=dict)
     """Scenario settings over the preset (plant.beam.BeamConfig / plant.tracking.TrackingConfig fields), or
     the driver's constructor keywords."""
     driver: str | None = None
     """``module:Class`` of a hardware driver (a plant.rig.Rig subclass) instead of the scenario."""
     service: PlantServiceConfig = Field(default_factory=PlantServiceConfig)
+    """How the plant service runs the rig (rig name, timing mode, watchdog, transport)."""
 
     def build_rig(self) -> Rig:
         """The (unconfigured) rig; ScenarioError / RigError (one line) on bad settings."""
@@ -88,13 +91,17 @@ class RunPlant(_Frozen):
     """The plant of a run."""
 
     scenario: Scenario = Scenario.TRACKING
+    """The emulated rig: ``tracking`` (section 3.1) or ``beam`` (section 3.2)."""
     preset: str | None = None
+    """The scenario's preset (beam: ``fast`` | ``paper``; default ``fast``)."""
     mode: TimingMode = TimingMode.LOCKSTEP
+    """``lockstep``: one frame per command (reproducible bit for bit); ``freerun``: frames at ``frame_rate_hz``."""
     frame_rate_hz: float = Field(1000.0, gt=0)
     """Free-run frame rate."""
     watchdog_s: float | None = Field(None, gt=0)
     """Free run: the safe state after this long without a valid command (default: 5 frame periods, >= 20 ms)."""
     safe_action: SafeAction = SafeAction.SAFE
+    """What the safe state applies: the rig's safe command, or the last valid one."""
     settings: dict[str, Any] = Field(default_factory=dict)
     """Scenario settings over the preset (``--set plant.KEY=VALUE``)."""
 
@@ -103,6 +110,7 @@ class RunController(_Frozen):
     """The controller of a run."""
 
     name: ControllerName = ControllerName.SPGD
+    """The controller (controller.registry.CONTROLLERS)."""
     exchanges: int = Field(3000, ge=0)
     """Command/frame exchanges (an SPGD update takes two); 0: until ``duration_s`` or stopped."""
     train_exchanges: int | None = Field(None, ge=0)
@@ -130,6 +138,7 @@ class RunRecorder(_Frozen):
     """The recorder of a run."""
 
     enabled: bool = True
+    """Start the recorder (``--no-record``: not)."""
     out: str = "run.mcap"
     """MCAP file (an existing one is never overwritten: run.1.mcap, ...)."""
     compression: Compression = Compression.NONE
@@ -142,14 +151,19 @@ class RunConfig(_Frozen):
     """What ``powerbeam run`` starts: plant, controller and recorder on one rig, with one seed."""
 
     rig: str = "sim"
+    """The rig's name: its keys are ``powerbeam/<rig>/...``."""
     seed: int = Field(0, ge=0)
     """Seed of the rig (screens, noise) and of the controller (perturbations, weights)."""
     zenoh_config: str | None = None
     """Zenoh JSON5 config file passed to every process (endpoints on loopback are added)."""
     timeout_s: float = Field(600.0, gt=0)
+    """Give up (and stop every process) after this many seconds."""
     plant: RunPlant = Field(default_factory=RunPlant)
+    """The plant (``[plant]`` in a TOML file)."""
     controller: RunController = Field(default_factory=RunController)
+    """The controller (``[controller]``)."""
     recorder: RunRecorder = Field(default_factory=RunRecorder)
+    """The recorder (``[recorder]``)."""
 
     def plant_config(self, transport: TransportConfig, summary_path: str | None = None) -> PlantConfig:
         """The plant service's model."""

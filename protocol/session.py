@@ -39,10 +39,15 @@ class TransportConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     mode: ZenohMode = ZenohMode.PEER
+    """Zenoh session mode (peer by default: no router needed on one machine)."""
     listen: tuple[str, ...] = ()
+    """Endpoints to listen on, e.g. ``tcp/0.0.0.0:7447``."""
     connect: tuple[str, ...] = ()
+    """Endpoints to connect to, e.g. ``tcp/10.0.0.2:7447``."""
     config_file: str | None = None
+    """A Zenoh JSON5 config file (TLS, access control); the fields above override its endpoints."""
     multicast_scouting: bool = False
+    """Zenoh's multicast discovery (off: only explicit endpoints, the hermetic default)."""
     lease_ms: int | None = 3000
     """Zenoh lease: a silent peer is declared gone after this long (Zenoh's default is 10 s)."""
     block_close_ms: int | None = 1000

@@ -3,6 +3,16 @@
 Protocol messages keep their protobuf bytes unchanged (schema: the FileDescriptorSet
 of ``powerbeam.proto``), so any MCAP reader with a protobuf decoder reads them.
 Liveliness changes become JSON messages; PVA previews are ``foxglove.RawImage``.
+
+Recording layout: one channel per key (``powerbeam/<rig>/frame``, ``command``,
+``status/<node>``, ``info``) with the protobuf bytes as sent and the FileDescriptorSet of
+``powerbeam.proto`` as schema; ``powerbeam/<rig>/alive`` (JSON, jsonschema) for liveliness
+changes; ``powerbeam/<rig>/preview/pva`` (``foxglove.RawImage``, ``32FC1``, normalised to each
+frame's peak). log_time = receive time, publish_time = the sender's ``publish_time_ns``,
+sequence = the sender's ``seq`` (MCAP's field is 32 bit: the low 32 bits). Metadata records:
+``software`` (versions), ``run_config`` (``powerbeam run``: the whole powerbeam.config.RunConfig),
+``recorder``, ``rig_description``, ``recorder_summary`` (message counts and drops). A restarted
+recorder writes ``run.1.mcap``, ... rather than overwriting.
 """
 
 from __future__ import annotations

@@ -36,20 +36,29 @@ class RecorderServiceConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     rig: str = keys.DEFAULT_RIG
+    """The rig whose keys (``powerbeam/<rig>/**``) are recorded."""
     node: str = "recorder"
+    """Node name (liveliness and status keys)."""
     path: str = "run.mcap"
+    """The MCAP file (an existing one is never overwritten: run.1.mcap, ...)."""
     writer: WriterConfig = Field(default_factory=WriterConfig)
+    """How the file is written (compression, chunks, rotation, queue)."""
     run_config: dict[str, Any] = Field(default_factory=dict)
     """Stored as the ``run_config`` metadata record (``powerbeam run``: its whole RunConfig)."""
     drain_quiet_s: float = Field(0.3, ge=0)
     """On stop, wait until no frame or command arrived for this long (at most drain_max_s)."""
     drain_max_s: float = Field(3.0, ge=0)
+    """At most this long draining on stop."""
     expect: tuple[str, ...] = ()
     """Nodes that must have registered the recorder's subscription before it announces itself."""
     expect_timeout_s: float = Field(30.0, ge=0)
+    """Fail when an ``expect`` node did not answer within this long."""
     summary_path: str | None = None
+    """Write the recording summary here as JSON on exit."""
     status_period_s: float = Field(1.0, gt=0)
+    """Seconds between status messages."""
     transport: TransportConfig = Field(default_factory=TransportConfig)
+    """Zenoh endpoints and mode."""
 
 
 def fresh_path(path: Path) -> Path:

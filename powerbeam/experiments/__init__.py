@@ -9,6 +9,31 @@ Modules: ``spec`` (a run as data), ``definitions`` (the experiments and their pr
 ``runner`` (one run: loop, recording, progress, resume), ``sweep`` (runs in parallel),
 ``analysis`` (the numbers), ``figures`` (matplotlib), ``experiment`` (one experiment end to end),
 ``estimate`` (run time from measured per-exchange costs), ``cli`` (``powerbeam experiment``).
+
+``EXPERIMENTS``: ``fig6``, ``fig8``, ``fig9``, ``fig10``, ``fig11``; ``PRESETS``: ``tiny`` (tests,
+seconds), ``fast`` (beam preset ``fast``, this 2-core CPU in minutes), ``paper`` (beam preset
+``paper``, the paper's durations and sweep). With the ``image`` conditioning figures 8-11 add the
+focus held (``focus-*``), SPGD from the focus (``spgd-*``) and the supervised bound (``bound-*``, a
+run with a ``teacher``: the AI network fitted to that SPGD run's recording, then inference only),
+and figure 11 the combined SPGD + AI (``ai-spgd-*``); ``paper-literal`` is the run list of the
+section 2.2 network as the earlier experiments had it. Results and the comparison with the paper:
+docs/results.md.
+
+Output (``<out>/<preset>-paper-literal/...`` for that conditioning):
+``<out>/<preset>/<experiment>/summary.json`` (numbers, the paper's statements, per-run means per
+phase, wall times, machine; with several seeds means with ``per_seed`` and ``ranges``),
+``<figure>.png``, and ``runs/<run>/`` with ``recording.mcap`` (every command, frames every
+``record_every``-th, the rig description on ``info``, phase switches on ``powerbeam/<rig>/phase``
+as JSON ``{sim_time_s, phase, frame_seq}``; opens with ``powerbeam report``), ``trace.npz`` (per
+APPLY frame: time, J, control, phase), ``summary.json`` (an AI run's diagnostics summary under
+``diagnostics``, a bound run's fit under ``supervised``), ``diagnostics.json`` (AI runs: the
+sampled series), ``network.pt`` (bound runs: the fitted network, ``AIController.load``) and
+``config.toml`` (the run as a powerbeam.config.RunConfig: ``powerbeam run --config
+runs/<run>/config.toml`` re-runs it over Zenoh, frame for frame in lockstep; ``config.json`` if a
+setting is None). A run whose ``summary.json`` holds the same spec is finished and skipped on the
+next invocation (resume); anything else in its directory is redone from the start.
+``powerbeam experiment NAME --estimate`` times a few exchanges of each kind of run and prints the
+estimated CPU time of the whole experiment instead of running it.
 """
 
 from powerbeam.experiments.definitions import EXPERIMENTS, PRESETS, runs

@@ -1,0 +1,42 @@
+"""docs/api.md is generated from the docstrings (scripts/api_docs.py) and cannot drift from the code."""
+
+from __future__ import annotations
+
+import importlib.util
+import inspect
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPT = ROOT / "scripts" / "api_docs.py"
+
+
+def _api_docs():
+    spec = importlib.util.spec_from_file_location("api_docs", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_docs_api_md_is_what_the_code_says() -> None:
+    out = subprocess.run([sys.executable, str(SCRIPT), "--check"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+
+
+def test_every_listed_callable_has_its_parameter_section() -> None:
+    api = _api_docs()
+    text = (ROOT / "docs" / "api.md").read_text()
+    sections = {block.split("`", 2)[1]: block for block in text.split("\n### ")[1:]}
+    for module_name, names in api.SURFACE.items():
+        module = importlib.import_module(module_name)
+        for name in names:
+            obj = getattr(module, name)
+            section = sections[f"{module_name}.{name}"]
+            if inspect.isfunction(obj) and [p for p in inspect.signature(obj).parameters if p not in ("self",)]:
+                assert "**Parameters**" in section, f"{module_name}.{name}"
+                for p in inspect.signature(obj).parameters:
+                    assert f"| `{p}` |" in section or f"| `*{p}` |" in section or f"| `**{p}` |" in section
+            elif isinstance(obj, type) and hasattr(obj, "model_fields"):
+                assert "**Fields**" in section, f"{module_name}.{name}"
+                assert all(f"| `{f}` |" in section for f in obj.model_fields), f"{module_name}.{name}"
