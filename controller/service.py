@@ -3,7 +3,7 @@
 It waits for the plant (and any other required node) to be alive, queries the
 rig description, builds the controller for it, and closes the loop: each frame
 that answers its last command is decoded, handed to the controller, and the
-next command is published. Every iteration is timed against a compute budget
+next command is published. Every exchange is timed against a compute budget
 (frame received -> command published); overruns are counted and reported.
 """
 
@@ -50,10 +50,10 @@ class ControllerServiceConfig(BaseModel):
     """Controller settings over its defaults for the rig (the ``--set KEY=VALUE`` of ``powerbeam controller``)."""
     seed: int = Field(0, ge=0)
     """Seed of the controller (perturbations, network weights)."""
-    iterations: int | None = Field(1000, ge=1)
-    """Loop iterations (command/frame exchanges) to run; None = until stopped."""
+    exchanges: int | None = Field(1000, ge=1)
+    """Command/frame exchanges to run; None = until stopped."""
     budget_us: float | None = Field(None, gt=0)
-    """Compute budget per iteration (frame received -> next command encoded); None: 500 us, or 2500 us
+    """Compute budget per exchange (frame received -> next command encoded); None: 500 us, or 2500 us
     for learning controllers (whose network inference alone takes about a millisecond)."""
     wait_for: tuple[str, ...] = ()
     """Nodes besides the plant that must be alive before the loop starts (e.g. the recorder)."""
@@ -64,8 +64,8 @@ class ControllerServiceConfig(BaseModel):
     give_up_s: float = Field(0.0, ge=0)
     """Fail when no frame at all arrived for this long; 0 = wait for the plant forever (and say so in status)."""
     duration_s: float | None = Field(None, gt=0)
-    """Stop after this many seconds of loop (whichever comes first with ``iterations``)."""
-    warmup_iterations: int = Field(0, ge=0)
+    """Stop after this many seconds of loop (whichever comes first with ``exchanges``)."""
+    warmup_exchanges: int = Field(0, ge=0)
     """Iterations at the start left out of the latency statistics."""
     samples_path: str | None = None
     """Write every RTT sample (ns) as JSON here (for histograms)."""
@@ -82,7 +82,7 @@ class ControllerServiceConfig(BaseModel):
 
 
 class ControllerService(Node):
-    """Closes the loop over Zenoh for a fixed number of iterations (or until stopped)."""
+    """Closes the loop over Zenoh for a fixed number of exchanges (or until stopped)."""
 
     def __init__(self, config: ControllerServiceConfig) -> None:
         super().__init__(config.rig, config.node, "controller", config.transport, config.status_period_s)
@@ -104,7 +104,7 @@ class ControllerService(Node):
             return {}, {}
         stats = self.core.stats
         counters = {
-            "iterations": stats.iterations,
+            "exchanges": stats.exchanges,
             "overruns": stats.overruns,
             "stale_frames": self.core.stale_frames,
             "protocol_errors": self.protocol_errors,
@@ -117,7 +117,7 @@ class ControllerService(Node):
             "loop_breaks": self.loop_breaks,
         }
         gauges = dict(self.core.controller.status())
-        gauges["iteration_rate_hz"] = self.exchange_rate.rate
+        gauges["exchange_rate_hz"] = self.exchange_rate.rate
         if stats.metric_count:
             gauges["metric"] = stats.last_metric
         return counters, gauges
@@ -125,7 +125,7 @@ class ControllerService(Node):
     def update_rates(self) -> None:
         if self.core is None:
             return
-        self.exchange_rate.update(self.core.stats.iterations)
+        self.exchange_rate.update(self.core.stats.exchanges)
 
     def query_info(self, timeout_s: float = 5.0) -> RigDescription:
         """Ask the plant's ``info`` queryable for the rig description."""
@@ -150,7 +150,7 @@ class ControllerService(Node):
     # --- runtime control (docs/protocol.md, "Control") ------------------------------------
 
     def _on_control_query(self, query: zenoh.Query) -> None:
-        # Requests are applied by the loop thread between iterations; the reply is sent from there.
+        # Requests are applied by the loop thread between exchanges; the reply is sent from there.
         self._requests.put(query)
         self.wake(keys.frame(self.rig_name))
 
@@ -196,7 +196,7 @@ class ControllerService(Node):
                             training=c.training, values=dict(c.status()))
 
     def _load_controller(self, path: str):
-        """A saved AI controller, with this run's settings (e.g. train_iterations) applied over its own."""
+        """A saved AI controller, with this run's settings (e.g. train_exchanges) applied over its own."""
         from controller.ai import AIController
 
         if not Path(path).is_file():
@@ -301,7 +301,7 @@ class ControllerService(Node):
         t_start = time.perf_counter()
         self._last_activity = last_frame_time = time.monotonic()
         end = time.monotonic() + cfg.duration_s if cfg.duration_s else float("inf")
-        while not self.stop_event.is_set() and (cfg.iterations is None or core.stats.iterations < cfg.iterations):
+        while not self.stop_event.is_set() and (cfg.exchanges is None or core.stats.exchanges < cfg.exchanges):
             if time.monotonic() >= end:
                 break
             sample = frames.recv()
@@ -349,7 +349,7 @@ class ControllerService(Node):
             self._last_activity = last_frame_time
             self._restore_loop()
             rtt = t_recv - t_sent
-            done = cfg.iterations is not None and core.stats.iterations + 1 >= cfg.iterations
+            done = cfg.exchanges is not None and core.stats.exchanges + 1 >= cfg.exchanges
             command = core.on_frame(frame)
             payload = encode_command(command)
             # The RTT runs from handing the command to Zenoh to having the answering frame's bytes,
@@ -357,15 +357,15 @@ class ControllerService(Node):
             t_sent = time.perf_counter_ns()
             if not done:
                 commands.put(payload)
-            if core.stats.iterations > cfg.warmup_iterations:
+            if core.stats.exchanges > cfg.warmup_exchanges:
                 core.stats.add_timing(rtt, t_sent - t_recv, budget_ns)
-            elif core.stats.iterations == cfg.warmup_iterations:
+            elif core.stats.exchanges == cfg.warmup_exchanges:
                 t_start = time.perf_counter()
         wall = time.perf_counter() - t_start
         summary = core.stats.summary()
         summary["wall_s"] = wall
-        measured = core.stats.iterations - min(cfg.warmup_iterations, core.stats.iterations)
-        summary["iterations_per_s"] = measured / wall if wall > 0 else 0.0
+        measured = core.stats.exchanges - min(cfg.warmup_exchanges, core.stats.exchanges)
+        summary["exchanges_per_s"] = measured / wall if wall > 0 else 0.0
         if cfg.samples_path:
             write_json(cfg.samples_path, {"rtt_us": core.stats.recent_rtt_us()}, indent=None)
         return summary

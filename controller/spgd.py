@@ -10,7 +10,7 @@ Two-step iteration t (section 2.1, steps 1-5), mapped onto lockstep commands:
 5. u_{t+1} = u_t + gamma_t dJ_t du_t (the 1/sigma of equation (06) is folded into gamma,
    as in the paper's algorithm).
 
-So one SPGD update takes two loop iterations (two command/frame exchanges).
+So one SPGD update (iteration t) takes two command/frame exchanges.
 ``sigma`` is an amplitude (the paper calls it a variance; its schedule treats it
 as the perturbation strength): uniform perturbations lie in [-sigma s_k, sigma s_k].
 """

@@ -6,10 +6,10 @@ metric series is kept exactly for the first 65 536 values and beyond that as
 block sums of 256 values.
 
 The run summary (``powerbeam run --json``, ``run_inprocess(...).summary``, the controller
-service's summary file): ``iterations`` (command/frame exchanges), ``updates`` (controller
+service's summary file): ``exchanges`` (command/frame exchanges), ``updates`` (controller
 updates), ``mean_metric``, ``final_metric``, ``mean_metric_second_half`` (metric of frames
 measured under APPLY, i.e. the controller's control state; SPGD probe frames are excluded),
-``phases`` (list of ``{name, iterations, mean_metric}``), ``iterations_per_s``, ``wall_s``,
+``phases`` (list of ``{name, exchanges, mean_metric}``), ``exchanges_per_s``, ``wall_s``,
 ``rtt_p50_us``, ``rtt_p90_us``, ``rtt_p99_us``, ``rtt_p999_us``, ``rtt_max_us``, ``rtt_mean_us``,
 ``jitter_us`` (RMS of the RTT), ``compute_p50_us`` ... (frame received -> command published),
 ``overruns`` (exchanges over ``budget_us``); the service adds ``stale_frames``,
@@ -35,7 +35,7 @@ EXACT_METRICS = 65_536
 @dataclass
 class PhaseStats:
     name: str
-    iterations: int = 0
+    exchanges: int = 0
     metric_sum: float = 0.0
     metric_count: int = 0
 
@@ -46,15 +46,15 @@ class PhaseStats:
 
 @dataclass
 class RunStats:
-    """Everything the run summary reports, accumulated per loop iteration in bounded memory.
+    """Everything the run summary reports, accumulated per exchange in bounded memory.
 
     The metric statistics count frames measured under APPLY commands only: they are
     the metric of the controller's control state; SPGD's probe frames (J_{t+1/2}) are
-    iterations but not part of the mean.
+    exchanges but not part of the mean.
     """
 
     phases: dict[str, PhaseStats] = field(default_factory=dict)
-    iterations: int = 0
+    exchanges: int = 0
     metric_count: int = 0
     last_metric: float = float("nan")
     metric_blocks: list[float] = field(default_factory=list)
@@ -73,8 +73,8 @@ class RunStats:
         stats = self.phases.get(phase)
         if stats is None:
             stats = self.phases[phase] = PhaseStats(phase)
-        stats.iterations += 1
-        self.iterations += 1
+        stats.exchanges += 1
+        self.exchanges += 1
         if not probe:
             stats.metric_sum += metric
             stats.metric_count += 1
@@ -113,13 +113,13 @@ class RunStats:
 
     def summary(self) -> dict:
         out = {
-            "iterations": self.iterations,
+            "exchanges": self.exchanges,
             "mean_metric": self.metric_total / self.metric_count if self.metric_count else float("nan"),
             "final_metric": self.last_metric,
             "mean_metric_second_half": self.mean_second_half(),
             "overruns": self.overruns,
             "phases": [
-                {"name": p.name, "iterations": p.iterations, "mean_metric": p.mean_metric}
+                {"name": p.name, "exchanges": p.exchanges, "mean_metric": p.mean_metric}
                 for p in self.phases.values()
             ],
         }

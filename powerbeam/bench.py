@@ -28,7 +28,7 @@ from protocol.codec import encode_command, encode_frame
 from protocol.messages import Command, Frame
 
 CASE_KEYS = ("rtt_p50_us", "rtt_p90_us", "rtt_p99_us", "rtt_p999_us", "rtt_max_us", "rtt_mean_us", "jitter_us",
-             "iterations_per_s", "overruns", "iterations")
+             "exchanges_per_s", "overruns", "exchanges")
 
 
 def payload_sizes(scenario: str = "tracking", preset: str | None = None) -> tuple[int, int]:
@@ -85,7 +85,7 @@ def _loop_case(tmp: Path, name: str, controller: str, duration_s: float, rig: st
                                                "--summary", str(plant_summary)], tmp / f"{name}_plant.log")
     ctrl = Child(f"{name}-controller", powerbeam_argv() + [
         "controller", "--rig", rig, "--listen", ctrl_ep, "--connect", plant_ep, "--controller", controller,
-        "--iterations", "0", "--duration", str(duration_s), "--warmup", "200", "--budget-us", str(budget_us),
+        "--exchanges", "0", "--duration", str(duration_s), "--warmup", "200", "--budget-us", str(budget_us),
         "--summary", str(summary), "--samples", str(samples), "--quiet"], tmp / f"{name}_controller.log")
     children = [plant, ctrl]
     try:
@@ -133,7 +133,7 @@ def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_ra
 
     def ratios(case: dict) -> dict:
         return {"p50": case["rtt_p50_us"] / raw["rtt_p50_us"], "p99": case["rtt_p99_us"] / raw["rtt_p99_us"],
-                "rate": case["iterations_per_s"] / raw["iterations_per_s"]}
+                "rate": case["exchanges_per_s"] / raw["exchanges_per_s"]}
 
     result = {
         "duration_s": duration_s,

@@ -49,7 +49,7 @@ def format_latency(r: dict) -> str:
     for name, c in list(r["cases"].items()) + [("freerun", r["freerun"])]:
         lines.append(f"{name:10s} {c['rtt_p50_us']:7.0f} {c['rtt_p90_us']:7.0f} {c['rtt_p99_us']:7.0f} "
                      f"{c['rtt_p999_us']:7.0f} {c['rtt_max_us']:8.0f} {c['rtt_mean_us']:7.0f} {c['jitter_us']:7.0f} "
-                     f"{c['iterations_per_s']:7.0f} {c['overruns']:8d}")
+                     f"{c['exchanges_per_s']:7.0f} {c['overruns']:8d}")
     for name in ("loop_null", "loop_spgd"):
         c = r["cases"][name]
         if c.get("plant_compute_p50_us") is not None:

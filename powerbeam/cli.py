@@ -52,11 +52,11 @@ for command in (record_command, replay_command, report_command, recover_command,
 @cli.command("controller")
 @transport_options(default_connect=("tcp/127.0.0.1:7447",))
 @click.option("--controller", "name", type=click.Choice(sorted(CONTROLLERS)), default="spgd", show_default=True)
-@click.option("--iterations", type=click.IntRange(min=0), default=1000, show_default=True,
-              help="loop iterations (command/frame exchanges); 0 = until stopped")
+@click.option("--exchanges", "--iterations", "exchanges", type=click.IntRange(min=0), default=1000,
+              show_default=True, help="command/frame exchanges (--iterations: the old name); 0 = until stopped")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
 @click.option("--budget-us", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="compute budget per iteration (frame in -> command out), microseconds "
+              help="compute budget per exchange (frame in -> command out), microseconds "
                    "[default: 500, 2500 for AI controllers]")
 @click.option("--wait-for", multiple=True, metavar="NODE", help="also wait for this node to be alive (repeatable)")
 @click.option("--wait-timeout", type=click.FloatRange(min=0), default=30.0, show_default=True,
@@ -70,31 +70,31 @@ for command in (record_command, replay_command, report_command, recover_command,
 @click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None,
               help="stop after this many seconds of loop")
 @click.option("--warmup", type=click.IntRange(min=0), default=0, show_default=True,
-              help="iterations left out of the latency statistics")
+              help="exchanges left out of the latency statistics")
 @click.option("--samples", "samples_path", type=click.Path(dir_okay=False), default=None, hidden=True)
-@click.option("--train-iterations", type=click.IntRange(min=0), default=None,
-              help="learning controllers: train for this many iterations, then inference only")
+@click.option("--train-exchanges", "--train-iterations", "train_exchanges", type=click.IntRange(min=0), default=None,
+              help="learning controllers: train for this many exchanges, then inference only")
 @click.option("--load", "load_path", type=click.Path(dir_okay=False, exists=True), default=None,
               help="start from a saved AI controller (its config and weights)")
 @click.option("--save", "save_path", type=click.Path(dir_okay=False), default=None,
               help="save the AI controller (weights + config) when the run ends")
 @config_option("controller (controller.service.ControllerServiceConfig)")
 @click.pass_context
-def controller_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, name, iterations, seed,
+def controller_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, name, exchanges, seed,
                        budget_us, wait_for, wait_timeout, node, settings, summary_path, as_json, quiet, duration,
-                       warmup, samples_path, train_iterations, load_path, save_path, config_path):
-    """Run a controller against a live plant until it has done --iterations."""
+                       warmup, samples_path, train_exchanges, load_path, save_path, config_path):
+    """Run a controller against a live plant until it has done --exchanges."""
     if config_path:
         config = service_model(ctx, ControllerServiceConfig, config_path)
     else:
         overrides = parse_overrides(settings)
-        if train_iterations is not None:
-            overrides["train_iterations"] = train_iterations
+        if train_exchanges is not None:
+            overrides["train_exchanges"] = train_exchanges
         config = ControllerServiceConfig(
             rig=rig, node=node, controller=name, overrides=overrides, seed=seed, load_path=load_path,
-            save_path=save_path, iterations=iterations or None, budget_us=budget_us, wait_for=tuple(wait_for),
+            save_path=save_path, exchanges=exchanges or None, budget_us=budget_us, wait_for=tuple(wait_for),
             wait_timeout_s=wait_timeout, summary_path=summary_path, duration_s=duration,
-            warmup_iterations=warmup, samples_path=samples_path,
+            warmup_exchanges=warmup, samples_path=samples_path,
             transport=make_transport(listen, connect, zenoh_config, zenoh_mode))
     summary = ControllerService(config).serve(parent_pid)
     if not quiet:
@@ -162,8 +162,8 @@ def control_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, 
 
 RUN_FLAGS = {
     "scenario": "plant.scenario", "preset": "plant.preset", "mode": "plant.mode", "frame_rate": "plant.frame_rate_hz",
-    "name": "controller.name", "iterations": "controller.exchanges", "budget_us": "controller.budget_us",
-    "train_iterations": "controller.train_exchanges", "duration": "controller.duration_s",
+    "name": "controller.name", "exchanges": "controller.exchanges", "budget_us": "controller.budget_us",
+    "train_exchanges": "controller.train_exchanges", "duration": "controller.duration_s",
     "load_path": "controller.load", "save_path": "controller.save",
     "seed": "seed", "rig": "rig", "zenoh_config": "zenoh_config", "timeout": "timeout_s",
     "out": "recorder.out", "compression": "recorder.compression",
@@ -178,14 +178,14 @@ RUN_FLAGS = {
 @click.option("--scenario", type=click.Choice(sorted(SCENARIOS)), default="tracking", show_default=True)
 @click.option("--preset", default=None, help="scenario preset (beam: fast | paper)")
 @click.option("--controller", "name", type=click.Choice(sorted(CONTROLLERS)), default="spgd", show_default=True)
-@click.option("--iterations", type=click.IntRange(min=1), default=3000, show_default=True,
-              help="loop iterations (command/frame exchanges; one SPGD update takes two)")
+@click.option("--exchanges", "--iterations", "exchanges", type=click.IntRange(min=1), default=3000,
+              show_default=True, help="command/frame exchanges (one SPGD update takes two; --iterations: the old name)")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
 @click.option("--mode", type=click.Choice(["lockstep", "freerun"]), default="lockstep", show_default=True)
 @click.option("--frame-rate", type=click.FloatRange(min=0, min_open=True), default=1000.0, show_default=True,
               help="free-run frame rate, Hz")
 @click.option("--budget-us", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="controller compute budget per iteration, microseconds [default: 500, 2500 for AI]")
+              help="controller compute budget per exchange, microseconds [default: 500, 2500 for AI]")
 @click.option("--rig", default="sim", show_default=True, help="rig name")
 @click.option("--set", "settings", multiple=True, metavar="plant.KEY=V|controller.KEY=V",
               help="scenario or controller setting (repeatable), e.g. plant.trajectory=gauss")
@@ -194,13 +194,13 @@ RUN_FLAGS = {
 @click.option("--timeout", type=click.FloatRange(min=1), default=600.0, show_default=True,
               help="give up after this many seconds")
 @click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="stop after this many seconds of loop (whichever comes first with --iterations)")
+              help="stop after this many seconds of loop (whichever comes first with --exchanges)")
 @click.option("--out", "-o", default="run.mcap", show_default=True, help="MCAP recording of the run")
 @click.option("--no-record", is_flag=True, help="do not start the recorder")
 @click.option("--compression", type=click.Choice(["none", "lz4", "zstd"]), default="none", show_default=True,
               help="recording compression (none keeps up with the fastest loop)")
-@click.option("--train-iterations", type=click.IntRange(min=0), default=None,
-              help="AI controllers: train for this many iterations, then inference only")
+@click.option("--train-exchanges", "--train-iterations", "train_exchanges", type=click.IntRange(min=0), default=None,
+              help="AI controllers: train for this many exchanges, then inference only")
 @click.option("--load", "load_path", type=click.Path(dir_okay=False, exists=True), default=None,
               help="AI controllers: start from a saved network")
 @click.option("--save", "save_path", type=click.Path(dir_okay=False), default=None,
@@ -232,13 +232,13 @@ def format_summary(s: dict) -> str:
     lines = [
         f"powerbeam run: scenario {s.get('scenario')} ({s.get('mode')}), controller {s.get('controller')}, "
         f"seed {s.get('seed')}",
-        f"  iterations   {s['iterations']} ({s.get('updates', 0)} updates) in {s.get('wall_s', 0):.2f} s "
-        f"= {s.get('iterations_per_s', 0):.0f} it/s",
+        f"  exchanges    {s['exchanges']} ({s.get('updates', 0)} updates) in {s.get('wall_s', 0):.2f} s "
+        f"= {s.get('exchanges_per_s', 0):.0f} /s",
         f"  metric J     mean {_fmt(s['mean_metric'])}, final {_fmt(s['final_metric'])}, "
         f"second half {_fmt(s.get('mean_metric_second_half'))}",
     ]
     for p in s.get("phases", []):
-        lines.append(f"  phase        {p['name']}: {p['iterations']} iterations, mean J {_fmt(p['mean_metric'])}")
+        lines.append(f"  phase        {p['name']}: {p['exchanges']} exchanges, mean J {_fmt(p['mean_metric'])}")
     lines.append(
         f"  loop RTT     p50 {_fmt(s.get('rtt_p50_us'), 0)} us, p99 {_fmt(s.get('rtt_p99_us'), 0)} us, "
         f"max {_fmt(s.get('rtt_max_us'), 0)} us, jitter {_fmt(s.get('jitter_us'), 0)} us"

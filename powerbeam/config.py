@@ -114,7 +114,7 @@ class RunController(_Frozen):
     exchanges: int = Field(3000, ge=0)
     """Command/frame exchanges (an SPGD update takes two); 0: until ``duration_s`` or stopped."""
     train_exchanges: int | None = Field(None, ge=0)
-    """Learning controllers: train for this many exchanges, then infer (the AI's ``train_iterations``)."""
+    """Learning controllers: train for this many exchanges, then infer (the AI's ``train_exchanges``)."""
     budget_us: float | None = Field(None, gt=0)
     """Compute budget per exchange (default: 500 us, 2500 us for learning controllers)."""
     duration_s: float | None = Field(None, gt=0)
@@ -127,10 +127,10 @@ class RunController(_Frozen):
     """Controller settings over its defaults for the rig (``--set controller.KEY=VALUE``)."""
 
     def overrides(self) -> dict[str, Any]:
-        """The settings the controller is built with (``train_exchanges`` is the AI's ``train_iterations``)."""
+        """The settings the controller is built with (``train_exchanges`` is the AI's ``train_exchanges``)."""
         out = dict(self.settings)
         if self.train_exchanges is not None:
-            out["train_iterations"] = self.train_exchanges
+            out["train_exchanges"] = self.train_exchanges
         return out
 
 
@@ -176,11 +176,14 @@ class RunConfig(_Frozen):
 
     def controller_config(self, transport: TransportConfig, summary_path: str | None = None,
                           wait_for: tuple[str, ...] = ()) -> ControllerServiceConfig:
-        """The controller service's model."""
+        """The controller service's model. It waits for the plant as long as the run may take: the beam
+        plant's set-up (FFT planning, the J_vac optimum) takes tens of seconds on a busy machine, and the
+        launcher watches every child itself."""
         c = self.controller
         return ControllerServiceConfig(
             rig=self.rig, controller=c.name.value, overrides=c.overrides(), seed=self.seed,
-            iterations=c.exchanges or None, budget_us=c.budget_us, duration_s=c.duration_s, wait_for=wait_for,
+            exchanges=c.exchanges or None, budget_us=c.budget_us, duration_s=c.duration_s, wait_for=wait_for,
+            wait_timeout_s=self.timeout_s,
             summary_path=summary_path, load_path=_absolute(c.load), save_path=_absolute(c.save),
             transport=transport)
 
@@ -189,7 +192,8 @@ class RunConfig(_Frozen):
         """The recorder service's model; its ``run_config`` metadata is this whole RunConfig."""
         r = self.recorder
         return RecorderServiceConfig(
-            rig=self.rig, path=r.out, expect=expect, summary_path=summary_path, transport=transport,
+            rig=self.rig, path=r.out, expect=expect, expect_timeout_s=self.timeout_s, summary_path=summary_path,
+            transport=transport,
             writer=WriterConfig(compression=r.compression,
                                 rotate_bytes=int(r.rotate_mb * 1e6) if r.rotate_mb else None),
             run_config=self.model_dump(mode="json"))

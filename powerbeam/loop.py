@@ -28,18 +28,18 @@ class LoopResult:
 def run_inprocess(
     rig: Rig,
     controller: Controller,
-    iterations: int,
+    exchanges: int,
     *,
     keep_frames: bool = False,
     on_frame: Callable[[Frame, Command], None] | None = None,
 ) -> LoopResult:
-    """Run ``iterations`` command/frame exchanges in lockstep and return the run summary.
+    """Run ``exchanges`` command/frame exchanges in lockstep and return the run summary.
 
     ``keep_frames`` keeps every frame and command (memory: one image per frame);
     ``on_frame`` is called after each exchange (progress, recording).
     """
-    if iterations < 1:
-        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    if exchanges < 1:
+        raise ValueError(f"exchanges must be >= 1, got {exchanges}")
     with rig:
         plant = PlantCore(rig)
         core = ControllerCore(controller, plant.description)
@@ -47,7 +47,7 @@ def run_inprocess(
         commands: list[Command] = []
         command = core.start()
         t0 = time.perf_counter()
-        for _ in range(iterations):
+        for _ in range(exchanges):
             frame = plant.handle(command)
             if keep_frames:
                 frames.append(frame)
@@ -60,6 +60,6 @@ def run_inprocess(
         wall = time.perf_counter() - t0
     summary = core.stats.summary()
     summary["wall_s"] = wall
-    summary["iterations_per_s"] = iterations / wall if wall > 0 else float("inf")
+    summary["exchanges_per_s"] = exchanges / wall if wall > 0 else float("inf")
     summary["updates"] = controller.updates
     return LoopResult(summary, frames, commands)

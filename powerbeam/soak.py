@@ -93,7 +93,7 @@ def soak(duration_s: float = 600.0, *, out: str = "soak.mcap", scenario: str = "
     checks = {
         # Lockstep: one frame per command, both numbered 1, 2, ... without gaps or repeats.
         "frames_exactly_once": f["missing"] == 0 and f["duplicates"] == 0 and f["first"] == 1
-        and f["count"] >= summary["iterations"],
+        and f["count"] >= summary["exchanges"],
         "commands_exactly_once": c["missing"] == 0 and c["duplicates"] == 0 and c["first"] == 1
         and c["count"] == f["count"],
         "recorder_dropped_nothing": recording["dropped"] == 0,
@@ -103,8 +103,8 @@ def soak(duration_s: float = 600.0, *, out: str = "soak.mcap", scenario: str = "
     return {
         "duration_s": duration_s,
         "warmup_s": warmup,
-        "iterations": summary["iterations"],
-        "iterations_per_s": summary["iterations_per_s"],
+        "exchanges": summary["exchanges"],
+        "exchanges_per_s": summary["exchanges_per_s"],
         "rtt_p50_us": summary["rtt_p50_us"],
         "rtt_p99_us": summary["rtt_p99_us"],
         "overruns": summary["overruns"],
@@ -121,7 +121,7 @@ def soak(duration_s: float = 600.0, *, out: str = "soak.mcap", scenario: str = "
 
 
 def format_soak(r: dict) -> str:
-    lines = [f"soak {r['duration_s']:g} s: {r['iterations']} iterations at {r['iterations_per_s']:.0f} it/s, "
+    lines = [f"soak {r['duration_s']:g} s: {r['exchanges']} exchanges at {r['exchanges_per_s']:.0f}/s, "
              f"RTT p50 {r['rtt_p50_us']:.0f} us, p99 {r['rtt_p99_us']:.0f} us, overruns {r['overruns']}",
              f"  recording: {r['recording']['messages']} messages, {r['recording']['bytes'] / 1e9:.2f} GB, "
              f"dropped {r['recording']['dropped']}",

@@ -71,7 +71,7 @@ def _trial(tmp: Path, index: int, frame_rate_hz: float, watchdog_ms: float, run_
                   tmp / f"plant{index}.log")
     controller = Child("controller", powerbeam_argv() + ["controller", *common, "--listen", ctrl_ep,
                                                          "--connect", plant_ep, "--controller", "spgd",
-                                                         "--iterations", "0", "--quiet"],
+                                                         "--exchanges", "0", "--quiet"],
                        tmp / f"controller{index}.log")
     observer = None
     try:

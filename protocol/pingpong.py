@@ -87,7 +87,7 @@ def run_ping(rig: str, transport: TransportConfig, ping_bytes: int, duration_s: 
         node.close()
     samples = np.asarray(rtts, dtype=np.float64)
     summary = latency_summary(samples)
-    summary.update(iterations=int(samples.size), iterations_per_s=samples.size / wall if wall > 0 else 0.0,
+    summary.update(exchanges=int(samples.size), exchanges_per_s=samples.size / wall if wall > 0 else 0.0,
                    overruns=0, ping_bytes=ping_bytes)
     if out:
         write_json(out, {"summary": summary, "rtt_us": (samples / 1e3).tolist()}, indent=None)

@@ -3,7 +3,7 @@
 Figures (PNG): metric J versus time with phase switches (paper figures 6, 8-10 a),
 control trajectories of chosen channels (figures 6 b/d, 8-9 b/c), square-root
 intensity snapshots of the PVA (figure 8 d-e), and loop latency histograms.
-The summary lists duration, iterations, mean metric per phase, message counts,
+The summary lists duration, exchanges, mean metric per phase, message counts,
 sequence gaps and drops. A truncated recording is reported as far as it reads.
 """
 
@@ -142,16 +142,16 @@ def _phases(a: RecordingAnalysis) -> list[dict]:
     metrics = np.asarray(a.metrics)
     marks = sorted(a.phase_marks)
     if not marks:
-        return [{"name": "run", "iterations": int(times.size), "mean_metric": float(metrics.mean())}]
+        return [{"name": "run", "exchanges": int(times.size), "mean_metric": float(metrics.mean())}]
     bounds = [m[0] for m in marks] + [np.inf]
     out = []
     if times[0] < bounds[0]:
         sel = times < bounds[0]
-        out.append({"name": "start", "iterations": int(sel.sum()), "mean_metric": float(metrics[sel].mean())})
+        out.append({"name": "start", "exchanges": int(sel.sum()), "mean_metric": float(metrics[sel].mean())})
     for (t, name), t_next in zip(marks, bounds[1:], strict=False):
         sel = (times >= t) & (times < t_next)
         if sel.any():
-            out.append({"name": name, "iterations": int(sel.sum()), "mean_metric": float(metrics[sel].mean())})
+            out.append({"name": name, "exchanges": int(sel.sum()), "mean_metric": float(metrics[sel].mean())})
     return out
 
 
@@ -166,7 +166,7 @@ def summarize(scan: RecordingScan, a: RecordingAnalysis) -> dict:
         "duration_s": ((a.last_log - a.first_log) / 1e9) if a.first_log is not None else 0.0,
         "simulated_s": (a.times[-1] - a.times[0]) if len(a.times) > 1 else 0.0,
         "scenario": a.description.scenario if a.description else None,
-        "iterations": a.frames.summary()["count"],
+        "exchanges": a.frames.summary()["count"],
         "probe_frames": a.probe_count,
         "mean_metric": float(np.mean(a.metrics)) if a.metrics else float("nan"),
         "phases": _phases(a),
@@ -274,9 +274,9 @@ def report(path: str | Path, out_dir: str | Path | None = None, channels: list[i
 def format_report(s: dict) -> str:
     lines = [f"{s['file']}: {'complete' if s['complete'] else 'TRUNCATED (' + str(s['stop_reason']) + ')'}",
              f"  scenario {s['scenario']}, {s['duration_s']:.2f} s wall, {s['simulated_s']:.4g} s simulated",
-             f"  iterations {s['iterations']} frames ({s['probe_frames']} probes), mean J {s['mean_metric']:.4f}"]
+             f"  exchanges {s['exchanges']} frames ({s['probe_frames']} probes), mean J {s['mean_metric']:.4f}"]
     for p in s["phases"]:
-        lines.append(f"  phase {p['name']}: {p['iterations']} frames, mean J {p['mean_metric']:.4f}")
+        lines.append(f"  phase {p['name']}: {p['exchanges']} frames, mean J {p['mean_metric']:.4f}")
     for name in ("frames", "commands"):
         c = s[name]
         lines.append(f"  {name}: seq {c['first']}..{c['last']}, {c['count']} present, {c['missing']} missing, "

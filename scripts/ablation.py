@@ -78,8 +78,10 @@ def main() -> None:
     results = {}
     for name in names:
         label, settings = ROWS[name]
-        spec = replace(base, name=f"{name}-s{args.seed}", steps=total, train_steps=train, settings=settings)
-        result = run_spec(spec, out, progress=True)
+        # Frames every 1000th (commands all): 20 000 fast-beam frames are 320 MB a row.
+        spec = replace(base, name=f"{name}-s{args.seed}", steps=total, train_steps=train, settings=settings,
+                       record_every=1000)
+        result = run_spec(spec, out, threads=1, progress=True)
         results[name] = {"label": label, "wall_s": result.summary["wall_s"], **row_numbers(result.summary)}
         r = results[name]
         print(f"| {label} | {_fmt(r['train'])} | {_fmt(r['inference'])} | {_fmt(r['tilt_train'])} / "

@@ -184,7 +184,7 @@ def test_window_batched_gru_matches_torch_gru() -> None:
 
 
 def test_two_step_probes_while_training_and_applies_only_in_inference() -> None:
-    rig, ctl = tracking("ai", {"topology": "compact", "train_iterations": 16, "threads": 1}, grid=64)
+    rig, ctl = tracking("ai", {"topology": "compact", "train_exchanges": 16, "threads": 1}, grid=64)
     sent = commands(ctl, rig, 30)
     kinds = [c.kind for c in sent]  # the answers to frames 1, 2, ... (the first APPLY is not among them)
     assert kinds[:16] == [CommandKind.MEASURE, CommandKind.APPLY] * 8
@@ -194,13 +194,13 @@ def test_two_step_probes_while_training_and_applies_only_in_inference() -> None:
 
 
 def test_one_step_and_combined_exchange_patterns() -> None:
-    rig, ctl = tracking("ai-onestep", {"topology": "compact", "train_iterations": 10}, grid=64)
+    rig, ctl = tracking("ai-onestep", {"topology": "compact", "train_exchanges": 10}, grid=64)
     assert {c.kind for c in commands(ctl, rig, 20)} == {CommandKind.APPLY}
     assert ctl.updates == 2  # increments 2..9 (the first measures no perturbation), N_ws = 4
-    rig, ctl = tracking("ai-spgd", {"topology": "compact", "train_iterations": 8}, grid=64)
+    rig, ctl = tracking("ai-spgd", {"topology": "compact", "train_exchanges": 8}, grid=64)
     kinds = [c.kind for c in commands(ctl, rig, 16)]
     assert kinds == [CommandKind.MEASURE, CommandKind.APPLY] * 8  # SPGD on w keeps probing
-    hold = {"topology": "compact", "train_iterations": 8, "ai_spgd_inference": "hold"}
+    hold = {"topology": "compact", "train_exchanges": 8, "ai_spgd_inference": "hold"}
     rig, ctl = tracking("ai-spgd", hold, grid=64)
     kinds = [c.kind for c in commands(ctl, rig, 16)]
     assert kinds == [CommandKind.MEASURE, CommandKind.APPLY] * 4 + [CommandKind.APPLY] * 8
@@ -250,7 +250,7 @@ def tracking_run(seed: int, train: int, infer: int, overrides: dict | None = Non
     Returns the mean J per phase and, as a baseline, the mean J of holding the control of the switch.
     """
     rig = make_rig("tracking", seed=seed, overrides=plant)
-    ctl = build_ai_controller("ai", rig.describe(), {"train_iterations": train, **(overrides or {})}, seed)
+    ctl = build_ai_controller("ai", rig.describe(), {"train_exchanges": train, **(overrides or {})}, seed)
     sent = []
     result = run_inprocess(rig, ctl, train + infer, on_frame=lambda f, c: sent.append(c))
     phases = {p["name"]: p["mean_metric"] for p in result.summary["phases"]}
@@ -280,12 +280,12 @@ def test_soft_training_holds_the_spot_after_training_stops(seed: int) -> None:
 
 
 def test_save_and_load_give_identical_outputs(tmp_path) -> None:
-    rig, ctl = tracking("ai", {"topology": "compact", "train_iterations": 120}, seed=3, grid=64)
+    rig, ctl = tracking("ai", {"topology": "compact", "train_exchanges": 120}, seed=3, grid=64)
     commands(ctl, rig, 120)
     ctl.save(tmp_path / "ai.pt")
     assert AIController.load(tmp_path / "ai.pt").config == ctl.config  # the config that made the weights
-    loaded = AIController.load(tmp_path / "ai.pt", train_iterations=0)
-    ctl.config = ctl.config.model_copy(update={"train_iterations": 0})
+    loaded = AIController.load(tmp_path / "ai.pt", train_exchanges=0)
+    ctl.config = ctl.config.model_copy(update={"train_exchanges": 0})
     outs = [commands(c, make_rig("tracking", seed=3, overrides={"grid": 64}), 40) for c in (ctl, loaded)]
     for a, b in zip(*outs, strict=True):
         assert np.array_equal(a.control, b.control) and a.kind is b.kind
@@ -359,7 +359,7 @@ def test_parameter_counts_of_the_topologies() -> None:
 def test_zernike_space_commands_lie_in_the_span_of_r() -> None:
     """u = u_0 + u_Z R: every command minus the offset (the geometric focus here) is in the row space of R."""
     desc = hex_description()
-    ctl = build_ai_controller("ai", desc, {**SMALL_NET, "space": "zernike", "train_iterations": 6}, 1)
+    ctl = build_ai_controller("ai", desc, {**SMALL_NET, "space": "zernike", "train_exchanges": 6}, 1)
     ctl.reset(desc)
     r = ctl.space.basis.matrix
     np.testing.assert_allclose(ctl.space.offset, focus_command(desc))

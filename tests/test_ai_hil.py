@@ -25,13 +25,13 @@ POWERBEAM = [sys.executable, "-m", "powerbeam.cli"]
 
 def test_ai_train_then_inference_on_tracking(tmp_path) -> None:
     net = tmp_path / "net.pt"
-    out = subprocess.run(POWERBEAM + ["run", "--controller", "ai", "--train-iterations", "6000", "--iterations",
+    out = subprocess.run(POWERBEAM + ["run", "--controller", "ai", "--train-exchanges", "6000", "--exchanges",
                                       "9000", "--seed", "1", "--no-record", "--save", str(net), "--json"],
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     s = json.loads(out.stdout)
     phases = {p["name"]: p for p in s["phases"]}
-    assert phases["train"]["iterations"] == 6000 and phases["inference"]["iterations"] == 3000
+    assert phases["train"]["exchanges"] == 6000 and phases["inference"]["exchanges"] == 3000
     assert phases["inference"]["mean_metric"] > 0.6  # no control: 0.42
     assert net.stat().st_size > 1000
     # The saved network holds the spot again, inference only, without any training.
@@ -50,7 +50,7 @@ def test_ai_on_the_beam_plant(tmp_path) -> None:
         "controller": {"name": "ai", "exchanges": 300, "train_exchanges": 200,
                        "settings": {"space": "zernike", "diagnostics_every": 10}}}), workdir=str(tmp_path))
     assert [p["name"] for p in s["phases"]] == ["train", "inference"]
-    assert s["phases"][0]["iterations"] == 200 and s["updates"] > 0
+    assert s["phases"][0]["exchanges"] == 200 and s["updates"] > 0
     d = s["diagnostics"]
     assert d["reference_tilt_gain"] > 0 and d["train"]["samples"] + d["inference"]["samples"] >= 20
     assert d["train"]["image_sensitivity"] > 1e-3 and d["train"]["dead_features"] < 0.02 * d["train"]["features"]
@@ -65,7 +65,7 @@ def test_runtime_control_of_a_running_controller(tmp_path, free_ports) -> None:
     plant_port, ctrl_port = free_ports(2)
     plant = service("plant", tmp_path, "plant", "--listen", f"tcp/127.0.0.1:{plant_port}")
     ctrl = service("controller", tmp_path, "controller", "--listen", f"tcp/127.0.0.1:{ctrl_port}", "--connect",
-                   f"tcp/127.0.0.1:{plant_port}", "--controller", "ai", "--iterations", "0", "--quiet")
+                   f"tcp/127.0.0.1:{plant_port}", "--controller", "ai", "--exchanges", "0", "--quiet")
     transport = TransportConfig(connect=(loopback(ctrl_port),))
     try:
         deadline = time.monotonic() + 60
@@ -103,7 +103,7 @@ def test_control_of_a_controller_that_does_not_learn(tmp_path, free_ports) -> No
     plant_port, ctrl_port = free_ports(2)
     plant = service("plant", tmp_path, "plant", "--listen", f"tcp/127.0.0.1:{plant_port}")
     ctrl = service("controller", tmp_path, "controller", "--listen", f"tcp/127.0.0.1:{ctrl_port}", "--connect",
-                   f"tcp/127.0.0.1:{plant_port}", "--controller", "spgd", "--iterations", "0", "--quiet")
+                   f"tcp/127.0.0.1:{plant_port}", "--controller", "spgd", "--exchanges", "0", "--quiet")
     try:
         deadline = time.monotonic() + 60
         while True:

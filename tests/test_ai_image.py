@@ -152,7 +152,7 @@ def test_the_image_conditioning_starts_focused_and_stays_in_its_bound() -> None:
     rig = fast_beam(5)
     description = rig.describe()
     ctl = build_controller("ai", description, {"space": "channels", "channel_scale": None, "output_bound": 0.5,
-                                               "train_iterations": 60}, seed=5)
+                                               "train_exchanges": 60}, seed=5)
     commands = []
     run_inprocess(rig, ctl, 90, on_frame=lambda f, c: commands.append(c))
     focus = focus_command(description)
@@ -176,7 +176,7 @@ def test_a_short_fast_run_keeps_its_image_law_in_inference() -> None:
         screens="periodic", screen_cells=256, subharmonics=0, num_screens=5, wind_speed_m_s=5.0, cn2=1e-15,
         fft_threads=1))
     train_steps, infer_steps = 2000, 1000
-    ctl = build_controller("ai", rig.describe(), {"space": "zernike", "train_iterations": 2 * train_steps,
+    ctl = build_controller("ai", rig.describe(), {"space": "zernike", "train_exchanges": 2 * train_steps,
                                                   "diagnostics_every": 25}, seed=12)
     metrics = {"train": [], "inference": []}
     run_inprocess(rig, ctl, 2 * train_steps + infer_steps, on_frame=lambda f, c: None if f.flags & FrameFlag.PROBE
@@ -212,7 +212,7 @@ def test_the_supervised_fit_learns_the_tracking_law_from_a_recorded_run(blank: b
     description, images, controls, metrics = _tracking_spgd(6000)
     if blank:
         images = np.zeros_like(images)  # the defect: no image information reaches the network
-    ctl = build_controller("ai", description, {"topology": "compact", "train_iterations": 0}, seed=4)
+    ctl = build_controller("ai", description, {"topology": "compact", "train_exchanges": 0}, seed=4)
     ctl.reset(description)
     report = supervised_fit(ctl, images, controls, metrics, horizon=20, epochs=6, sequence=8, batch=16, seed=4)
     r2 = np.asarray(report["r2_holdout"])

@@ -18,7 +18,7 @@ def test_spgd_on_the_beam_plant_over_zenoh(tmp_path) -> None:
 
     spgd = launch(config("spgd"), workdir=str(tmp_path / "spgd"))
     none = launch(config("none"), workdir=str(tmp_path / "none"))
-    assert spgd["scenario"] == "beam" and spgd["iterations"] == 2000
+    assert spgd["scenario"] == "beam" and spgd["exchanges"] == 2000
     assert none["mean_metric"] < 0.05  # collimated beamlets (u = 0) barely hit the smooth-Strehl window
     # 1000 SPGD updates from the collimated u = 0 reach J 0.535 in the second half here (seed 3; from the
     # geometric focus: 0.76): the loop must focus and steer, not only beat a near-zero baseline.

@@ -14,7 +14,7 @@ from tests.helpers import descendants
 pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
 
 POWERBEAM = [sys.executable, "-m", "powerbeam.cli"]
-FIGURES = ("rtt_p50_us", "rtt_p90_us", "rtt_p99_us", "rtt_p999_us", "rtt_max_us", "jitter_us", "iterations_per_s",
+FIGURES = ("rtt_p50_us", "rtt_p90_us", "rtt_p99_us", "rtt_p999_us", "rtt_max_us", "jitter_us", "exchanges_per_s",
            "overruns")
 
 
@@ -32,7 +32,7 @@ def test_bench_latency_reports_every_figure(tmp_path) -> None:
     for name, case in r["cases"].items():
         for key in FIGURES:
             assert isinstance(case[key], (int, float)), (name, key)
-        assert case["iterations"] > 50 and case["rtt_p50_us"] > 0
+        assert case["exchanges"] > 50 and case["rtt_p50_us"] > 0
     assert set(r["ratios"]) == {"p50", "p99", "rate"} and all(v > 0 for v in r["ratios"].values())
     f = r["freerun"]
     assert f["command_age_p50_us"] > 0 and 0 <= f["answered_in_budget_fraction"] <= 1
@@ -76,4 +76,4 @@ def test_bench_controller() -> None:
 @pytest.mark.slow
 def test_bench_latency_long() -> None:
     r = bench("latency", "--duration", "10", "--quiet")
-    assert r["cases"]["loop_spgd"]["iterations"] > 1000
+    assert r["cases"]["loop_spgd"]["exchanges"] > 1000

@@ -32,25 +32,25 @@ def test_help(sub: list[str]) -> None:
 
 def test_run_json_summary(tmp_path) -> None:
     recording = tmp_path / "run.mcap"
-    out = powerbeam("run", "--iterations", "400", "--seed", "2", "--json", "--out", str(recording))
+    out = powerbeam("run", "--exchanges", "400", "--seed", "2", "--json", "--out", str(recording))
     assert out.returncode == 0, out.stderr
     s = json.loads(out.stdout)
-    for key in ("iterations", "mean_metric", "final_metric", "iterations_per_s", "rtt_p50_us", "rtt_p99_us",
+    for key in ("exchanges", "mean_metric", "final_metric", "exchanges_per_s", "rtt_p50_us", "rtt_p99_us",
                 "overruns", "phases"):
         assert key in s, key
-    assert s["iterations"] == 400
+    assert s["exchanges"] == 400
     (phase,) = s["phases"]
-    assert phase["name"] == "run" and phase["iterations"] == 400
+    assert phase["name"] == "run" and phase["exchanges"] == 400
     # The summary's mean is the mean of the recorded APPLY frames (SPGD's probe frames excluded), read back here.
     recorded = recorded_phase_means(recording)
     assert set(recorded) == {"run"}
     assert s["mean_metric"] == pytest.approx(recorded["run"], rel=1e-6)
     assert phase["mean_metric"] == pytest.approx(recorded["run"], rel=1e-6)
-    assert s["rtt_p50_us"] > 0 and s["iterations_per_s"] > 0
+    assert s["rtt_p50_us"] > 0 and s["exchanges_per_s"] > 0
 
 
-def test_run_human_summary_and_none_controller() -> None:
-    out = powerbeam("run", "--iterations", "100", "--controller", "none")
+def test_run_human_summary_and_none_controller(tmp_path) -> None:
+    out = powerbeam("run", "--exchanges", "100", "--controller", "none", "--out", str(tmp_path / "run.mcap"))
     assert out.returncode == 0, out.stderr
     assert "controller none" in out.stdout and "mean 0.422" in out.stdout
 
@@ -62,7 +62,7 @@ def test_run_human_summary_and_none_controller() -> None:
         (["run", "--set", "controller.a_gamma=x"], "a_gamma"),
         (["run", "--set", "nonsense"], "must start with plant."),
         (["run", "--scenario", "moon"], "moon"),
-        (["run", "--iterations", "0"], "iterations"),
+        (["run", "--iterations", "0"], "exchanges"),
         (["plant", "--set", "grid=3"], "grid"),
         (["run", "--scenario", "beam", "--set", "plant.grid_size=64"], "grid pixels"),
         (["run", "--scenario", "beam", "--set", "plant.cn2=1e-12"], "cn2"),
@@ -79,7 +79,7 @@ def test_user_errors_are_one_line(args: list[str], text: str) -> None:
     assert len([ln for ln in out.stderr.splitlines() if ln.strip().startswith(("powerbeam:", "Error:"))]) == 1
 
 
-def test_failed_child_is_named_and_others_stopped() -> None:
+def test_failed_child_is_named_and_others_stopped(tmp_path) -> None:
     def kill_plant_soon(children):
         plant = children[0]
 
@@ -92,7 +92,8 @@ def test_failed_child_is_named_and_others_stopped() -> None:
         threading.Thread(target=later, daemon=True).start()
 
     with pytest.raises(LaunchError, match="plant exited early"):
-        launch(parse_run_config({"timeout_s": 60, "controller": {"exchanges": 10_000_000}}), on_start=kill_plant_soon)
+        launch(parse_run_config({"timeout_s": 60, "controller": {"exchanges": 10_000_000},
+                                 "recorder": {"out": str(tmp_path / "run.mcap")}}), on_start=kill_plant_soon)
     assert not descendants()
 
 
@@ -102,8 +103,9 @@ def _default_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def test_ctrl_c_stops_everything() -> None:
-    proc = subprocess.Popen(POWERBEAM + ["run", "--iterations", "100000000"], stdout=subprocess.PIPE,
+def test_ctrl_c_stops_everything(tmp_path) -> None:
+    proc = subprocess.Popen(POWERBEAM + ["run", "--exchanges", "100000000", "--out", str(tmp_path / "run.mcap")],
+                            stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
     parent = psutil.Process(proc.pid)
     kids: list[psutil.Process] = []

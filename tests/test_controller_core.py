@@ -21,14 +21,14 @@ def test_a_frame_that_does_not_answer_the_last_command_is_stale_and_changes_noth
     core = ControllerCore(build_controller("spgd", desc, seed=1), desc)
     first = core.start(clock=lambda: 0)
     second = core.on_frame(_frame(1, first.seq, desc.num_channels), clock=lambda: 0)
-    assert second.seq == 2 and second.frame_seq == 1 and core.stats.iterations == 1
+    assert second.seq == 2 and second.frame_seq == 1 and core.stats.exchanges == 1
     # A late answer to the first command (or one from another controller's command) is stale.
     assert core.on_frame(_frame(2, first.seq, desc.num_channels), clock=lambda: 0) is None
     assert core.on_frame(_frame(3, 7, desc.num_channels), clock=lambda: 0) is None
-    assert core.stale_frames == 2 and core.command_seq == 2 and core.stats.iterations == 1
+    assert core.stale_frames == 2 and core.command_seq == 2 and core.stats.exchanges == 1
     assert core.last_command is second
     third = core.on_frame(_frame(4, second.seq, desc.num_channels), clock=lambda: 0)
-    assert third.seq == 3 and third.frame_seq == 4 and core.stats.iterations == 2
+    assert third.seq == 3 and third.frame_seq == 4 and core.stats.exchanges == 2
 
 
 def test_gaps_count_as_missed_unless_skipped_as_stale() -> None:

@@ -108,7 +108,7 @@ CASES = {
                         encode_control_request(ControlRequest(action="save", path="/tmp/w.pt")), _request),
     "control_reply": (decode_control_reply,
                       encode_control_reply(ControlReply(ok=True, message="saved", controller="ai", phase="train",
-                                                        training=True, values={"iterations": 3.0})), _reply),
+                                                        training=True, values={"exchanges": 3.0})), _reply),
 }
 
 

@@ -30,7 +30,7 @@ def run_two_process(tmp_path, ports, controller: str, iterations: int, seed: int
     try:
         ctrl = service("controller", tmp_path, "controller", "--listen", f"tcp/127.0.0.1:{ctrl_port}",
                        "--connect", f"tcp/127.0.0.1:{plant_port}", "--connect", f"tcp/127.0.0.1:{tap_port}",
-                       "--controller", controller, "--iterations", str(iterations), "--seed", str(seed),
+                       "--controller", controller, "--exchanges", str(iterations), "--seed", str(seed),
                        "--wait-for", "tap", "--summary", str(tmp_path / "summary.json"), "--quiet")
         assert wait_exit(ctrl) == 0, (tmp_path / "controller.log").read_text()
         tap.wait_frames(iterations)
@@ -53,7 +53,7 @@ def test_two_process_lockstep_equals_in_process(tmp_path, free_ports) -> None:
     assert len(commands) == iterations
     assert all(np.array_equal(a.control, b.control) and a.kind == b.kind and a.seq == b.seq
                for a, b in zip(commands, ref.commands, strict=True))
-    assert summary["iterations"] == iterations
+    assert summary["exchanges"] == iterations
     assert summary["mean_metric"] == pytest.approx(ref.summary["mean_metric"], abs=0)
     assert not descendants()
 
@@ -70,7 +70,7 @@ def test_freerun_loop_closes(tmp_path, free_ports) -> None:
     summary, frames, _ = run_two_process(tmp_path, free_ports, "spgd", 400, 2, "--mode", "freerun",
                                          "--frame-rate", "500")
     assert summary["mode"] == "freerun"
-    assert summary["iterations"] == 400
+    assert summary["exchanges"] == 400
     # In free run the plant keeps publishing: frames held without a fresh command are flagged HELD.
     assert len(frames) >= 400
     # No control keeps J = exp(-1/1.16) = 0.422 on the unit circle: the loop must have closed by the second half.

@@ -157,14 +157,14 @@ def test_link_cut_puts_the_plant_in_its_safe_state_and_the_loop_resumes(tmp_path
                         "--set", "grid=16", "--set", "half_width=1.5")
     ctl = hosts.child("ctl", "controller", tmp_path, "controller", "--rig", RIG, "--connect", f"tcp/{plant_ip}:{PORT}",
                       "--listen", f"tcp/{ctl_ip}:{PORT}", "--listen", f"tcp/{hosts.ctl_net}.1:{PORT}",
-                      "--iterations", "0", "--quiet")
+                      "--exchanges", "0", "--quiet")
     observers: list[Observer] = []
     try:
         at_plant = Observer(f"tcp/{hosts.plant_net}.1:{PORT}")
         observers.append(at_plant)
         at_ctl = Observer(f"tcp/{hosts.ctl_net}.1:{PORT}")
         observers.append(at_ctl)
-        _until(lambda: at_ctl.status("controller").get("iterations", 0) >= 40, 60, "the loop never ran")
+        _until(lambda: at_ctl.status("controller").get("exchanges", 0) >= 40, 60, "the loop never ran")
         start = time.monotonic()
         _until(lambda: any(not f & FrameFlag.SAFE_STATE for f in at_plant.frames_after(start)), 10,
                "the plant never left its safe state")
@@ -175,11 +175,11 @@ def test_link_cut_puts_the_plant_in_its_safe_state_and_the_loop_resumes(tmp_path
                "no SAFE_STATE frame after the link was cut")
         _until(lambda: at_plant.status("plant").get("state") == "safe", 10, "the plant's status is not safe")
         assert at_plant.status("plant")["watchdog_trips"] >= 1
-        stalled = at_ctl.status("controller")["iterations"]
+        stalled = at_ctl.status("controller")["exchanges"]
 
         hosts.set_data_link(True)
         restored = time.monotonic()
-        _until(lambda: at_ctl.status("controller").get("iterations", 0) >= stalled + 40, 60,
+        _until(lambda: at_ctl.status("controller").get("exchanges", 0) >= stalled + 40, 60,
                "the controller did not resume after the link came back")
         _until(lambda: any(not f & FrameFlag.SAFE_STATE for f in at_plant.frames_after(restored)), 10,
                "the plant did not leave its safe state after the link came back")
@@ -202,7 +202,7 @@ def test_loop_through_a_router(tmp_path, free_ports) -> None:
     client = ("--zenoh-mode", "client", "--connect", loopback(router_port))
     plant = service("plant", tmp_path, "plant", "--rig", RIG, *client, "--listen", loopback(plant_port),
                     "--set", "grid=64")
-    ctl = service("controller", tmp_path, "controller", "--rig", RIG, *client, "--iterations", "200",
+    ctl = service("controller", tmp_path, "controller", "--rig", RIG, *client, "--exchanges", "200",
                   "--summary", str(tmp_path / "summary.json"), "--quiet")
     try:
         assert wait_exit(ctl, 120) == 0, (tmp_path / "controller.log").read_text()
@@ -210,6 +210,6 @@ def test_loop_through_a_router(tmp_path, free_ports) -> None:
         ctl.stop()
         plant.stop()
         router.stop()
-    assert '"iterations": 200' in (tmp_path / "summary.json").read_text()
+    assert '"exchanges": 200' in (tmp_path / "summary.json").read_text()
     assert router.poll() == 0 and "stopped" in (tmp_path / "router.log").read_text()
     assert not descendants()

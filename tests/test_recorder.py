@@ -142,7 +142,7 @@ def test_report_figures_and_summary(recorded_run, tmp_path) -> None:
                          text=True)
     assert out.returncode == 0, out.stderr
     s = json.loads(out.stdout)
-    assert s["complete"] and s["iterations"] == 600 and s["frames"]["missing"] == 0
+    assert s["complete"] and s["exchanges"] == 600 and s["frames"]["missing"] == 0
     assert s["commands"]["count"] == 600 and s["phases"][0]["name"] == "run"
     assert s["mean_metric"] > 0.9
     for name in ("metric.png", "controls.png", "pva_snapshots.png", "latency.png"):
@@ -181,7 +181,7 @@ def test_truncated_and_bad_files(recorded_run, tmp_path) -> None:
                          capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     s = json.loads(out.stdout)
-    assert not s["complete"] and 0 < s["iterations"] < 600
+    assert not s["complete"] and 0 < s["exchanges"] < 600
     r = recover(broken, tmp_path / "fixed.mcap")
     assert not r["source_complete"] and r["lost_bytes"] > 0
     with open(tmp_path / "fixed.mcap", "rb") as fh:
@@ -204,7 +204,7 @@ def test_kill_9_recorder_then_recover(tmp_path, free_ports) -> None:
     out = tmp_path / "killed.mcap"
     plant = service("plant", tmp_path, "plant", "--listen", f"tcp/127.0.0.1:{plant_port}")
     ctrl = service("controller", tmp_path, "controller", "--listen", f"tcp/127.0.0.1:{ctrl_port}", "--connect",
-                   f"tcp/127.0.0.1:{plant_port}", "--iterations", "0", "--wait-for", "recorder", "--quiet")
+                   f"tcp/127.0.0.1:{plant_port}", "--exchanges", "0", "--wait-for", "recorder", "--quiet")
     rec = service("recorder", tmp_path, "record", "--listen", f"tcp/127.0.0.1:{rec_port}", "--connect",
                   f"tcp/127.0.0.1:{plant_port}", "--connect", f"tcp/127.0.0.1:{ctrl_port}", "--expect", "plant",
                   "--expect", "controller", "--out", str(out), "--chunk-interval", "0.5")

@@ -121,7 +121,7 @@ def test_watchdog_safe_state_and_recovery(tmp_path, free_ports) -> None:
         stamps.append((time.monotonic(), decode_frame(sample.payload.to_bytes()).flags))
 
     extra = tap.session.declare_subscriber(keys.frame("sim"), on_frame)
-    args = ["controller", "--connect", f"tcp/127.0.0.1:{plant_port}", "--iterations", "0", "--quiet"]
+    args = ["controller", "--connect", f"tcp/127.0.0.1:{plant_port}", "--exchanges", "0", "--quiet"]
     ctrl = service("controller", tmp_path, *args, "--listen", f"tcp/127.0.0.1:{ctrl_port}")
     ctrl2 = None
     try:
@@ -163,7 +163,7 @@ def test_plant_kill_and_restart_resumes_the_loop(tmp_path, free_ports) -> None:
     plant_args = ["plant", "--listen", f"tcp/127.0.0.1:{plant_port}"]
     plant = service("plant", tmp_path, *plant_args)
     ctrl = service("controller", tmp_path, "controller", "--listen", f"tcp/127.0.0.1:{ctrl_port}", "--connect",
-                   f"tcp/127.0.0.1:{plant_port}", "--iterations", "0", "--quiet")
+                   f"tcp/127.0.0.1:{plant_port}", "--exchanges", "0", "--quiet")
     plant2 = None
     try:
         deadline = time.monotonic() + 30
@@ -175,7 +175,7 @@ def test_plant_kill_and_restart_resumes_the_loop(tmp_path, free_ports) -> None:
         time.sleep(1.5)
         st_ = _status("sim", ctrl_port, "controller")
         assert st_["state"] == "waiting" and st_["counters"]["loop_breaks"] >= 1
-        before = st_["counters"]["iterations"]
+        before = st_["counters"]["exchanges"]
         plant2 = service("plant2", tmp_path, *plant_args)
         deadline = time.monotonic() + 30
         while _iterations(ctrl_port) < before + 200:
@@ -193,7 +193,7 @@ def test_plant_kill_and_restart_resumes_the_loop(tmp_path, free_ports) -> None:
 
 def _iterations(port: int) -> int:
     try:
-        return _status("sim", port, "controller")["counters"].get("iterations", 0)
+        return _status("sim", port, "controller")["counters"].get("exchanges", 0)
     except KeyError:
         return 0
 
@@ -206,7 +206,7 @@ def test_soak_short(tmp_path) -> None:
     checks = r["checks"]
     # 12 s is too short for allocator arenas to plateau: memory growth is asserted by the 10-minute soak.
     assert all(ok for name, ok in checks.items() if name != "memory_growth_below_limit"), checks
-    assert r["iterations"] > 1000 and set(r["memory"]) == {"plant", "controller", "recorder"}
+    assert r["exchanges"] > 1000 and set(r["memory"]) == {"plant", "controller", "recorder"}
     assert not list(tmp_path.glob("soak*.mcap"))  # audited and deleted
     assert not descendants()
 

@@ -110,7 +110,7 @@ def test_each_service_gets_its_part() -> None:
     plant = config.plant_config(t)
     assert (plant.scenario, plant.seed, plant.service.rig, plant.settings["cn2"]) == ("beam", 5, "lab", 1.5e-15)
     ctrl = config.controller_config(t, "s.json")
-    assert ctrl.overrides["train_iterations"] == 80 and ctrl.iterations == 120 and ctrl.duration_s == 9.5
+    assert ctrl.overrides["train_exchanges"] == 80 and ctrl.exchanges == 120 and ctrl.duration_s == 9.5
     rec = config.recorder_config(t)
     assert rec.writer.compression == "zstd" and rec.writer.rotate_bytes == 50_000_000
     assert parse_run_config(rec.run_config) == config  # the recording's metadata is the whole RunConfig

@@ -254,13 +254,13 @@ def test_loop_over_mutual_tls_and_clients_without_a_valid_certificate(tmp_path, 
                        "--expect", "controller", "--out", str(tmp_path / "run.mcap"),
                        "--summary", str(tmp_path / "recording.json"))
     controller = service("controller", tmp_path, "controller", "--rig", RIG, "--zenoh-config", configs["controller"],
-                         "--listen", ctrl_ep, "--connect", plant_ep, "--iterations", "300", "--wait-for", "recorder",
+                         "--listen", ctrl_ep, "--connect", plant_ep, "--exchanges", "300", "--wait-for", "recorder",
                          "--summary", str(tmp_path / "summary.json"), "--quiet")
     sessions = []
     try:
         assert wait_exit(controller, 120) == 0, (tmp_path / "controller.log").read_text()
         summary = json.loads((tmp_path / "summary.json").read_text())
-        assert summary["iterations"] == 300 and summary["protocol_errors"] == 0
+        assert summary["exchanges"] == 300 and summary["protocol_errors"] == 0
         recorder.stop()
         recording = json.loads((tmp_path / "recording.json").read_text())["channels"]
         assert recording[keys.command(RIG)]["messages"] == 300 and recording[keys.frame(RIG)]["messages"] == 300
@@ -303,7 +303,7 @@ def test_a_router_with_the_same_block_enforces_the_roles(tmp_path, free_ports) -
     plant = service("plant", tmp_path, "plant", "--rig", RIG, "--zenoh-config", configs["plant"], *client,
                     "--listen", tls_endpoint(plant_port), "--set", "grid=64")
     controller = service("controller", tmp_path, "controller", "--rig", RIG, "--zenoh-config", configs["controller"],
-                         *client, "--iterations", "100", "--quiet")
+                         *client, "--exchanges", "100", "--quiet")
     sessions = []
     try:
         assert wait_exit(controller, 120) == 0, (tmp_path / "controller.log").read_text()

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field, model_validator
 
 Algorithm = Literal["two_step", "one_step", "ai_spgd"]
 Conditioning = Literal["image", "paper-literal"]
@@ -103,9 +103,10 @@ class AIConfig(BaseModel):
         "geometric focus on the target (controller.space)")
 
     # --- training schedule ---
-    train_iterations: int | None = Field(
-        None, ge=0, description="command/frame exchanges with training on, then inference only (None: always train)"
-    )
+    train_exchanges: int | None = Field(
+        None, ge=0, validation_alias=AliasChoices("train_exchanges", "train_iterations"),
+        description="command/frame exchanges with training on, then inference only (None: always train; "
+        "train_iterations, its old name, is read too: networks saved before the rename load)")
     window: int = Field(4, ge=1, description="N_ws, steps per training window (section 2.3)")
     update_every: int | None = Field(None, ge=1, description="steps between weight updates (None: N_ws)")
 

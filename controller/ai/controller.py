@@ -5,7 +5,7 @@ an SPGD object for the perturbation and gain schedules (section 2.1; in the comb
 mode also for w, section 2.4), the :class:`~controller.ai.learner.Learner` (network,
 replicas, window, optimizer) and one of the algorithms of controller.ai.algorithms.
 
-Training switches off after ``train_iterations`` command/frame exchanges (at the
+Training switches off after ``train_exchanges`` command/frame exchanges (at the
 next step boundary, so a pending probe is still answered) or by :meth:`set_training`;
 ``phase`` is ``train`` while a training step is in progress or training is on,
 ``inference`` otherwise. :meth:`reset` starts a new run (zero state, empty window,
@@ -85,7 +85,7 @@ class AIController(Controller):
         self.learner: Learner | None = None
         self._learner_key: tuple | None = None
         self._loaded: tuple[dict, dict] | None = None
-        self._training = self.config.train_iterations != 0
+        self._training = self.config.train_exchanges != 0
         self.step_training = False
         self.exchanges = 0
 
@@ -132,7 +132,7 @@ class AIController(Controller):
             self.learner.diagnostics = self.diagnostics
             self.learner.measure_every = max(1, c.diagnostics_every // (c.update_every or c.window))
         self.algorithm = ALGORITHMS[c.algorithm](self)
-        self._training = c.train_iterations != 0
+        self._training = c.train_exchanges != 0
         self._resumed = False
         self.step_training = False
         self.exchanges = 0
@@ -192,7 +192,7 @@ class AIController(Controller):
     def step(self, frame: Frame) -> Action:
         self.exchanges += 1
         action = self.algorithm.step(frame)
-        limit = self.config.train_iterations
+        limit = self.config.train_exchanges
         if self._training and limit is not None and self.exchanges >= limit:
             self._training = False
         return action

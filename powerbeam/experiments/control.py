@@ -3,7 +3,7 @@
 ``powerbeam.loop.run_inprocess`` sends a controller's first action without passing it to its
 frame callback; this wrapper keeps it (and when it was made), so the run's recording holds every
 command. It changes nothing else: SPGD's "off after 1200 ms" of figure 10 is the controller's own
-``hold_after`` setting (controller.hold), the AI switches itself with ``train_iterations``.
+``hold_after`` setting (controller.hold), the AI switches itself with ``train_exchanges``.
 """
 
 from __future__ import annotations

@@ -46,9 +46,9 @@ def _time_mode(spec: RunSpec, device: str, training: bool) -> tuple[float, float
     description = rig.describe()
     name = spec.controller if training or controller_info(spec.controller).learns else "none"
     settings = resolve_settings(spec, device) if name == spec.controller else {}
-    settings.pop("train_iterations", None)
+    settings.pop("train_exchanges", None)
     if controller_info(name).learns and not training:
-        settings["train_iterations"] = 0
+        settings["train_exchanges"] = 0
     controller = build_controller(name, description, settings, seed=spec.seed)
     marks: list[float] = []
 

@@ -79,7 +79,7 @@ def resolve_settings(spec: RunSpec, device: str) -> dict:
     ``channel_scale="aperture"`` (the AI's own setting, controller.space.aperture_scale) gives its
     channels the scale SPGD uses: 1 for pistons and 2/d for tilts. ``control="focus"`` (the ``none``
     controller) holds the geometric focus (controller.registry). SPGD with ``train_steps`` holds its control after them
-    (``hold_after``, controller.hold). AI runs train for ``train_steps`` (``train_iterations``), run
+    (``hold_after``, controller.hold). AI runs train for ``train_steps`` (``train_exchanges``), run
     their network on ``device`` with one torch thread (so a re-run over Zenoh computes the same bits),
     and sample their diagnostics (controller.ai.diagnostics) every DIAGNOSTICS_EVERY steps unless the
     spec says otherwise.
@@ -91,7 +91,7 @@ def resolve_settings(spec: RunSpec, device: str) -> dict:
         settings["hold_after"] = spec.train_exchanges
     if controller_info(spec.controller).learns:
         if spec.train_steps is not None:
-            settings["train_iterations"] = spec.train_exchanges
+            settings["train_exchanges"] = spec.train_exchanges
         settings.setdefault("device", device)
         settings.setdefault("threads", 1)
         settings.setdefault("diagnostics_every", DIAGNOSTICS_EVERY.get(spec.scenario, 0))
@@ -142,7 +142,7 @@ def fit_to_teacher(spec: RunSpec, controller, description: RigDescription, runs_
 def as_run_config(spec: RunSpec, plant: dict, settings: dict) -> RunConfig:
     """The run as a RunConfig of ``powerbeam run`` (lockstep; the recorder writes ``run.mcap``)."""
     controller = dict(settings)
-    train = controller.pop("train_iterations", None)
+    train = controller.pop("train_exchanges", None)
     return parse_run_config({
         "rig": spec.scenario, "seed": spec.seed,
         "plant": {"scenario": spec.scenario, "preset": spec.preset, "settings": plant},
@@ -300,7 +300,7 @@ def run_spec(
     summary = {
         "spec": spec.to_json(),
         "controller_settings": settings,
-        "exchanges": loop.summary["iterations"],
+        "exchanges": loop.summary["exchanges"],
         "steps": int(trace.metric.size),
         "time_step_s": step_s,
         "simulated_s": float(trace.time_s[-1] + step_s) if trace.metric.size else 0.0,
@@ -312,8 +312,8 @@ def run_spec(
         "controller_status": status,
         "wall_s": wall,
         "loop_wall_s": loop.summary["wall_s"],
-        "exchanges_per_s": loop.summary["iterations_per_s"],
-        "seconds_per_exchange": loop.summary["wall_s"] / max(loop.summary["iterations"], 1),
+        "exchanges_per_s": loop.summary["exchanges_per_s"],
+        "seconds_per_exchange": loop.summary["wall_s"] / max(loop.summary["exchanges"], 1),
         "device": device,
         "fft_threads": getattr(getattr(rig, "config", None), "fft_threads", None),
         "machine": machine(),

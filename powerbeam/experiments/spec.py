@@ -93,7 +93,7 @@ class RunSpec:
 
     @property
     def train_exchanges(self) -> int:
-        """Exchanges until iterations/training switch off (the AI's ``train_iterations``)."""
+        """Exchanges until iterations/training switch off (the AI's ``train_exchanges``)."""
         return (2 if self.two_step else 1) * self.iterating_steps
 
     def to_json(self) -> dict:
