@@ -260,6 +260,7 @@ def tracking_run(seed: int, train: int, infer: int, overrides: dict | None = Non
     return {**phases, "frozen": frozen_metric, "updates": ctl.updates}
 
 
+@pytest.mark.long
 def test_soft_training_learns_to_track_short() -> None:
     """CI variant: after 3000 training steps the network alone follows the spot for half a revolution."""
     r = tracking_run(1, 6000, 1500, {"threads": 1})

@@ -9,6 +9,7 @@ import time
 
 import pytest
 
+from controller.ai import AIController
 from controller.registry import build_controller
 from plant.scenarios import make_rig
 from powerbeam.config import parse_run_config
@@ -23,22 +24,27 @@ pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not
 POWERBEAM = [sys.executable, "-m", "powerbeam.cli"]
 
 
-def test_ai_train_then_inference_on_tracking(tmp_path) -> None:
+def test_ai_train_save_then_load_and_infer_over_zenoh(tmp_path) -> None:
+    """Over Zenoh: training then inference phases, ``--save``, and ``--load`` of that network for an
+    inference-only run whose every exchange equals the same saved network run in process.
+
+    That the network learns is tested in process (tests/test_ai.py); that an AI run over Zenoh is the
+    in-process run bit for bit, on the beam, by tests/test_run_config.py."""
     net = tmp_path / "net.pt"
-    out = subprocess.run(POWERBEAM + ["run", "--controller", "ai", "--train-exchanges", "6000", "--exchanges",
-                                      "9000", "--seed", "1", "--no-record", "--save", str(net), "--json"],
+    out = subprocess.run(POWERBEAM + ["run", "--controller", "ai", "--train-exchanges", "600", "--exchanges",
+                                      "900", "--seed", "1", "--no-record", "--save", str(net), "--json"],
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     s = json.loads(out.stdout)
     phases = {p["name"]: p for p in s["phases"]}
-    assert phases["train"]["exchanges"] == 6000 and phases["inference"]["exchanges"] == 3000
-    assert phases["inference"]["mean_metric"] > 0.6  # no control: 0.42
-    assert net.stat().st_size > 1000
-    # The saved network holds the spot again, inference only, without any training.
+    assert phases["train"]["exchanges"] == 600 and phases["inference"]["exchanges"] == 300
+    assert s["updates"] > 0 and net.stat().st_size > 1000
     again = launch(parse_run_config({"seed": 1, "recorder": {"enabled": False}, "controller": {
-        "name": "ai", "exchanges": 1500, "train_exchanges": 0, "load": str(net)}}), workdir=str(tmp_path / "again"))
+        "name": "ai", "exchanges": 300, "train_exchanges": 0, "load": str(net)}}), workdir=str(tmp_path / "again"))
     assert [p["name"] for p in again["phases"]] == ["inference"] and again["updates"] == 0
-    assert again["mean_metric"] > 0.6
+    rig = make_rig("tracking", seed=1)
+    ref = run_inprocess(rig, AIController.load(net, train_exchanges=0, threads=1), 300).summary
+    assert (again["mean_metric"], again["final_metric"]) == (ref["mean_metric"], ref["final_metric"])
     assert not descendants()
 
 

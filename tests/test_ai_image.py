@@ -170,6 +170,7 @@ SHORT_RUN_GAIN_FLOOR = 0.04
 network whose output ignores the image has exactly 0)."""
 
 
+@pytest.mark.long
 def test_a_short_fast_run_keeps_its_image_law_in_inference() -> None:
     """100 ms of training (figure 8's periodic screens), then 50 ms of inference, Zernike space."""
     rig = make_rig("beam", preset="fast", rig_name="beam", seed=12, overrides=dict(
@@ -207,6 +208,7 @@ def _tracking_spgd(frames: int, a_gamma: float = 2.0, b_gamma: float = 1.0):
     return rig.describe(), np.stack(images), np.stack(controls), np.asarray(metrics)
 
 
+@pytest.mark.long
 @pytest.mark.parametrize("blank", [False, True])
 def test_the_supervised_fit_learns_the_tracking_law_from_a_recorded_run(blank: bool) -> None:
     description, images, controls, metrics = _tracking_spgd(6000)

@@ -27,6 +27,7 @@ def test_in_vacuum_the_tracker_holds_the_focus_exactly() -> None:
     assert _mean_j("centroid", {}, 20, turbulence=False) == pytest.approx(1.0, abs=2e-3)
 
 
+@pytest.mark.long
 def test_the_tracker_follows_the_wander_that_holding_the_focus_loses() -> None:
     """Figure 9's infinite screens (6 m/s): the spot wanders; correcting its centroid beats the held focus.
     The sign matters: a tracker with the opposite sign pushes the spot off (tested by the gain's bound)."""

@@ -66,6 +66,7 @@ def _check_recording(run_dir: Path, run: dict) -> None:
     assert json.loads(scan.metadata["recorder_summary"]["dropped"]) == 0
 
 
+@pytest.mark.long
 @pytest.mark.parametrize("name", list(EXPERIMENTS))
 def test_tiny_experiment_writes_recordings_figures_and_summary(out: Path, name: str) -> None:
     result = invoke(name, "--preset", "tiny", "--out", str(out), "--no-progress")
@@ -88,6 +89,7 @@ def test_tiny_experiment_writes_recordings_figures_and_summary(out: Path, name: 
             assert int(np.sum(trace.phase_mask(first))) == spec.train_steps
 
 
+@pytest.mark.long
 def test_numbers_are_the_runs_means(out: Path) -> None:
     """fig10: SPGD switched off holds its last control; the numbers are the phase means of the recorded APPLY
     frames (read from the MCAP, not from the traces the numbers were computed from)."""
@@ -106,6 +108,7 @@ def test_numbers_are_the_runs_means(out: Path) -> None:
     assert numbers["ai_soft_inference"] == pytest.approx(ai_means["inference"], rel=1e-6)
 
 
+@pytest.mark.long
 def test_resume_skips_finished_runs_and_redoes_unfinished(out: Path) -> None:
     directory = _ensure(out, "fig8")
     first = json.loads((directory / "summary.json").read_text())

@@ -127,8 +127,9 @@ def test_spgd_hold_after_holds_the_last_applied_control() -> None:
     # exchange's answer (an APPLY: a pending probe is answered first), then that control as APPLY for ever.
     assert all(np.array_equal(a.control, b.control) and a.kind == b.kind for a, b in zip(held[:42], free[:42],
                                                                                           strict=True))
-    assert free[41].kind is CommandKind.MEASURE and held[42].kind is CommandKind.APPLY
+    assert free[41].kind is CommandKind.MEASURE and free[42].kind is CommandKind.APPLY
     last = held[42].control
+    assert np.array_equal(last, free[42].control)  # the control SPGD applied, never a probe
     assert all(c.kind is CommandKind.APPLY and np.array_equal(c.control, last) for c in held[42:])
     assert not np.array_equal(free[-1].control, last)
 

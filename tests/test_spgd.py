@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from controller.registry import ControllerConfigError, build_controller
+from controller.space import ControlSpace, aperture_scale
 from controller.spgd import SPGD, SPGDConfig
 from plant.scenarios import make_rig
 from powerbeam.loop import run_inprocess
@@ -80,3 +81,20 @@ def test_controller_settings_are_validated() -> None:
         build_controller("magic", desc)
     with pytest.raises(ValueError, match="channel_scale"):
         build_controller("spgd", desc, {"channel_scale": [1, 2, 3]}).reset(desc)
+
+
+def test_the_aperture_scale_is_one_for_pistons_and_two_over_d_for_tilts() -> None:
+    """A tilt t (rad/m) moves a subaperture's edge, d/2 from its centre, by t d/2 rad: with the scale 2/d one
+    perturbation amplitude is one radian of edge phase through a piston or a tilt. SPGD draws with it and the
+    AI's channel space (channel_scale="aperture") scales with it: one rule (controller.space.aperture_scale)."""
+    description = make_rig("beam", preset="fast").describe()
+    d = description.geometry.subaperture_diameter_m
+    units = [c.unit for c in description.channels]
+    assert d > 0 and units.count("rad/m") == 2 * units.count("rad") == 38
+    expected = np.array([2.0 / d if u == "rad/m" else 1.0 for u in units])
+    assert np.array_equal(aperture_scale(description), expected)
+    spgd = SPGD(SPGDConfig(seed=1))
+    spgd.reset(description)
+    draws = np.array([spgd.schedule.draw(0.5).copy() for _ in range(3000)])
+    assert np.abs(draws).max(axis=0) == pytest.approx(0.5 * expected, rel=0.01)
+    assert np.array_equal(ControlSpace(description, "channels", channel_scale="aperture").scale, expected)
