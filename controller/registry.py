@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -114,6 +115,17 @@ class ControllerInfo:
     """Command/frame exchanges per rig time step while it iterates (SPGD) or trains (AI): 2 for the two-step
     perturbation (an APPLY and a MEASURE probe, paper section 2.1 and eq. (ts)), 1 otherwise."""
     summary: str = ""
+
+
+class ControllerName(enum.StrEnum):
+    """The controllers of :data:`CONTROLLERS` (a test checks the two agree)."""
+
+    NONE = "none"
+    SPGD = "spgd"
+    CENTROID = "centroid"
+    AI = "ai"
+    AI_ONESTEP = "ai-onestep"
+    AI_SPGD = "ai-spgd"
 
 
 CONTROLLERS: dict[str, ControllerInfo] = {

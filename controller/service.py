@@ -19,7 +19,7 @@ import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
 from controller.core import ControllerCore, FrameAccounting
-from controller.registry import build_controller, controller_info
+from controller.registry import ControllerName, build_controller, controller_info
 from protocol import keys
 from protocol.codec import (
     decode_control_request,
@@ -44,8 +44,8 @@ class ControllerServiceConfig(BaseModel):
     """The rig's name: its keys are ``powerbeam/<rig>/...``."""
     node: str = "controller"
     """Node name (liveliness, status and control keys)."""
-    controller: str = "spgd"
-    """A name of controller.registry.CONTROLLERS (checked when the service builds it)."""
+    controller: ControllerName = ControllerName.SPGD
+    """The controller (controller.registry.CONTROLLERS)."""
     overrides: dict[str, Any] = Field(default_factory=dict)
     """Controller settings over its defaults for the rig (the ``--set KEY=VALUE`` of ``powerbeam controller``)."""
     seed: int = Field(0, ge=0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import enum
 import json
 from collections.abc import Callable
 
@@ -37,6 +38,13 @@ def _beam(preset: str | None, overrides: dict, rig_name: str, seed: int) -> Emul
         return beam.BeamRig(config)
     except ValueError as exc:  # SamplingError: a configuration the grid cannot sample
         raise ScenarioError(f"beam: {exc}") from None
+
+
+class Scenario(enum.StrEnum):
+    """The emulated rigs of :data:`SCENARIOS` (a test checks the two agree)."""
+
+    TRACKING = "tracking"
+    BEAM = "beam"
 
 
 SCENARIOS: dict[str, Callable[[str | None, dict, str, int], EmulatedRig]] = {

@@ -13,7 +13,6 @@ the parent pid) is added there and is not part of a RunConfig.
 
 from __future__ import annotations
 
-import enum
 import json
 import tomllib
 from pathlib import Path
@@ -21,8 +20,10 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from controller.registry import ControllerName
 from controller.service import ControllerServiceConfig
 from plant.rig import Rig
+from plant.scenarios import Scenario
 from plant.service import PlantServiceConfig, SafeAction
 from protocol.errors import UserError
 from protocol.files import write_json, write_text
@@ -34,24 +35,6 @@ from recorder.writer import Compression, WriterConfig
 
 class ConfigError(UserError, ValueError):
     """A configuration file or override that cannot be used (one line, user-facing)."""
-
-
-class Scenario(enum.StrEnum):
-    """The emulated rigs of plant.scenarios.SCENARIOS."""
-
-    TRACKING = "tracking"
-    BEAM = "beam"
-
-
-class ControllerName(enum.StrEnum):
-    """The controllers of controller.registry.CONTROLLERS."""
-
-    NONE = "none"
-    SPGD = "spgd"
-    CENTROID = "centroid"
-    AI = "ai"
-    AI_ONESTEP = "ai-onestep"
-    AI_SPGD = "ai-spgd"
 
 
 class _Frozen(BaseModel):

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import click
 
-from plant.scenarios import SCENARIOS, parse_overrides
+from plant.scenarios import SCENARIOS, Scenario, parse_overrides
 from plant.service import PlantService, PlantServiceConfig, SafeAction
-from powerbeam.config import PlantConfig, Scenario
+from powerbeam.config import PlantConfig
 from powerbeam.options import config_option, make_transport, service_model, transport_options
 from protocol.messages import TimingMode
 

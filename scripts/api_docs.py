@@ -29,9 +29,8 @@ OUT = ROOT / "docs" / "api.md"
 
 SURFACE: dict[str, list[str]] = {
     # application
-    "powerbeam.config": ["RunConfig", "RunPlant", "RunController", "RunRecorder", "PlantConfig", "Scenario",
-                         "ControllerName", "load_run_config", "parse_run_config", "write_run_config",
-                         "apply_overrides", "route_settings", "ConfigError"],
+    "powerbeam.config": ["RunConfig", "RunPlant", "RunController", "RunRecorder", "PlantConfig", "load_run_config",
+                         "parse_run_config", "write_run_config", "apply_overrides", "route_settings", "ConfigError"],
     "powerbeam.launcher": ["launch", "LaunchError"],
     "powerbeam.loop": ["run_inprocess", "LoopResult"],
     "powerbeam.reevaluate": ["reevaluate"],
@@ -60,7 +59,7 @@ SURFACE: dict[str, list[str]] = {
     "protocol.router": ["run_router"],
     # plant
     "plant.rig": ["Rig", "RigState", "EmulatedRig", "Measurement", "RigError"],
-    "plant.scenarios": ["make_rig", "parse_overrides", "ScenarioError"],
+    "plant.scenarios": ["make_rig", "Scenario", "parse_overrides", "ScenarioError"],
     "plant.tracking": ["TrackingRig", "TrackingConfig"],
     "plant.beam": ["BeamRig", "BeamConfig", "make_beam_rig"],
     "plant.turbulence": ["phase_screen", "InfiniteScreen", "expected_structure_function",
@@ -74,7 +73,7 @@ SURFACE: dict[str, list[str]] = {
     "plant.service": ["PlantService", "PlantServiceConfig", "SafeAction"],
     # controller
     "controller.base": ["Controller", "Action", "NullController"],
-    "controller.registry": ["build_controller", "controller_info", "ControllerInfo"],
+    "controller.registry": ["build_controller", "controller_info", "ControllerInfo", "ControllerName"],
     "controller.spgd": ["SPGD", "SPGDConfig", "ZernikeSPGD"],
     "controller.hold": ["HoldAfter"],
     "controller.space": ["ControlSpace", "aperture_scale"],

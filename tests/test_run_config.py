@@ -11,13 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.registry import CONTROLLERS, build_controller
-from plant.scenarios import SCENARIOS, make_rig
+from controller.registry import CONTROLLERS, ControllerName, build_controller
+from plant.scenarios import SCENARIOS, Scenario, make_rig
 from powerbeam.config import (
     ConfigError,
-    ControllerName,
     RunConfig,
-    Scenario,
     apply_overrides,
     load_run_config,
     parse_run_config,
