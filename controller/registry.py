@@ -103,6 +103,12 @@ def _ai(name: str) -> Callable[[RigDescription, dict, int], Controller]:
     return build
 
 
+def _ai_load(path: str, overrides: dict) -> Controller:
+    from controller.ai import AIController
+
+    return AIController.load(path, **overrides)
+
+
 @dataclass(frozen=True)
 class ControllerInfo:
     """What the rest of the product needs to know about a controller, stated once (not re-derived from names)."""
@@ -115,6 +121,9 @@ class ControllerInfo:
     """Command/frame exchanges per rig time step while it iterates (SPGD) or trains (AI): 2 for the two-step
     perturbation (an APPLY and a MEASURE probe, paper section 2.1 and eq. (ts)), 1 otherwise."""
     summary: str = ""
+    load: Callable[[str, dict], Controller] | None = None
+    """``(path, overrides) -> Controller``: restore what this controller saved (its own config and weights,
+    ``overrides`` over them); None for a controller with nothing to save."""
 
 
 class ControllerName(enum.StrEnum):
@@ -132,10 +141,11 @@ CONTROLLERS: dict[str, ControllerInfo] = {
     "none": ControllerInfo(_none, summary="no compensation: a constant command (the safe one, 'focus' or K numbers)"),
     "spgd": ControllerInfo(_spgd, exchanges_per_step=2, summary="two-step SPGD (section 2.1), channels or Zernike"),
     "centroid": ControllerInfo(_centroid, summary="the geometric focus plus a centroid-tilt integrator (classical)"),
-    "ai": ControllerInfo(_ai("ai"), learns=True, exchanges_per_step=2,
+    "ai": ControllerInfo(_ai("ai"), learns=True, exchanges_per_step=2, load=_ai_load,
                          summary="the self-learning CNN+GRU controller, two-step training (eq. ts)"),
-    "ai-onestep": ControllerInfo(_ai("ai-onestep"), learns=True, summary="the AI controller, one-step training (os)"),
-    "ai-spgd": ControllerInfo(_ai("ai-spgd"), learns=True, exchanges_per_step=2,
+    "ai-onestep": ControllerInfo(_ai("ai-onestep"), learns=True, load=_ai_load,
+                                 summary="the AI controller, one-step training (os)"),
+    "ai-spgd": ControllerInfo(_ai("ai-spgd"), learns=True, exchanges_per_step=2, load=_ai_load,
                               summary="SPGD plus the AI controller combined (section 2.4)"),
 }
 
@@ -153,3 +163,21 @@ def build_controller(
 ) -> Controller:
     """A controller ready to be reset on ``description``; raise :class:`ControllerConfigError` on bad input."""
     return controller_info(name).build(description, dict(overrides or {}), seed)
+
+
+def load_saved(path: str, overrides: dict | None = None) -> Controller:
+    """The controller saved in ``path`` (``--load``, ``powerbeam control load``), whatever runs now: a saved
+    file restores the controller that wrote it. Every learning controller saves the AI format today, so its
+    loader reads it; ValueError (one line) for a missing or foreign file or a bad setting."""
+    from pathlib import Path
+
+    if not Path(path).is_file():
+        raise ValueError(f"no saved controller at {path}")
+    loaders = {info.load for info in CONTROLLERS.values() if info.load is not None}
+    errors = []
+    for loader in loaders:
+        try:
+            return loader(path, dict(overrides or {}))
+        except Exception as exc:  # pydantic and torch errors: a bad file or a bad setting
+            errors.append((str(exc).strip().splitlines() or [type(exc).__name__])[0])
+    raise ValueError(f"cannot load {path}: {'; '.join(errors)}")

@@ -12,14 +12,13 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from pathlib import Path
 from typing import Any
 
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
 from controller.core import ControllerCore, FrameAccounting
-from controller.registry import ControllerName, build_controller, controller_info
+from controller.registry import ControllerName, build_controller, controller_info, load_saved
 from protocol import keys
 from protocol.codec import (
     decode_control_request,
@@ -196,15 +195,9 @@ class ControllerService(Node):
                             training=c.training, values=dict(c.status()))
 
     def _load_controller(self, path: str):
-        """A saved AI controller, with this run's settings (e.g. train_exchanges) applied over its own."""
-        from controller.ai import AIController
-
-        if not Path(path).is_file():
-            raise ValueError(f"no saved controller at {path}")
-        try:
-            return AIController.load(path, **getattr(self, "_overrides", self.config.overrides))
-        except Exception as exc:  # pydantic and torch errors: a bad file or a bad setting
-            raise ValueError(f"cannot load {path}: {exc}") from None
+        """A saved controller (controller.registry.load_saved), with this run's settings (e.g.
+        train_exchanges) applied over its own."""
+        return load_saved(path, getattr(self, "_overrides", self.config.overrides))
 
     def _break_loop(self, why: str) -> None:
         if not self.loop_broken:

@@ -313,8 +313,11 @@ class AIController(Controller):
 
         The weights are loaded at :meth:`reset`, which checks that the rig gives the same topology.
         """
-        data = torch.load(Path(path), map_location="cpu", weights_only=True)
-        if data.get("format") != SAVE_FORMAT:
+        try:
+            data = torch.load(Path(path), map_location="cpu", weights_only=True)
+        except Exception:  # torch's own message suggests unsafe loading; the file is simply not ours
+            raise ValueError(f"{path} is not a saved AI controller (torch cannot read it)") from None
+        if not isinstance(data, dict) or data.get("format") != SAVE_FORMAT:
             raise ValueError(f"{path} is not a saved AI controller ({SAVE_FORMAT})")
         controller = cls(AIConfig.model_validate({**data["config"], **overrides}))
         controller._loaded = (data["spec"], data["state_dict"])
