@@ -9,8 +9,11 @@ configuration and QoS:
 - ``freerun``: the plant at a fixed frame rate with SPGD: command age at
   application and the fraction of frames answered within the budget.
 
-Ratios are loop over raw, measured minutes apart at most on the same machine,
-so machine noise largely cancels.
+Ratios are loop over raw. The lockstep cases are interleaved in ``rounds`` (raw, null,
+SPGD, raw, null, SPGD, ...: each round runs every case for ``duration / rounds``) and
+pooled, so drift in the machine's load hits every case alike; raw and loop measure the
+same span (command handed to Zenoh -> frame sample received) with the same work on the
+wire (a fresh frame-sized buffer each exchange).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import numpy as np
 
 from powerbeam.launcher import Child, free_port, powerbeam_argv
 from protocol.codec import encode_command, encode_frame
+from protocol.latency import latency_summary
 from protocol.messages import Command, Frame
 
 CASE_KEYS = ("rtt_p50_us", "rtt_p90_us", "rtt_p99_us", "rtt_p999_us", "rtt_max_us", "rtt_mean_us", "jitter_us",
@@ -99,30 +103,54 @@ def _loop_case(tmp: Path, name: str, controller: str, duration_s: float, rig: st
             json.loads(plant_summary.read_text()) if plant_summary.exists() else {})
 
 
+def _pooled(parts: list[tuple[dict, list[float]]]) -> dict:
+    """One case's figures from its rounds: percentiles of the pooled samples, exchanges over summed wall."""
+    us = np.concatenate([np.asarray(s, dtype=np.float64) for _, s in parts])
+    out = latency_summary(us * 1e3)
+    exchanges = sum(int(p["exchanges"]) for p, _ in parts)
+    wall = sum(p["exchanges"] / p["exchanges_per_s"] for p, _ in parts if p["exchanges_per_s"])
+    out.update(exchanges=exchanges, exchanges_per_s=exchanges / wall if wall else 0.0,
+               overruns=None if parts[0][0]["overruns"] is None else sum(int(p["overruns"]) for p, _ in parts))
+    return out
+
+
 def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_rate_hz: float = 500.0,
                   rig: str = "bench", progress: Callable[[str], None] | None = None,
-                  keep_samples: bool = False) -> dict:
-    """Run the four cases for ``duration_s`` each and return figures and ratios (loop over raw)."""
+                  keep_samples: bool = False, rounds: int = 3) -> dict:
+    """Run the lockstep cases interleaved in ``rounds`` (``duration_s`` each in all) and the free-run case
+    for ``duration_s``; return figures and ratios (loop over raw)."""
     say = progress or (lambda _msg: None)
+    if rounds < 1:
+        raise ValueError(f"rounds must be >= 1, got {rounds}")
     sizes = payload_sizes()
     cases: dict[str, dict] = {}
     samples: dict[str, list[float]] = {}
+    part = duration_s / rounds
+    parts: dict[str, list[tuple[dict, list[float]]]] = {"raw": [], "loop_null": [], "loop_spgd": []}
+    extra: dict[str, list[dict]] = {"loop_null": [], "loop_spgd": []}
     with tempfile.TemporaryDirectory(prefix="powerbeam-bench-") as tmpdir:
         tmp = Path(tmpdir)
-        say(f"raw ping-pong ({sizes[0]} B -> {sizes[1]} B), {duration_s:g} s")
-        raw, samples["raw"] = _raw_case(tmp, duration_s, sizes, rig)
-        cases["raw"] = {k: raw[k] for k in CASE_KEYS}
-        for name, controller in (("loop_null", "none"), ("loop_spgd", "spgd")):
-            say(f"{name}: lockstep tracking loop, controller {controller}, {duration_s:g} s")
-            summary, samples[name], plant = _loop_case(tmp, name, controller, duration_s, rig, budget_us)
-            cases[name] = {k: summary[k] for k in CASE_KEYS}
-            cases[name]["compute_p50_us"] = summary["compute_p50_us"]
-            cases[name]["compute_p99_us"] = summary["compute_p99_us"]
-            # Where the time goes: the plant's own work per exchange (decode, measure, encode).
-            cases[name]["plant_compute_p50_us"] = plant.get("plant_compute_p50_us")
-            cases[name]["plant_compute_p99_us"] = plant.get("plant_compute_p99_us")
+        for r in range(rounds):
+            say(f"round {r + 1}/{rounds}: raw ping-pong ({sizes[0]} B -> {sizes[1]} B), {part:g} s")
+            parts["raw"].append(_raw_case(tmp / f"r{r}", part, sizes, rig))
+            for name, controller in (("loop_null", "none"), ("loop_spgd", "spgd")):
+                say(f"round {r + 1}/{rounds}: {name}: lockstep tracking loop, controller {controller}, {part:g} s")
+                summary, rtt, plant = _loop_case(tmp / f"r{r}", name, controller, part, rig, budget_us)
+                parts[name].append((summary, rtt))
+                extra[name].append({**summary, **{k: plant.get(k) for k in ("plant_compute_p50_us",
+                                                                          "plant_compute_p99_us")}})
+        for name, pieces in parts.items():
+            cases[name] = _pooled(pieces)
+            samples[name] = [x for _, s in pieces for x in s]
+        for name, rows in extra.items():
+            # Per-exchange work, the median over the rounds: controller (frame in -> command out) and the
+            # plant's own (command in -> frame encoded).
+            for key in ("compute_p50_us", "compute_p99_us", "plant_compute_p50_us", "plant_compute_p99_us"):
+                values = [row[key] for row in rows if row.get(key) is not None]
+                cases[name][key] = float(np.median(values)) if values else None
+        (tmp / "freerun").mkdir()
         say(f"freerun: plant at {freerun_rate_hz:g} Hz, SPGD, {duration_s:g} s")
-        summary, samples["freerun"], plant = _loop_case(tmp, "freerun", "spgd", duration_s, rig, budget_us,
+        summary, samples["freerun"], plant = _loop_case(tmp / "freerun", "freerun", "spgd", duration_s, rig, budget_us,
                                                         mode="freerun", frame_rate=freerun_rate_hz)
         freerun = {k: summary[k] for k in CASE_KEYS}
         freerun.update({k: plant.get(k) for k in ("command_age_p50_us", "command_age_p99_us",
@@ -137,6 +165,7 @@ def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_ra
 
     result = {
         "duration_s": duration_s,
+        "rounds": rounds,
         "budget_us": budget_us,
         "payload_bytes": {"command": sizes[0], "frame": sizes[1]},
         "cases": cases,

@@ -20,7 +20,9 @@ def bench_group() -> None:
 
 @bench_group.command("latency")
 @click.option("--duration", type=click.FloatRange(min=0.2), default=10.0, show_default=True,
-              help="seconds per case")
+              help="seconds per case (the lockstep cases split over --rounds)")
+@click.option("--rounds", type=click.IntRange(min=1), default=3, show_default=True,
+              help="interleave the lockstep cases in this many rounds (raw, null, SPGD, raw, ...), pooled")
 @click.option("--budget-us", type=click.FloatRange(min=0, min_open=True), default=500.0, show_default=True)
 @click.option("--freerun-rate", type=click.FloatRange(min=1), default=500.0, show_default=True,
               help="free-run frame rate, Hz")
@@ -28,12 +30,12 @@ def bench_group() -> None:
               help="write RTT histograms (log scale) to this PNG")
 @click.option("--json", "as_json", is_flag=True)
 @click.option("--quiet", is_flag=True, help="no progress messages")
-def latency_command(duration, budget_us, freerun_rate, plot_path, as_json, quiet):
+def latency_command(duration, rounds, budget_us, freerun_rate, plot_path, as_json, quiet):
     """Raw Zenoh ping-pong vs the plant<->controller loop (none, SPGD), plus free-run command age."""
     from powerbeam.bench import bench_latency, plot_latency
 
     result = bench_latency(duration, budget_us, freerun_rate, progress=_progress(quiet),
-                           keep_samples=plot_path is not None)
+                           keep_samples=plot_path is not None, rounds=rounds)
     if plot_path:
         plot_latency(result, plot_path)
         result.pop("samples_us")
@@ -43,13 +45,14 @@ def latency_command(duration, budget_us, freerun_rate, plot_path, as_json, quiet
 
 def format_latency(r: dict) -> str:
     head = f"{'case':10s} {'p50':>7s} {'p90':>7s} {'p99':>7s} {'p99.9':>7s} {'max':>8s} {'mean':>7s} {'jitter':>7s} " \
-           f"{'it/s':>7s} {'overruns':>8s}"
-    lines = [f"RTT in us, {r['duration_s']:g} s per case, payloads {r['payload_bytes']['command']} B / "
+           f"{'exch/s':>7s} {'overruns':>8s}"
+    lines = [f"RTT in us, {r['duration_s']:g} s per case in {r['rounds']} interleaved rounds, payloads "
+             f"{r['payload_bytes']['command']} B / "
              f"{r['payload_bytes']['frame']} B", head]
     for name, c in list(r["cases"].items()) + [("freerun", r["freerun"])]:
         lines.append(f"{name:10s} {c['rtt_p50_us']:7.0f} {c['rtt_p90_us']:7.0f} {c['rtt_p99_us']:7.0f} "
                      f"{c['rtt_p999_us']:7.0f} {c['rtt_max_us']:8.0f} {c['rtt_mean_us']:7.0f} {c['jitter_us']:7.0f} "
-                     f"{c['exchanges_per_s']:7.0f} {c['overruns']:8d}")
+                     f"{c['exchanges_per_s']:7.0f} {'n/a' if c['overruns'] is None else c['overruns']:>8}")
     for name in ("loop_null", "loop_spgd"):
         c = r["cases"][name]
         if c.get("plant_compute_p50_us") is not None:

@@ -2,9 +2,11 @@
 
 Two processes, the same session configuration and QoS as the services: the
 ping side publishes a command-sized payload on ``.../ping`` with the command QoS,
-the pong side answers each with a frame-sized payload on ``.../pong`` with the
-frame QoS. Both sides read the payload out of Zenoh (``to_bytes``), as any
-real receiver must, and do nothing else.
+the pong side answers each with a freshly written frame-sized payload on ``.../pong``
+with the frame QoS (a new buffer of the real size every exchange, as the plant's
+encoder makes one). Both sides read the payload out of Zenoh (``to_bytes``), as any
+real receiver must, and do nothing else. The RTT spans what the controller's does:
+from handing the ping to Zenoh to having the pong's sample, before its bytes are read.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ def run_pong(rig: str, transport: TransportConfig, reply_bytes: int) -> int:
         sub = session.declare_subscriber(ping_key, zenoh.handlers.FifoChannel(1024))
         node.wake_on_stop(ping_key)
         node.announce()
-        reply = bytes(reply_bytes)
+        template = np.arange(reply_bytes, dtype=np.uint8)
 
         def loop() -> None:
             nonlocal answered
@@ -44,7 +46,7 @@ def run_pong(rig: str, transport: TransportConfig, reply_bytes: int) -> int:
                 data = sub.recv().payload.to_bytes()
                 if data == node.wake_token:
                     continue
-                pub.put(reply)
+                pub.put(template.tobytes())  # a fresh buffer each time, like an encoded frame
                 answered += 1
 
         node.install_signal_handlers()
@@ -74,8 +76,9 @@ def run_ping(rig: str, transport: TransportConfig, ping_bytes: int, duration_s: 
         while end is None or time.perf_counter() < end:
             t0 = time.perf_counter_ns()
             pub.put(payload)
-            sub.recv().payload.to_bytes()
+            sample = sub.recv()
             t1 = time.perf_counter_ns()
+            sample.payload.to_bytes()
             i += 1
             if i == warmup:
                 end = time.perf_counter() + duration_s
@@ -88,7 +91,7 @@ def run_ping(rig: str, transport: TransportConfig, ping_bytes: int, duration_s: 
     samples = np.asarray(rtts, dtype=np.float64)
     summary = latency_summary(samples)
     summary.update(exchanges=int(samples.size), exchanges_per_s=samples.size / wall if wall > 0 else 0.0,
-                   overruns=0, ping_bytes=ping_bytes)
+                   overruns=None, ping_bytes=ping_bytes)
     if out:
         write_json(out, {"summary": summary, "rtt_us": (samples / 1e3).tolist()}, indent=None)
     return summary

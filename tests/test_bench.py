@@ -14,8 +14,7 @@ from tests.helpers import descendants
 pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
 
 POWERBEAM = [sys.executable, "-m", "powerbeam.cli"]
-FIGURES = ("rtt_p50_us", "rtt_p90_us", "rtt_p99_us", "rtt_p999_us", "rtt_max_us", "jitter_us", "exchanges_per_s",
-           "overruns")
+FIGURES = ("rtt_p50_us", "rtt_p90_us", "rtt_p99_us", "rtt_p999_us", "rtt_max_us", "jitter_us", "exchanges_per_s")
 
 
 def bench(*args: str) -> dict:
@@ -27,12 +26,15 @@ def bench(*args: str) -> dict:
 
 def test_bench_latency_reports_every_figure(tmp_path) -> None:
     plot = tmp_path / "rtt.png"
-    r = bench("latency", "--duration", "1", "--quiet", "--plot", str(plot))
-    assert set(r["cases"]) == {"raw", "loop_null", "loop_spgd"}
+    r = bench("latency", "--duration", "1", "--rounds", "2", "--quiet", "--plot", str(plot))
+    assert set(r["cases"]) == {"raw", "loop_null", "loop_spgd"} and r["rounds"] == 2
     for name, case in r["cases"].items():
         for key in FIGURES:
             assert isinstance(case[key], (int, float)), (name, key)
         assert case["exchanges"] > 50 and case["rtt_p50_us"] > 0
+    # The raw ping-pong has no compute budget: its overruns are not a number (n/a), the loops' are counted.
+    assert r["cases"]["raw"]["overruns"] is None
+    assert all(isinstance(r["cases"][c]["overruns"], int) for c in ("loop_null", "loop_spgd"))
     assert set(r["ratios"]) == {"p50", "p99", "rate"} and all(v > 0 for v in r["ratios"].values())
     f = r["freerun"]
     assert f["command_age_p50_us"] > 0 and 0 <= f["answered_in_budget_fraction"] <= 1
