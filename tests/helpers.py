@@ -73,6 +73,23 @@ class Tap:
         self.session.close()
 
 
+def wait_listening(child: Child, port: int, timeout_s: float = 30.0) -> None:
+    """Block until ``child`` accepts TCP connections on loopback ``port`` (a router before its clients: a
+    Zenoh client whose router is not listening yet fails at once, by Zenoh's design)."""
+    import socket
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        child.check_running()
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{child.name} is not listening on port {port} after {timeout_s:g} s") from None
+            time.sleep(0.05)
+
+
 def wait_exit(child: Child, timeout_s: float = 60.0) -> int:
     deadline = time.monotonic() + timeout_s
     while child.poll() is None:

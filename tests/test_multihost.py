@@ -24,7 +24,7 @@ from protocol import keys
 from protocol.codec import decode_frame, decode_status
 from protocol.messages import FrameFlag
 from protocol.session import TransportConfig, loopback
-from tests.helpers import descendants, service, wait_exit
+from tests.helpers import descendants, service, wait_exit, wait_listening
 
 pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
 
@@ -199,6 +199,7 @@ def test_loop_through_a_router(tmp_path, free_ports) -> None:
     router = Child("router", [sys.executable, "-m", "powerbeam.router_cli", "--listen", loopback(router_port)],
                    tmp_path / "router.log")
     router.start()
+    wait_listening(router, router_port)
     client = ("--zenoh-mode", "client", "--connect", loopback(router_port))
     plant = service("plant", tmp_path, "plant", "--rig", RIG, *client, "--listen", loopback(plant_port),
                     "--set", "grid=64")

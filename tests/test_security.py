@@ -30,7 +30,7 @@ from protocol.conformance import format_results, run_conformance
 from protocol.messages import Command
 from protocol.session import COMMAND_QOS, TransportConfig
 from protocol.status import rig_status
-from tests.helpers import descendants, service, wait_exit
+from tests.helpers import descendants, service, wait_exit, wait_listening
 
 # --- a throwaway PKI ---------------------------------------------------------------------
 
@@ -299,6 +299,7 @@ def test_a_router_with_the_same_block_enforces_the_roles(tmp_path, free_ports) -
     router = Child("router", [sys.executable, "-m", "powerbeam.router_cli", "--zenoh-config", configs["gateway"],
                               "--listen", router_ep], tmp_path / "router.log")
     router.start()
+    wait_listening(router, router_port)
     client = ("--zenoh-mode", "client", "--connect", router_ep)
     plant = service("plant", tmp_path, "plant", "--rig", RIG, "--zenoh-config", configs["plant"], *client,
                     "--listen", tls_endpoint(plant_port), "--set", "grid=64")
