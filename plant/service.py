@@ -106,7 +106,7 @@ class PlantService(Node):
 
     @state.setter
     def state(self, value: NodeState) -> None:
-        self._state = NodeState(value)
+        self._state = value
 
     # --- status ------------------------------------------------------------------------
 

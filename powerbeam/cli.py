@@ -24,7 +24,13 @@ from powerbeam.config import RunConfig, apply_overrides, load_run_config, route_
 from powerbeam.conformance_cli import conformance_command
 from powerbeam.experiments.cli import experiment_command
 from powerbeam.launcher import launch
-from powerbeam.options import config_option, make_transport, service_model, transport_options
+from powerbeam.options import (
+    config_option,
+    make_transport,
+    service_model,
+    train_exchanges_option,
+    transport_options,
+)
 from powerbeam.plant_cli import plant_command
 from powerbeam.recorder_cli import record_command, recover_command, replay_command, report_command
 from powerbeam.router_cli import router_command
@@ -72,8 +78,7 @@ for command in (record_command, replay_command, report_command, recover_command,
 @click.option("--warmup", type=click.IntRange(min=0), default=0, show_default=True,
               help="exchanges left out of the latency statistics")
 @click.option("--samples", "samples_path", type=click.Path(dir_okay=False), default=None, hidden=True)
-@click.option("--train-exchanges", "--train-iterations", "train_exchanges", type=click.IntRange(min=0), default=None,
-              help="learning controllers: train for this many exchanges, then inference only")
+@train_exchanges_option
 @click.option("--load", "load_path", type=click.Path(dir_okay=False, exists=True), default=None,
               help="start from a saved AI controller (its config and weights)")
 @click.option("--save", "save_path", type=click.Path(dir_okay=False), default=None,
@@ -199,8 +204,7 @@ RUN_FLAGS = {
 @click.option("--no-record", is_flag=True, help="do not start the recorder")
 @click.option("--compression", type=click.Choice(["none", "lz4", "zstd"]), default="none", show_default=True,
               help="recording compression (none keeps up with the fastest loop)")
-@click.option("--train-exchanges", "--train-iterations", "train_exchanges", type=click.IntRange(min=0), default=None,
-              help="AI controllers: train for this many exchanges, then inference only")
+@train_exchanges_option
 @click.option("--load", "load_path", type=click.Path(dir_okay=False, exists=True), default=None,
               help="AI controllers: start from a saved network")
 @click.option("--save", "save_path", type=click.Path(dir_okay=False), default=None,

@@ -18,7 +18,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
 from controller.registry import ControllerName
 from controller.service import ControllerServiceConfig
@@ -29,6 +29,7 @@ from protocol.errors import UserError
 from protocol.files import write_json, write_text
 from protocol.messages import TimingMode
 from protocol.session import TransportConfig
+from protocol.settings import validate_settings
 from recorder.service import RecorderServiceConfig
 from recorder.writer import Compression, WriterConfig
 
@@ -194,18 +195,9 @@ def _absolute(path: str | None) -> str | None:
     return str(Path(path).resolve()) if path else None
 
 
-def _first_error(exc: ValidationError, where: str) -> ConfigError:
-    first = exc.errors()[0]
-    loc = ".".join(str(p) for p in first["loc"])
-    return ConfigError(f"{where}: {loc + ': ' if loc else ''}{first['msg']}")
-
-
 def parse_run_config(values: dict, where: str = "run config") -> RunConfig:
     """A RunConfig from plain values; ConfigError naming the first bad field otherwise."""
-    try:
-        return RunConfig.model_validate(values)
-    except ValidationError as exc:
-        raise _first_error(exc, where) from None
+    return validate_settings(RunConfig, values, where, ConfigError)
 
 
 def read_config_file(path: str | Path) -> dict:
@@ -249,19 +241,9 @@ def _drop_none(value: Any) -> Any:
     return value
 
 
-def _has_none(value: Any) -> bool:
-    if value is None:
-        return True
-    if isinstance(value, dict):
-        return any(_has_none(v) for v in value.values())
-    if isinstance(value, list):
-        return any(_has_none(v) for v in value)
-    return False
-
-
 def toml_representable(config: RunConfig) -> bool:
     """TOML has no null: a config with a ``None`` inside a settings table must be written as JSON."""
-    return not any(_has_none(section.settings) for section in (config.plant, config.controller))
+    return all(_drop_none(section.settings) == section.settings for section in (config.plant, config.controller))
 
 
 def write_run_config(config: RunConfig, path: str | Path) -> Path:

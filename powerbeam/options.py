@@ -6,10 +6,11 @@ from pathlib import Path
 
 import click
 from click.core import ParameterSource
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel
 
 from powerbeam.config import ConfigError, read_config_file
 from protocol.session import TransportConfig
+from protocol.settings import validate_settings
 
 PRESENTATION = ("config_path", "parent_pid", "quiet", "as_json")
 """Options that may go with ``--config``: they choose how a service prints, not what it does."""
@@ -38,6 +39,14 @@ def make_transport(listen, connect, zenoh_config, zenoh_mode) -> TransportConfig
     return TransportConfig(mode=zenoh_mode, listen=tuple(listen), connect=tuple(connect), config_file=zenoh_config)
 
 
+def train_exchanges_option(fn):
+    """``--train-exchanges N`` (``--train-iterations``, its old name): learning controllers train for N exchanges,
+    then infer (``powerbeam controller`` and ``powerbeam run``)."""
+    return click.option("--train-exchanges", "--train-iterations", "train_exchanges", type=click.IntRange(min=0),
+                        default=None, help="learning controllers: train for this many exchanges, then inference "
+                        "only")(fn)
+
+
 def config_option(what: str):
     """``--config FILE``: the service's whole configuration as JSON (what ``powerbeam run`` writes)."""
     return click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False), default=None,
@@ -52,8 +61,4 @@ def service_model(ctx: click.Context, model: type[BaseModel], path: str) -> Base
     if given:
         names = ", ".join("/".join(p.opts) for p in given)
         raise click.UsageError(f"--config gives the whole configuration; it cannot be combined with {names}")
-    try:
-        return model.model_validate(read_config_file(path))
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        raise ConfigError(f"{Path(path)}: {'.'.join(str(p) for p in first['loc'])}: {first['msg']}") from None
+    return validate_settings(model, read_config_file(path), str(Path(path)), ConfigError)
