@@ -14,6 +14,7 @@ import threading
 import time
 from typing import Any
 
+import numpy as np
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -97,6 +98,9 @@ class ControllerService(Node):
         self._requests: queue.SimpleQueue = queue.SimpleQueue()
         self._last_activity = time.monotonic()
         self._plant_present = threading.Event()
+        self._phase = ""
+        self._rtt_seen = 0
+        self._rtt_gauges: dict[str, float] = {}
 
     def status_snapshot(self) -> tuple[dict[str, int], dict[str, float]]:
         if self.core is None:
@@ -119,12 +123,29 @@ class ControllerService(Node):
         gauges["exchange_rate_hz"] = self.exchange_rate.rate
         if stats.metric_count:
             gauges["metric"] = stats.last_metric
+        gauges.update(self._rtt_gauges)
         return counters, gauges
+
+    def status_phase(self) -> str:
+        return self.core.controller.phase if self.core is not None else ""
+
+    def _recent_rtt(self) -> dict[str, float]:
+        """``rtt_p50_us`` / ``rtt_p99_us`` of the round trips since the previous status message (none: no gauges)."""
+        stats = self.core.stats
+        count, ring = stats.rtt.count, stats.recent_rtt_ns
+        new = min(count - self._rtt_seen, ring.size)
+        self._rtt_seen = count
+        if new <= 0:
+            return {}
+        index = np.arange(count - new, count) % ring.size
+        p50, p99 = np.percentile(ring[index], (50, 99)) / 1e3
+        return {"rtt_p50_us": float(p50), "rtt_p99_us": float(p99)}
 
     def update_rates(self) -> None:
         if self.core is None:
             return
         self.exchange_rate.update(self.core.stats.exchanges)
+        self._rtt_gauges = self._recent_rtt()
 
     def query_info(self, timeout_s: float = 5.0) -> RigDescription:
         """Ask the plant's ``info`` queryable for the rig description."""
@@ -345,6 +366,10 @@ class ControllerService(Node):
             done = cfg.exchanges is not None and core.stats.exchanges + 1 >= cfg.exchanges
             command = core.on_frame(frame)
             payload = encode_command(command)
+            if core.controller.phase != self._phase:
+                # A phase switch goes out at once, so a recording marks it to the exchange.
+                self._phase = core.controller.phase
+                self.publish_status()
             # The RTT runs from handing the command to Zenoh to having the answering frame's bytes,
             # like the raw ping-pong's; compute is frame in -> command encoded.
             t_sent = time.perf_counter_ns()

@@ -314,6 +314,7 @@ def encode_status(status: Status) -> bytes:
         gauges={k: float(v) for k, v in status.gauges.items()},
         errors=list(status.errors),
         seq=status.seq,
+        phase=status.phase,
     ).SerializeToString()
 
 
@@ -331,6 +332,7 @@ def decode_status(data: bytes) -> Status:
         gauges=dict(msg.gauges),
         errors=tuple(msg.errors),
         seq=msg.seq,
+        phase=msg.phase,
         version=msg.version,
     )
 

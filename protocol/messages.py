@@ -186,6 +186,8 @@ class Status:
     gauges: dict[str, float] = field(default_factory=dict)
     errors: tuple[str, ...] = ()
     seq: int = 0
+    phase: str = ""
+    """A controller's current phase (``run``, ``train``, ``inference``, ``iterate``, ``hold``); empty for others."""
     version: int = PROTOCOL_VERSION
 
 

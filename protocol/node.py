@@ -84,6 +84,8 @@ class Node:
         self._status_pub = None
         self._status_thread: threading.Thread | None = None
         self._status_seq = 0
+        self._status_lock = threading.Lock()
+        """Status goes out from the status thread and, on events (a controller's phase switch), from the loop."""
         self._wake_keys: list[str] = []
         self.parent_pid: int | None = None
         """If set, the node stops when this process (its launcher) goes away."""
@@ -108,7 +110,8 @@ class Node:
     def current_status(self) -> Status:
         counters, gauges = self.status_snapshot()
         return Status(node=self.name, role=self.role, state=self.state, publish_time_ns=time.time_ns(),
-                      counters=counters, gauges=gauges, errors=tuple(self.errors)[-5:], seq=self._status_seq)
+                      counters=counters, gauges=gauges, errors=tuple(self.errors)[-5:], seq=self._status_seq,
+                      phase=self.status_phase())
 
     def _answer_status(self, query: zenoh.Query) -> None:
         try:
@@ -234,12 +237,17 @@ class Node:
         """Counters and gauges for the status message; services override this."""
         return {}, {}
 
+    def status_phase(self) -> str:
+        """The phase the status message names (controllers: their phase); services override this."""
+        return ""
+
     def publish_status(self) -> None:
         if self._status_pub is None:
             return
-        self._status_seq += 1
-        self.update_rates()
-        self._status_pub.put(encode_status(self.current_status()))
+        with self._status_lock:
+            self._status_seq += 1
+            self.update_rates()
+            self._status_pub.put(encode_status(self.current_status()))
 
     def update_rates(self) -> None:  # noqa: B027 - optional hook
         """Recompute rate gauges; called once per status period (not by status queries)."""

@@ -28,6 +28,8 @@ def pytest_configure(config: pytest.Config) -> None:
         config._powerbeam_cache = path  # type: ignore[attr-defined]
         os.environ["POWERBEAM_CACHE"] = path
         os.environ["POWERBEAM_TEST_CACHE"] = path
+    # A sweep must not go to a cluster the developer's shell points at (Ray's own variable).
+    os.environ.pop("RAY_ADDRESS", None)
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "scripts" / "api_docs.py"
 
@@ -40,3 +42,33 @@ def test_every_listed_callable_has_its_parameter_section() -> None:
             elif isinstance(obj, type) and hasattr(obj, "model_fields"):
                 assert "**Fields**" in section, f"{module_name}.{name}"
                 assert all(f"| `{f}` |" in section for f in obj.model_fields), f"{module_name}.{name}"
+
+
+def test_gpu_check_says_no_cuda_device_with_exit_code_2() -> None:
+    """scripts/gpu-check on a host without CUDA: one JSON object saying so, exit code 2, nothing run."""
+    import json
+
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this host has a CUDA device: scripts/gpu-check runs its checks instead")
+    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "gpu-check")], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 2, done.stderr
+    report = json.loads(done.stdout)
+    assert report["host"]["cuda_available"] is False and "no CUDA device" in report["result"]
+    assert "checks" not in report
+
+
+@pytest.mark.slow
+def test_gpu_check_short_fig8_runs_on_the_cpu(tmp_path) -> None:
+    """The short paper-preset figure 8 step of scripts/gpu-check, with the CPU standing in for the GPU."""
+    import importlib.machinery
+    import importlib.util
+
+    loader = importlib.machinery.SourceFileLoader("gpu_check", str(ROOT / "scripts" / "gpu-check"))
+    module = importlib.util.module_from_spec(importlib.util.spec_from_loader("gpu_check", loader))
+    loader.exec_module(module)
+    result = module.short_fig8(12, tmp_path, devices=("cpu", "cpu"))
+    assert result["ok"], result
+    assert result["exchanges"] == 12 and result["speedup_cuda_vs_cpu"] > 0

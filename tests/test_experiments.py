@@ -76,6 +76,12 @@ def test_tiny_experiment_writes_recordings_figures_and_summary(out: Path, name: 
     specs = runs(name, "tiny", 1)
     assert set(summary["runs"]) == {s.name for s in specs}
     assert summary["numbers"] and summary["paper"] == EXPERIMENTS[name].paper
+    if EXPERIMENTS[name].default_workers > 1:  # figure 11: 2 workers on the embedded Ray instance
+        cluster = summary["cluster"]
+        assert summary["engine"] == "ray" and cluster["embedded"]
+        assert [n["address"] for n in cluster["nodes"]] == ["127.0.0.1"] and cluster["resources"]["CPU"] == 2
+    else:
+        assert summary["engine"] == "local" and summary["cluster"]["nodes"] is None
     for figure in summary["figures"]:
         assert (directory / figure).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     for spec in specs:

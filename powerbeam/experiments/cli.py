@@ -35,11 +35,18 @@ def _fmt(value) -> str:
     return str(value)
 
 
+def _engine_text(cluster: dict) -> str:
+    if cluster["engine"] == "local":
+        return "this process"
+    return f"Ray ({cluster['address']}, {cluster['nodes_used']} of {len(cluster['nodes'])} node(s) ran runs)"
+
+
 def format_numbers(summary: dict) -> str:
     """A few lines: the experiment's numbers next to the paper's statements."""
     lines = [f"{summary['experiment']} ({summary['preset']}): {summary['title']}",
              f"  runs {len(summary['runs'])} ({summary['resumed_runs']} resumed), {summary['runs_wall_s']:.0f} s of "
-             f"runs, {summary['elapsed_s']:.0f} s elapsed; figures {', '.join(summary['figures'])}"]
+             f"runs, {summary['elapsed_s']:.0f} s elapsed on {_engine_text(summary['cluster'])}; figures "
+             f"{', '.join(summary['figures'])}"]
     numbers = summary["numbers"]
     if summary["experiment"] == "fig11":
         for p in numbers["points"]:
@@ -79,13 +86,20 @@ def format_numbers(summary: dict) -> str:
               help="results directory (<out>/<preset>/<experiment>/; <out>/<preset>-paper-literal/... for that "
               "conditioning)")
 @click.option("--workers", type=int, default=None,
-              help="runs in parallel (processes, 1 core each) [default: 2 for fig11, else 1]")
+              help="runs in parallel, 1 core each: 1 runs them in this process, N > 1 on an embedded local Ray "
+              "instance (loopback only); on a cluster the most runs in flight (default: all); with --estimate "
+              "the runs per node [default: 2 for fig11, else 1]")
+@click.option("--ray-address", default=None, metavar="HOST:PORT",
+              help="run on this existing Ray cluster (default: $RAY_ADDRESS when set); the results directory must "
+              "be shared storage the nodes write to")
 @click.option("--estimate", "only_estimate", is_flag=True,
               help="time a few exchanges of each kind of run and print the estimated run time instead of running")
+@click.option("--nodes", type=int, default=1, show_default=True,
+              help="with --estimate: the sweep's wall time on this many nodes like this one")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="progress bars on stderr")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
-def experiment_command(name, preset, device, seed, seeds, conditioning, train_factor, out, workers, only_estimate,
-                       progress, as_json):
+def experiment_command(name, preset, device, seed, seeds, conditioning, train_factor, out, workers, ray_address,
+                       only_estimate, nodes, progress, as_json):
     """Run the paper's experiment NAME (fig6, fig8, fig9, fig10, fig11 or all) and write recordings, figures and
     summary.json under --out. Finished runs are kept: rerunning resumes where an interrupted run stopped."""
     try:
@@ -102,18 +116,20 @@ def experiment_command(name, preset, device, seed, seeds, conditioning, train_fa
 
                 check_device(device)
                 result = estimate(one, preset, seed, device, say=say, seeds=seeds, conditioning=conditioning,
-                                  train_factor=train_factor)
+                                  train_factor=train_factor, nodes=nodes, per_node=workers)
                 write_estimate(experiment_directory(Path(out), one, preset, conditioning, train_factor), result)
                 click.echo(json.dumps(result, indent=2) if as_json else
                            f"{one} ({preset}): {result['runs']} runs, {result['exchanges']} exchanges, estimated "
                            f"{result['total_s']:.0f} s = {result['total_h']:.2f} h = {result['total_days']:.2f} days "
-                           f"one run after another on this machine")
+                           f"one run after another on this machine; {result['wall_s']:.0f} s = "
+                           f"{result['wall_h']:.2f} h = {result['wall_days']:.2f} days on {nodes} node(s) x "
+                           f"{result['runs_per_node']} runs at once")
                 continue
             from powerbeam.experiments.experiment import run_experiment
 
             summary = run_experiment(one, preset=preset, seed=seed, seeds=seeds, conditioning=conditioning,
                                      train_factor=train_factor, out=Path(out), device=device, workers=workers,
-                                     progress=progress, say=say)
+                                     ray_address=ray_address, progress=progress, say=say)
             click.echo(json.dumps(summary, indent=2) if as_json else format_numbers(summary))
     except _user_errors() as exc:
         raise click.ClickException(str(exc)) from None

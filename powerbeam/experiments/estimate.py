@@ -10,7 +10,9 @@ J_vac when not cached) is timed too and counted once per run.
 
 from __future__ import annotations
 
+import heapq
 import json
+import os
 import time
 from pathlib import Path
 
@@ -59,13 +61,35 @@ def _time_mode(spec: RunSpec, device: str, training: bool) -> tuple[float, float
     return setup, (marks[-1] - marks[WARMUP - 1]) / MEASURED
 
 
+def makespan(durations: list[float], slots: int) -> float:
+    """Wall time of independent runs of ``durations`` on ``slots`` equal workers, longest first to the least loaded
+    (the order a scheduler with all runs queued ends up close to; within 4/3 of the optimum)."""
+    loads = [0.0] * max(slots, 1)
+    for d in sorted(durations, reverse=True):
+        heapq.heapreplace(loads, loads[0] + d)
+    return max(loads)
+
+
+def default_slots(device: str) -> int:
+    """Runs at once per node: one per core (each run declares one CPU), one per node with ``cuda`` (one GPU)."""
+    return 1 if device == "cuda" else (os.cpu_count() or 1)
+
+
 def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=None, seeds: int = 1,
-             conditioning: str = "image", train_factor: float = 1.0) -> dict:
-    """Estimated wall time of experiment ``name`` on ``preset`` run one run after another on this machine.
+             conditioning: str = "image", train_factor: float = 1.0, nodes: int = 1,
+             per_node: int | None = None) -> dict:
+    """Estimated wall time of experiment ``name`` on ``preset``: one run after another on this machine, and on
+    ``nodes`` nodes like this one running ``per_node`` runs each (default :func:`default_slots`).
 
     The supervised bound's fit (controller.ai.supervised; about a minute per 10^4 frames on fast) is
-    not included: only its inference exchanges are.
+    not included: only its inference exchanges are. The runs fitted to a teacher start after every other
+    run (powerbeam.experiments.sweep), so the sweep's wall time is the two stages' makespans added.
     """
+    if nodes < 1 or (per_node is not None and per_node < 1):
+        from powerbeam.experiments.spec import ExperimentError
+
+        raise ExperimentError(f"--nodes and --workers must be >= 1, got {nodes} and {per_node}")
+    per_node = per_node or default_slots(device)
     say = say or (lambda _m: None)
     specs = runs(name, preset, seed, seeds, conditioning, train_factor)
     costs: dict[str, dict] = {}
@@ -85,12 +109,16 @@ def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=Non
         per_run[spec.name] = (c["setup_s"] + iterating * c["iterate_s_per_exchange"]
                               + (spec.exchanges - iterating) * c["apply_s_per_exchange"])
     total = sum(per_run.values())
+    slots = nodes * per_node
+    wall = sum(makespan([per_run[s.name] for s in specs if (s.teacher is None) == first], slots)
+               for first in (True, False) if any((s.teacher is None) == first for s in specs))
     return {
         "experiment": name, "preset": preset, "device": device, "conditioning": conditioning,
         "seeds": sorted({s.seed for s in specs}), "bound_fits_excluded": sum(s.teacher is not None for s in specs),
         "runs": len(specs), "exchanges": sum(s.exchanges for s in specs),
         "costs": list(costs.values()), "per_run_s": per_run,
         "total_s": total, "total_h": total / 3600, "total_days": total / 86400,
+        "nodes": nodes, "runs_per_node": per_node, "wall_s": wall, "wall_h": wall / 3600, "wall_days": wall / 86400,
         "machine": machine(),
     }
 

@@ -19,18 +19,20 @@ from powerbeam.experiments.definitions import experiment, runs
 from powerbeam.experiments.figures import FIGURES
 from powerbeam.experiments.runner import machine
 from powerbeam.experiments.spec import ExperimentError
-from powerbeam.experiments.sweep import run_all
+from powerbeam.experiments.sweep import choose_engine, run_all
 from protocol.files import write_json
 
 SUMMARY = "summary.json"
 
 
-def check_device(device: str) -> None:
-    """ExperimentError unless ``device`` is ``cpu`` or an available ``cuda``."""
+def check_device(device: str, local: bool = True) -> None:
+    """ExperimentError unless ``device`` is ``cpu`` or ``cuda`` available here (``local``) or anywhere (a cluster)."""
     if device == "cpu":
         return
     if device != "cuda":
         raise ExperimentError(f"unknown device {device!r}; choose cpu or cuda")
+    if not local:
+        return
     import torch
 
     if not torch.cuda.is_available():
@@ -58,24 +60,33 @@ def run_experiment(
     out: Path = Path("experiment_results"),
     device: str = "cpu",
     workers: int | None = None,
+    ray_address: str | None = None,
     progress: bool = True,
     say: Callable[[str], None] | None = None,
 ) -> dict:
-    """Run (or resume) experiment ``name`` and write its figures and summary; returns the summary."""
+    """Run (or resume) experiment ``name`` and write its figures and summary; returns the summary.
+
+    ``workers`` (None: the experiment's default) and ``ray_address`` (None: ``RAY_ADDRESS``) choose where the
+    runs execute (powerbeam.experiments.sweep.choose_engine). Failed runs raise ExperimentError after the
+    others finished, naming each; the figures and summary are then not written.
+    """
     say = say or (lambda _m: None)
-    check_device(device)
     definition = experiment(name)
+    engine = choose_engine(workers, definition.default_workers, ray_address, device)
+    # On a cluster the GPUs are the nodes' (each run asks Ray for one), not necessarily this machine's.
+    check_device(device, local=engine.address is None)
     specs = runs(name, preset, seed, seeds, conditioning, train_factor)
     directory = experiment_directory(out, name, preset, conditioning, train_factor)
     directory.mkdir(parents=True, exist_ok=True)
-    workers = definition.default_workers if workers is None else workers
-    if workers < 1:
-        raise ExperimentError(f"workers must be >= 1, got {workers}")
+    where = ("in process" if engine.kind == "local" else f"Ray cluster {engine.address}" if engine.address
+             else f"local Ray, {engine.workers} workers")
     say(f"{name} ({preset}): {len(specs)} runs, {sum(s.exchanges for s in specs)} exchanges, "
-        f"{workers} worker(s), into {directory}")
+        f"{where}, into {directory}")
     t0 = time.perf_counter()
-    results = run_all(specs, directory / "runs", workers=workers, device=device, progress=progress)
+    sweep = run_all(specs, directory / "runs", engine=engine, progress=progress, say=say)
     elapsed = time.perf_counter() - t0
+    sweep.raise_failures()
+    results = sweep.results
     numbers = ANALYSES[name](results)
     writer = FIGURES[name]
     figures = writer(results, directory, numbers) if name == "fig11" else writer(results, directory)
@@ -88,7 +99,9 @@ def run_experiment(
         "conditioning": conditioning,
         "train_factor": train_factor,
         "device": device,
-        "workers": workers,
+        "workers": engine.workers,
+        "engine": sweep.engine["engine"],
+        "cluster": sweep.engine,
         "paper": definition.paper,
         "numbers": numbers,
         "figures": figures,

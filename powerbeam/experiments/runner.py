@@ -22,6 +22,7 @@ import json
 import os
 import platform
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -210,11 +211,13 @@ def run_spec(
     device: str = "cpu",
     threads: int | None = None,
     progress: bool = True,
-    position: int = 0,
+    on_progress: Callable[[str, int, int, str], None] | None = None,
 ) -> RunResult:
     """Run ``spec`` (or load it, if finished before) into ``runs_dir / spec.name``.
 
     ``threads``: torch threads (default 1) and, when given, the beam's FFT threads (default: its config's 2).
+    Progress goes to ``on_progress(name, exchanges done, exchanges, text)`` every PROGRESS_EVERY exchanges when
+    given (a sweep's bar), else to this run's own bar on stderr when ``progress``.
     """
     from tqdm import tqdm
 
@@ -249,8 +252,8 @@ def run_spec(
     recording = RunRecording(directory / RECORDING, description, run_config)
     builder = TraceBuilder(description, spec.steps)
     step_s = description.time_step_s
-    bar = tqdm(total=spec.exchanges, unit="exch", desc=f"{spec.experiment}/{spec.name}", position=position,
-               leave=True, dynamic_ncols=True, mininterval=1.0, disable=not progress)
+    bar = tqdm(total=spec.exchanges, unit="exch", desc=f"{spec.experiment}/{spec.name}", leave=True,
+               dynamic_ncols=True, mininterval=1.0, disable=not progress or on_progress is not None)
     state = {"phase": controller.phase, "recorded": None, "since": 0, "first": True}
 
     def on_frame(frame, command) -> None:
@@ -276,8 +279,11 @@ def run_spec(
             bar.update(state["since"])
             state["since"] = 0
             recent = builder.metric[max(builder.count - PROGRESS_EVERY, 0):builder.count]
-            bar.set_postfix_str(f"{_time_text(frame.sim_time_s, step_s)} J={float(np.mean(recent)):.3f} "
-                                f"{state['phase']}", refresh=False)
+            text = f"{_time_text(frame.sim_time_s, step_s)} J={float(np.mean(recent)):.3f} {state['phase']}"
+            if on_progress is not None:
+                on_progress(spec.name, frame.seq, spec.exchanges, text)
+            else:
+                bar.set_postfix_str(text, refresh=False)
 
     started = datetime.now(UTC).isoformat(timespec="seconds")
     t0 = time.perf_counter()

@@ -1,43 +1,153 @@
-"""Independent runs in parallel across the local cores (the figure 11 sweep; any experiment's runs).
+"""An experiment's independent runs, one after another in this process or as Ray tasks (local or a cluster).
 
-Runs share nothing (each builds its own rig and controller from its spec), so a
-``ProcessPoolExecutor`` runs them side by side; each worker pins torch and FFTW to
-``threads`` (1 by default) so N workers use N cores instead of fighting over them.
-Finished runs (a summary with the same spec) are skipped before any worker starts.
-With one worker the runs go one after another in this process, with the caller's threads.
+Runs share nothing (each builds its own rig and controller from its spec), so they are
+scheduled as independent tasks. The engine is chosen by :func:`choose_engine`:
+
+- ``local``: ``--workers 1`` and no cluster address: the runs go one after another in this
+  process, with the caller's threads, and Ray is not imported;
+- ``ray``: ``--workers N > 1`` starts an embedded Ray instance on this machine (N CPUs,
+  loopback only, no dashboard: powerbeam.experiments.ray_engine); an address (``--ray-address``
+  or Ray's own ``RAY_ADDRESS``) connects to an existing cluster instead.
+
+Either way finished runs (a summary with the same spec, powerbeam.experiments.runner.finished)
+are skipped before anything starts, so an interrupted or partly failed sweep resumes with the
+same command; runs fitted to a teacher's recording (the supervised bound) go after every other
+run. A run that fails for its own reasons is reported by name with its last line and does not
+stop the others; a run whose Ray node dies is retried on another node. Progress is one bar
+over the sweep on stderr (runs done of total, with the ETA) and the runs in progress.
 """
 
 from __future__ import annotations
 
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor, as_completed
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from powerbeam.experiments.runner import RunResult, finished, run_spec
-from powerbeam.experiments.spec import RunSpec
+from powerbeam.experiments.spec import ExperimentError, RunSpec
 
-_slot: int = 0
-
-
-def _init_worker(slots) -> None:
-    global _slot
-    _slot = slots.get()
+RAY_ADDRESS_ENV = "RAY_ADDRESS"
+"""Ray's own convention for the address of an existing cluster (``ray start --head`` prints it)."""
 
 
-def _run_in_worker(spec: RunSpec, runs_dir: Path, device: str, threads: int, progress: bool) -> RunResult:
-    return run_spec(spec, runs_dir, device=device, threads=threads, progress=progress, position=_slot)
+@dataclass(frozen=True)
+class Engine:
+    """Where an experiment's runs execute: ``local`` (in process) or ``ray`` (embedded or a cluster)."""
+
+    kind: str
+    """``local`` or ``ray``."""
+    workers: int
+    """local: 1; embedded Ray: its CPUs; cluster: the most runs in flight (0: as many as the cluster takes)."""
+    address: str | None = None
+    """The cluster's address (None: in process, or an embedded instance started for this sweep)."""
+    device: str = "cpu"
+    threads: int = 1
+    """CPUs (torch and FFTW threads) per run, the ``num_cpus`` each Ray task declares."""
+
+
+def choose_engine(workers: int | None, default_workers: int, address: str | None = None, device: str = "cpu",
+                  threads: int = 1) -> Engine:
+    """The engine for ``--workers`` (None: the experiment's default) and ``--ray-address`` (None: ``RAY_ADDRESS``).
+
+    An address always means Ray on that cluster (``--workers`` then caps the runs in flight); otherwise one
+    worker runs in process and more start an embedded Ray instance with that many CPUs.
+    """
+    if workers is not None and workers < 1:
+        raise ExperimentError(f"workers must be >= 1, got {workers}")
+    address = address or os.environ.get(RAY_ADDRESS_ENV) or None
+    if address is not None:
+        return Engine("ray", workers or 0, address, device, threads)
+    count = default_workers if workers is None else workers
+    return Engine("local" if count <= 1 else "ray", count, None, device, threads)
+
+
+@dataclass
+class Failure:
+    """A run that did not finish: its name and the last line of its error."""
+
+    name: str
+    message: str
+
+
+@dataclass
+class SweepResult:
+    """Every run's result (finished or resumed) by name, the failures, and where the runs executed."""
+
+    results: dict[str, RunResult]
+    failures: list[Failure] = field(default_factory=list)
+    engine: dict = field(default_factory=dict)
+    """``{"engine": "local" | "ray", "address", "nodes": [...], "resources": {...}}`` (the summary's record)."""
+
+    def raise_failures(self) -> None:
+        """ExperimentError naming every failed run (their finished siblings are kept for a resume)."""
+        if self.failures:
+            lines = "; ".join(f"{f.name}: {f.message}" for f in self.failures)
+            raise ExperimentError(f"{len(self.failures)} run(s) failed ({lines}); the finished runs are kept, "
+                                  "the same command reruns the others")
+
+
+class SweepBar:
+    """One progress bar over the sweep (runs done of total, fractional while runs progress) and the runs in
+    progress as its postfix; ``report(name, done, total, text)`` is each run's ``on_progress``, called every few hundred
+    exchanges (in process directly, from Ray tasks through an actor)."""
+
+    def __init__(self, total: int, enabled: bool, done: int = 0, label: str = "sweep") -> None:
+        from tqdm import tqdm
+
+        self.finished = done
+        self.running: dict[str, tuple[int, int, str]] = {}
+        self.bar = tqdm(total=total, initial=done, unit="run", desc=label, dynamic_ncols=True, mininterval=1.0,
+                        disable=not enabled, bar_format="{l_bar}{bar}| {n:.1f}/{total} runs [{elapsed}<{remaining}]"
+                        "{postfix}")
+
+    def report(self, name: str, done: int, total: int, text: str = "") -> None:
+        self.running[name] = (done, total, text)
+        self._refresh()
+
+    def update(self, running: dict[str, tuple[int, int, str]]) -> None:
+        self.running = dict(running)
+        self._refresh()
+
+    def run_finished(self, name: str) -> None:
+        self.running.pop(name, None)
+        self.finished += 1
+        self._refresh()
+
+    def _refresh(self) -> None:
+        partial = sum(d / t for d, t, _ in self.running.values() if t)
+        self.bar.n = self.finished + partial
+        now = ", ".join(f"{n} {100 * d / max(t, 1):.0f}%{' ' + x if x else ''}"
+                        for n, (d, t, x) in sorted(self.running.items()))
+        self.bar.set_postfix_str(now, refresh=False)
+        self.bar.refresh()
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def last_line(exc: BaseException) -> str:
+    """The last line of an error as a user reads it: ``Type: message``."""
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[-1] if text else ''}".rstrip(": ")
+
+
+def stages(pending: list[RunSpec]) -> list[list[RunSpec]]:
+    """Runs without a teacher first, then the runs fitted to a teacher's recording."""
+    return [s for s in ([p for p in pending if p.teacher is None], [p for p in pending if p.teacher is not None]) if s]
 
 
 def run_all(
     specs: list[RunSpec],
     runs_dir: Path,
     *,
-    workers: int = 1,
-    device: str = "cpu",
-    threads: int | None = None,
+    engine: Engine | None = None,
     progress: bool = True,
-) -> dict[str, RunResult]:
-    """Run (or load) every spec; results by run name, in the order of ``specs``."""
+    say: Callable[[str], None] | None = None,
+) -> SweepResult:
+    """Run (or load) every spec on ``engine`` (default: in process); results by run name, in the order of ``specs``."""
+    engine = engine or Engine("local", 1)
     runs_dir = Path(runs_dir)
     results: dict[str, RunResult] = {}
     pending: list[RunSpec] = []
@@ -47,27 +157,47 @@ def run_all(
             results[spec.name] = RunResult(spec, done, runs_dir / spec.name, skipped=True)
         else:
             pending.append(spec)
-    # Runs fitted to a teacher's recording (the supervised bound) go after every other run.
-    for stage in ([s for s in pending if s.teacher is None], [s for s in pending if s.teacher is not None]):
-        _run_stage(stage, runs_dir, results, workers, device, threads, progress)
-    return {spec.name: results[spec.name] for spec in specs}
+    bar = SweepBar(len(specs), progress and bool(pending), done=len(results))
+    failures: list[Failure] = []
+    try:
+        if engine.kind == "local":
+            info = {"engine": "local", "address": None, "nodes": None, "resources": {"CPU": engine.threads}}
+            for stage in stages(pending):
+                _run_local(stage, runs_dir, engine, results, failures, bar)
+        elif engine.address is None:
+            from powerbeam.experiments.ray_engine import run_embedded
+
+            info = run_embedded(stages(pending), runs_dir, engine, results, failures, bar, say)
+        else:
+            from powerbeam.experiments.ray_engine import run_ray
+
+            info = run_ray(stages(pending), runs_dir, engine, results, failures, bar)
+    finally:
+        bar.close()
+    ordered = {spec.name: results[spec.name] for spec in specs if spec.name in results}
+    return SweepResult(ordered, failures, info)
 
 
-def _run_stage(pending: list[RunSpec], runs_dir: Path, results: dict, workers: int, device: str,
-               threads: int | None, progress: bool) -> None:
-    if workers <= 1 or len(pending) <= 1:
-        for spec in pending:
-            results[spec.name] = run_spec(spec, runs_dir, device=device, threads=threads, progress=progress)
-        return
-    # spawn: a clean interpreter per worker (torch and FFTW threads do not survive fork well).
-    context = multiprocessing.get_context("spawn")
-    count = min(workers, len(pending))
-    with context.Manager() as manager:
-        slots = manager.Queue()
-        for i in range(count):
-            slots.put(i)  # each worker's progress bar gets its own terminal line
-        with ProcessPoolExecutor(count, mp_context=context, initializer=_init_worker, initargs=(slots,)) as pool:
-            futures = [pool.submit(_run_in_worker, s, runs_dir, device, threads or 1, progress) for s in pending]
-            for future in as_completed(futures):
-                result = future.result()
-                results[result.spec.name] = result
+def runnable(stage: list[RunSpec], results: dict, failures: list[Failure]) -> list[RunSpec]:
+    """The stage's runs whose teacher (if any) finished; the others fail with that reason."""
+    out = []
+    for spec in stage:
+        if spec.teacher is not None and spec.teacher not in results:
+            failures.append(Failure(spec.name, f"its teacher run {spec.teacher} did not finish"))
+        else:
+            out.append(spec)
+    return out
+
+
+def _run_local(stage: list[RunSpec], runs_dir: Path, engine: Engine, results: dict, failures: list[Failure],
+               bar: SweepBar) -> None:
+    for spec in runnable(stage, results, failures):
+        t0 = time.perf_counter()
+        try:
+            results[spec.name] = run_spec(spec, runs_dir, device=engine.device, threads=None,
+                                          on_progress=bar.report)
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except Exception as exc:  # noqa: BLE001 - one run's own failure must not stop the sweep
+            failures.append(Failure(spec.name, f"{last_line(exc)} (after {time.perf_counter() - t0:.0f} s)"))
+        bar.run_finished(spec.name)

@@ -1,0 +1,119 @@
+"""Where an experiment's runs execute (powerbeam.experiments.sweep, ray_engine, estimate).
+
+The engine choice, the wall-time estimate for N nodes against a hand-scheduled case, a run that
+fails for its own reasons (reported by name, the others finish, the same command resumes), and a
+tiny figure 11 sweep on a two-node Ray cluster inside the test's own loopback-only network
+namespace with one node killed mid-sweep (tests/ray_two_nodes.py).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from powerbeam.experiments.definitions import runs
+from powerbeam.experiments.estimate import makespan
+from powerbeam.experiments.spec import ExperimentError
+from powerbeam.experiments.sweep import RAY_ADDRESS_ENV, Engine, choose_engine, run_all
+
+HERE = Path(__file__).parent
+
+
+def test_engine_choice(monkeypatch) -> None:
+    monkeypatch.delenv(RAY_ADDRESS_ENV, raising=False)
+    assert choose_engine(None, 1) == Engine("local", 1)
+    assert choose_engine(1, 2) == Engine("local", 1)
+    assert choose_engine(None, 2) == Engine("ray", 2)
+    assert choose_engine(3, 1, device="cuda").kind == "ray"
+    assert choose_engine(None, 1, address="10.0.0.5:6379") == Engine("ray", 0, "10.0.0.5:6379")
+    monkeypatch.setenv(RAY_ADDRESS_ENV, "head:6379")
+    assert choose_engine(None, 1) == Engine("ray", 0, "head:6379")  # Ray's own convention
+    assert choose_engine(4, 1).workers == 4  # on a cluster: the most runs in flight
+    with pytest.raises(ExperimentError, match="workers must be >= 1"):
+        choose_engine(0, 1)
+
+
+def test_makespan_is_the_longest_first_schedule() -> None:
+    # By hand, longest first to the least loaded: three slots 7 | 5+2 | 4+3 -> 7; two slots 7 | 5, then 4 -> the 5
+    # (9), 3 -> the 7 (10), 2 -> the 9 (11) -> 11; one slot: the sum.
+    durations = [7.0, 5.0, 4.0, 3.0, 2.0]
+    assert makespan(durations, 3) == 7.0
+    assert makespan(durations, 2) == 11.0
+    assert makespan(durations, 1) == sum(durations)
+    assert makespan(durations, 10) == 7.0
+
+
+@pytest.mark.long
+def test_a_failing_run_is_named_and_the_others_finish(tmp_path: Path) -> None:
+    good, other = runs("fig6", "tiny", 1)[:2]
+    bad = replace(good, name=good.name + "-broken", settings={**good.settings, "no_such_setting": 1})
+    swept = run_all([good, bad, other], tmp_path, progress=False)
+    assert sorted(swept.results) == sorted([good.name, other.name])
+    assert [f.name for f in swept.failures] == [bad.name]
+    assert "no_such_setting" in swept.failures[0].message and "\n" not in swept.failures[0].message
+    with pytest.raises(ExperimentError, match=rf"1 run\(s\) failed \({bad.name}: .*no_such_setting"):
+        swept.raise_failures()
+    assert swept.engine["engine"] == "local"
+    again = run_all([good, other], tmp_path, progress=False)  # the same command resumes: nothing rerun
+    assert all(r.skipped for r in again.results.values())
+
+
+@pytest.mark.long
+def test_estimate_for_nodes(tmp_path: Path) -> None:
+    """``--estimate --nodes N``: the one-after-another total and the scheduled wall time, from the same per-run
+    costs."""
+    from click.testing import CliRunner
+
+    from powerbeam.experiments.cli import experiment_command
+
+    result = CliRunner().invoke(experiment_command, ["fig6", "--preset", "tiny", "--estimate", "--nodes", "3",
+                                                     "--workers", "2", "--out", str(tmp_path), "--json",
+                                                     "--no-progress"], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    estimate = json.loads(result.output)
+    per_run = estimate["per_run_s"]
+    assert estimate["nodes"] == 3 and estimate["runs_per_node"] == 2
+    assert estimate["total_s"] == pytest.approx(sum(per_run.values()))
+    specs = runs("fig6", "tiny", 1)
+    first = makespan([per_run[s.name] for s in specs if s.teacher is None], 6)
+    second = makespan([per_run[s.name] for s in specs if s.teacher is not None], 6)
+    assert estimate["wall_s"] == pytest.approx(first + second)
+    assert max(per_run.values()) <= estimate["wall_s"] < estimate["total_s"]
+    bad = CliRunner().invoke(experiment_command, ["fig11", "--preset", "tiny", "--estimate", "--nodes", "0",
+                                                  "--out", str(tmp_path)])
+    assert bad.exit_code == 1 and "--nodes and --workers must be >= 1" in bad.output
+
+
+def _namespaces() -> bool:
+    if shutil.which("unshare") is None:
+        return False
+    return subprocess.run(["unshare", "--net", "true"], capture_output=True).returncode == 0
+
+
+@pytest.mark.hil
+@pytest.mark.skipif(not _namespaces(), reason="needs network namespaces (unshare --net)")
+def test_a_two_node_ray_cluster_finishes_the_sweep_when_a_node_dies(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    done = subprocess.run(["unshare", "--net", sys.executable, str(HERE / "ray_two_nodes.py"), str(tmp_path)],
+                          capture_output=True, text=True, timeout=280)
+    assert done.returncode == 0, done.stderr[-3000:]
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    assert report["exit_code"] == 0, report["log"]
+    assert report["killed_after_runs"] is not None, "the sweep ended before the worker node could be killed"
+    cluster = report["cluster"]
+    assert cluster["engine"] == "ray" and cluster["address"] == "127.0.0.1:6390"
+    assert len(cluster["nodes"]) == 2 and {n["address"] for n in cluster["nodes"]} == {"127.0.0.1"}
+    assert sorted(n["alive"] for n in cluster["nodes"]) == [False, True]  # the killed one is known dead
+    assert sum(n["runs"] for n in cluster["nodes"]) == len(runs("fig11", "tiny", 1))
+    assert all(not r["skipped"] and r["exchanges"] > 0 for r in report["runs"].values())
+    assert set(report["runs"]) == {s.name for s in runs("fig11", "tiny", 1)}
+    failing = report["failing"]
+    assert failing["finished"] == [failing["good"]]
+    assert [name for name, _ in failing["failures"]] == [failing["bad"]]
+    assert "no_such_setting" in failing["failures"][0][1]
