@@ -29,8 +29,8 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from plant.fft import get_backend
-from plant.fiber_array import FiberArray
+from plant.fft import TorchBackend, get_backend
+from plant.fiber_array import FiberArray, TorchTransmitter
 from plant.propagation import Absorber, SamplingError, SplitStepPropagator
 from plant.pva import PhotovoltaicArray, cached_vacuum_optimum, optimize_vacuum_metric
 from plant.rig import EmulatedRig
@@ -304,6 +304,8 @@ class BeamRig(EmulatedRig):
             target_radius=pva_corner,
         )
         self.propagator.workspace()
+        self._transmitter = (TorchTransmitter(self.fiber, self.backend.device)
+                             if isinstance(self.backend, TorchBackend) else None)
         self._screens = self._make_screens() if c.turbulence else None
         if normalize:
             self._compute_j_vac()
@@ -449,12 +451,8 @@ class BeamRig(EmulatedRig):
             else:
                 self.fiber.transmitter_field_batch(controls, out=ws.space)
         else:
-            u0 = (
-                self.fiber.transmitter_field(controls)
-                if batch is None
-                else self.fiber.transmitter_field_batch(controls)
-            )
-            be.copy_into(ws.space, u0)
+            # On a torch device the field is made there: only the K controls cross to it.
+            self._transmitter.field_into(controls, ws.space)
         ul = prop.propagate(ws.space, screens, shifts)
         intensity = be.to_numpy(be.abs2(self.pva.crop(ul)))
         metric = self.pva.metric_integral(intensity) / self.j_vac

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -210,3 +211,60 @@ class FiberArray:
         if self.controls == "piston":
             return p
         return np.concatenate([p, -k * x / distance, -k * y / distance])
+
+
+class TorchTransmitter:
+    """Eq. (1) evaluated where the propagation runs (a torch device: ``cuda``, or ``cpu`` for the torch backend).
+
+    The beamlets' bounding boxes are padded to one size and stacked once: amplitudes A0 H exp(-rho^2/a0^2)
+    (S, h, w), offsets x - x_n (S, w) and y - y_n (S, h), and each box pixel's index in the flat n x n
+    grid. Per exchange only the K controls go to the device; each beamlet is the same separable outer
+    product as :meth:`FiberArray.transmitter_field`, summed into the field with one ``index_add_``
+    (neighbouring boxes overlap only where at most two beamlets are nonzero, so the sum does not depend
+    on the order the device adds in). Computed in float64 and stored as complex64, like the numpy path.
+    """
+
+    def __init__(self, fiber: FiberArray, device: Any) -> None:
+        import torch
+
+        self._torch = torch
+        self.fiber = fiber
+        self.device = torch.device(device)
+        boxes = fiber._boxes
+        s, n = len(boxes), fiber.n
+        h = max(b.amplitude.shape[0] for b in boxes)
+        w = max(b.amplitude.shape[1] for b in boxes)
+        amp, x, y = np.zeros((s, h, w)), np.zeros((s, w)), np.zeros((s, h))
+        index = np.zeros((s, h, w), dtype=np.int64)
+        for k, b in enumerate(boxes):
+            bh, bw = b.amplitude.shape
+            amp[k, :bh, :bw] = b.amplitude
+            x[k, :bw], y[k, :bh] = b.x, b.y
+            # Padding pixels carry amplitude 0; any index inside the grid does for them.
+            rows = np.minimum(np.arange(h) + b.ys.start, n - 1)
+            cols = np.minimum(np.arange(w) + b.xs.start, n - 1)
+            index[k] = rows[:, None] * n + cols[None, :]
+        as_device = lambda a, dtype: torch.as_tensor(a, dtype=dtype, device=self.device)  # noqa: E731
+        self._amp = as_device(amp, torch.float64)
+        self._x = as_device(x, torch.float64)
+        self._y = as_device(y, torch.float64)
+        self._index = as_device(index.reshape(-1), torch.int64)
+        self._zeros = torch.zeros(s, dtype=torch.float64, device=self.device)
+
+    def field_into(self, controls: np.ndarray, out: Any) -> Any:
+        """U0 of one control vector (K,) into ``out`` (n, n), or of a batch (B, K) into ``out`` (B, n, n)."""
+        torch = self._torch
+        u = torch.as_tensor(np.atleast_2d(np.asarray(controls, dtype=np.float64)), device=self.device)
+        s = self._amp.shape[0]
+        if u.shape[1] != self.fiber.num_controls:
+            raise ValueError(f"control vector must have {self.fiber.num_controls} values, got {u.shape[1]}")
+        p = u[:, :s]
+        tx = u[:, s:2 * s] if u.shape[1] > s else self._zeros.expand_as(p)
+        ty = u[:, 2 * s:] if u.shape[1] > s else self._zeros.expand_as(p)
+        row = torch.exp(1j * (ty[:, :, None] * self._y + p[:, :, None]))  # (B, S, h)
+        col = torch.exp(1j * (tx[:, :, None] * self._x))  # (B, S, w)
+        beamlets = (self._amp * row[:, :, :, None] * col[:, :, None, :]).to(torch.complex64)
+        flat = out.view(u.shape[0], -1)
+        flat.zero_()
+        flat.index_add_(1, self._index, beamlets.reshape(u.shape[0], -1))
+        return out

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from plant.fiber_array import FiberArray, hex_centres
+from plant.fiber_array import FiberArray, TorchTransmitter, hex_centres
 from plant.propagation import SamplingError, SplitStepPropagator
 
 N, DELTA = 256, 0.8 / 256
@@ -120,3 +120,37 @@ def test_focus_control_is_a_lens():
 def test_undersampled_subaperture_is_a_sampling_error():
     with pytest.raises(SamplingError, match="pixels"):
         FiberArray(64, 0.8 / 64)
+
+
+def _random_controls(fa: FiberArray, batch: int, seed: int = 3) -> np.ndarray:
+    k, s = fa.num_controls, fa.num_subapertures
+    scale = np.r_[np.full(s, 2.0), np.full(k - s, 150.0)]  # pistons in rad, tilts in rad/m (a few pixels)
+    return np.random.default_rng(seed).normal(size=(batch, k)) * scale
+
+
+@pytest.mark.parametrize("controls", ["piston_tilt", "piston"])
+def test_the_device_transmitter_is_the_numpy_field(controls: str) -> None:
+    """The torch-device eq. (1) (what the CUDA backend uses, here on the CPU) gives the numpy field bit for bit,
+    one control vector and a batch; a wrong control length is refused."""
+    torch = pytest.importorskip("torch")
+    fa = FiberArray(256, 0.4 / 256, controls=controls)
+    u = _random_controls(fa, 3)
+    device = TorchTransmitter(fa, "cpu")
+    batch = torch.zeros((3, 256, 256), dtype=torch.complex64)
+    device.field_into(u, batch)
+    assert np.array_equal(batch.numpy(), fa.transmitter_field_batch(u))
+    one = torch.full((256, 256), 1 + 1j, dtype=torch.complex64)  # stale content must not survive
+    device.field_into(u[1], one)
+    assert np.array_equal(one.numpy(), fa.transmitter_field(u[1]))
+    with pytest.raises(ValueError, match="control vector must have"):
+        device.field_into(u[0, :-1], one)
+
+
+@pytest.mark.gpu
+def test_the_device_transmitter_on_cuda() -> None:
+    torch = pytest.importorskip("torch")
+    fa = FiberArray(256, 0.4 / 256)
+    u = _random_controls(fa, 2)
+    out = torch.zeros((2, 256, 256), dtype=torch.complex64, device="cuda")
+    TorchTransmitter(fa, "cuda").field_into(u, out)
+    np.testing.assert_allclose(out.cpu().numpy(), fa.transmitter_field_batch(u), rtol=0, atol=1e-5)
