@@ -132,6 +132,18 @@ def test_resume_skips_finished_runs_and_redoes_unfinished(out: Path) -> None:
     assert second["numbers"] == first["numbers"]  # fixed seeds: the redone run is the same run
 
 
+@pytest.mark.long
+def test_a_finished_sweep_resumes_without_starting_ray(out: Path) -> None:
+    """fig11 (2 workers: Ray) again with every run finished: nothing is started, the numbers are the same."""
+    directory = _ensure(out, "fig11")
+    first = json.loads((directory / "summary.json").read_text())
+    result = invoke("fig11", "--preset", "tiny", "--out", str(out), "--no-progress", "--json")
+    assert result.exit_code == 0, result.output
+    second = json.loads((directory / "summary.json").read_text())
+    assert second["resumed_runs"] == len(second["runs"]) and second["cluster"]["resumed"]
+    assert second["cluster"]["nodes"] is None and second["numbers"] == first["numbers"]
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

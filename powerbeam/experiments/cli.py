@@ -38,6 +38,8 @@ def _fmt(value) -> str:
 def _engine_text(cluster: dict) -> str:
     if cluster["engine"] == "local":
         return "this process"
+    if cluster["nodes"] is None:
+        return "nothing (every run was finished before)"
     return f"Ray ({cluster['address']}, {cluster['nodes_used']} of {len(cluster['nodes'])} node(s) ran runs)"
 
 

@@ -38,6 +38,7 @@ from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 from powerbeam.experiments.runner import RunResult, run_spec
 from powerbeam.experiments.spec import ExperimentError, RunSpec
 from powerbeam.experiments.sweep import Engine, Failure, SweepBar, last_line, runnable
+from protocol.errors import UserError
 
 MAX_RETRIES = 3
 """Retries of a run whose worker process or node died (a run's own exception is not retried)."""
@@ -116,10 +117,11 @@ class RaySweep:
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
         if self.engine.address is None and not self.isolated:
             os.environ["RAY_AUTH_MODE"] = "token"
+        log = Path(tempfile.gettempdir()) / f"powerbeam-ray-init-{os.getpid()}.log"
         try:
             # Ray's core logs to the process's stderr while it starts (in the namespace: that it cannot reach the
             # internet to find its address); the sweep's bar owns stderr, so start-up chatter goes to a file.
-            with _stderr_to(Path(tempfile.gettempdir()) / f"powerbeam-ray-init-{os.getpid()}.log"):
+            with _stderr_to(log):
                 if self.engine.address is not None:
                     ray.init(address=self.engine.address, **common)
                 else:
@@ -130,7 +132,8 @@ class RaySweep:
                              object_store_memory=OBJECT_STORE_BYTES, **common)
         except (ConnectionError, RuntimeError, ValueError) as exc:
             where = f"the Ray cluster at {self.engine.address}" if self.engine.address else "a local Ray instance"
-            raise ExperimentError(f"cannot start or join {where}: {last_line(exc)}") from None
+            raise ExperimentError(f"cannot start or join {where}: {last_line(exc)} (Ray's start-up log: {log})") \
+                from None
         here = ray.get_runtime_context().get_node_id()
         # The progress actor lives on the driver's node, so a worker node's death cannot take it along.
         self.progress = Progress.options(
@@ -239,12 +242,23 @@ def run_embedded(stages: list[list[RunSpec]], runs_dir: Path, engine: Engine, re
                                       "results": results, "total": bar.bar.total, "enabled": not bar.bar.disable}))
         bar.bar.clear()
         bar.bar.disable = True  # the child draws the sweep's bar from here on
-        child = subprocess.run([*command, sys.executable, "-m", "powerbeam.experiments.ray_engine", str(job),
-                                str(answer)])
-        if child.returncode != 0 or not answer.is_file():
-            raise ExperimentError(f"the sweep's local Ray instance exited with code {child.returncode}; the finished "
+        child = subprocess.Popen([*command, sys.executable, "-m", "powerbeam.experiments.ray_engine", str(job),
+                                  str(answer)])
+        try:
+            code = child.wait()
+        except KeyboardInterrupt:
+            # Ctrl-C reached the child too (one process group): let it stop its Ray instance, then stop.
+            try:
+                child.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                child.kill()
+            raise
+        reply = pickle.loads(answer.read_bytes()) if answer.is_file() else {}
+        if "error" in reply:
+            raise ExperimentError(reply["error"])
+        if code != 0 or "results" not in reply:
+            raise ExperimentError(f"the sweep's local Ray instance exited with code {code}; the finished "
                                   "runs are kept, the same command reruns the others")
-        reply = pickle.loads(answer.read_bytes())
     results.update(reply["results"])
     failures.extend(reply["failures"])
     bar.finished = len(results) + len(failures)
@@ -259,6 +273,9 @@ def _isolated_main(job_path: str, answer_path: str) -> int:
     bar = SweepBar(job["total"], job["enabled"], done=len(results))
     try:
         info = run_ray(job["stages"], Path(job["runs_dir"]), job["engine"], results, failures, bar, isolated=True)
+    except UserError as exc:  # one line, said by the parent
+        Path(answer_path).write_bytes(pickle.dumps({"error": str(exc)}))
+        return 1
     finally:
         bar.close()
     Path(answer_path).write_bytes(pickle.dumps({"results": results, "failures": failures, "engine": info}))
@@ -266,4 +283,7 @@ def _isolated_main(job_path: str, answer_path: str) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(_isolated_main(*sys.argv[1:3]))
+    try:
+        sys.exit(_isolated_main(*sys.argv[1:3]))
+    except KeyboardInterrupt:  # Ctrl-C: the parent says "interrupted"; Ray's processes end with this driver
+        sys.exit(130)

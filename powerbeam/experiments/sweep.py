@@ -160,7 +160,10 @@ def run_all(
     bar = SweepBar(len(specs), progress and bool(pending), done=len(results))
     failures: list[Failure] = []
     try:
-        if engine.kind == "local":
+        if not pending:  # everything finished before: nothing to start
+            info = {"engine": engine.kind, "address": engine.address, "nodes": None, "resources": None,
+                    "resumed": True}
+        elif engine.kind == "local":
             info = {"engine": "local", "address": None, "nodes": None, "resources": {"CPU": engine.threads}}
             for stage in stages(pending):
                 _run_local(stage, runs_dir, engine, results, failures, bar)
