@@ -8,8 +8,10 @@ namespace with one node killed mid-sweep (tests/ray_two_nodes.py).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
+import socket
 import subprocess
 import sys
 from dataclasses import replace
@@ -23,6 +25,14 @@ from powerbeam.experiments.spec import ExperimentError
 from powerbeam.experiments.sweep import RAY_ADDRESS_ENV, Engine, choose_engine, run_all
 
 HERE = Path(__file__).parent
+
+
+@contextlib.contextmanager
+def socket_bound():
+    """A free loopback port (bound while the block runs, free after it)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        yield s.getsockname()[1]
 
 
 def test_engine_choice(monkeypatch) -> None:
@@ -117,3 +127,21 @@ def test_a_two_node_ray_cluster_finishes_the_sweep_when_a_node_dies(tmp_path: Pa
     assert failing["finished"] == [failing["good"]]
     assert [name for name, _ in failing["failures"]] == [failing["bad"]]
     assert "no_such_setting" in failing["failures"][0][1]
+
+
+def test_a_cluster_address_that_refuses_is_one_line(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    from click.testing import CliRunner
+
+    from powerbeam.experiments.cli import experiment_command
+
+    with socket_bound() as port:  # a port nothing listens on
+        pass
+    result = CliRunner().invoke(experiment_command, ["fig6", "--preset", "tiny", "--ray-address", f"127.0.0.1:{port}",
+                                                     "--out", str(tmp_path), "--no-progress"])
+    assert result.exit_code == 1
+    assert result.output.strip().splitlines() == [
+        f"Error: no Ray cluster at 127.0.0.1:{port}: Connection refused (start one with `ray start --head`, or check "
+        "--ray-address / RAY_ADDRESS)"]
+    runs_dir = tmp_path / "tiny" / "fig6" / "runs"
+    assert not runs_dir.exists() or not any(runs_dir.iterdir())  # nothing half started

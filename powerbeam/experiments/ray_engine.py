@@ -77,6 +77,22 @@ def _run_task(spec: RunSpec, runs_dir: str, device: str, threads: int, progress)
 run_task = ray.remote(_run_task)
 
 
+PROBE_S = 5.0
+"""How long a cluster address may take to accept a TCP connection (Ray itself keeps retrying for minutes)."""
+
+
+def _probe(address: str) -> None:
+    """ExperimentError at once when ``host:port`` does not accept connections (other forms go to Ray as they are)."""
+    host, sep, port = address.rpartition(":")
+    if not sep or "://" in address or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]") or "127.0.0.1", int(port)), timeout=PROBE_S).close()
+    except OSError as exc:
+        raise ExperimentError(f"no Ray cluster at {address}: {exc.strerror or exc} (start one with `ray start "
+                              "--head`, or check --ray-address / RAY_ADDRESS)") from None
+
+
 @contextlib.contextmanager
 def _stderr_to(path: Path):
     """File descriptor 2 into ``path`` for the block (what C++ libraries write too), removed if it stays empty."""
@@ -117,6 +133,8 @@ class RaySweep:
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
         if self.engine.address is None and not self.isolated:
             os.environ["RAY_AUTH_MODE"] = "token"
+        if self.engine.address is not None:
+            _probe(self.engine.address)
         log = Path(tempfile.gettempdir()) / f"powerbeam-ray-init-{os.getpid()}.log"
         try:
             # Ray's core logs to the process's stderr while it starts (in the namespace: that it cannot reach the
