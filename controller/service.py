@@ -30,10 +30,14 @@ from protocol.codec import (
 )
 from protocol.errors import ProtocolError
 from protocol.files import write_json
+from protocol.latency import StageClock
 from protocol.messages import ControlReply, ControlRequest, RigDescription, TimingMode
 from protocol.node import Node, NodeError, NodeState, RateMeter
 from protocol.session import COMMAND_QOS, CONTROL_REPLY_ENCODING, TransportConfig
 
+CONTROLLER_STAGES = ("copy", "parse", "step", "encode", "put")
+"""A controller exchange: frame bytes out of the sample, decode and frame accounting, the controller's step,
+command encode, Zenoh put (the RTT span starts before the put)."""
 
 class ControllerServiceConfig(BaseModel):
     """Which controller the service runs and how (frozen; ``powerbeam controller --config`` reads it as JSON)."""
@@ -101,6 +105,8 @@ class ControllerService(Node):
         self._phase = ""
         self._rtt_seen = 0
         self._rtt_gauges: dict[str, float] = {}
+        self.stages = StageClock(CONTROLLER_STAGES)
+        """Where a controller's exchange goes after the warm-up (docs/benchmarks.md, "Where the time goes")."""
 
     def status_snapshot(self) -> tuple[dict[str, int], dict[str, float]]:
         if self.core is None:
@@ -321,6 +327,7 @@ class ControllerService(Node):
             sample = frames.recv()
             t_recv = time.perf_counter_ns()
             payload = sample.payload.to_bytes()
+            t_copy = time.perf_counter_ns()
             if not self._requests.empty():
                 self._serve_requests()
             if payload == self.wake_token or not self._plant_present.is_set():
@@ -349,6 +356,7 @@ class ControllerService(Node):
                         payload = data
                         skipped += 1
                 core.stale_frames += skipped
+            t_copy = time.perf_counter_ns() if skipped else t_copy
             try:
                 frame = decode_frame(payload, channels=k, image_shape=shape)
             except ProtocolError as exc:
@@ -364,7 +372,9 @@ class ControllerService(Node):
             self._restore_loop()
             rtt = t_recv - t_sent
             done = cfg.exchanges is not None and core.stats.exchanges + 1 >= cfg.exchanges
+            t_parse = time.perf_counter_ns()
             command = core.on_frame(frame)
+            t_step = time.perf_counter_ns()
             payload = encode_command(command)
             if core.controller.phase != self._phase:
                 # A phase switch goes out at once, so a recording marks it to the exchange.
@@ -377,11 +387,14 @@ class ControllerService(Node):
                 commands.put(payload)
             if core.stats.exchanges > cfg.warmup_exchanges:
                 core.stats.add_timing(rtt, t_sent - t_recv, budget_ns)
+                self.stages.add((t_recv, t_copy, t_parse, t_step, t_sent, time.perf_counter_ns()))
             elif core.stats.exchanges == cfg.warmup_exchanges:
                 t_start = time.perf_counter()
         wall = time.perf_counter() - t_start
         summary = core.stats.summary()
         summary["wall_s"] = wall
+        if self.stages.count:
+            summary["stages_us"] = self.stages.summary()
         measured = core.stats.exchanges - min(cfg.warmup_exchanges, core.stats.exchanges)
         summary["exchanges_per_s"] = measured / wall if wall > 0 else 0.0
         if cfg.samples_path:

@@ -23,11 +23,14 @@ from protocol import keys
 from protocol.codec import decode_command, encode_frame, encode_rig_description
 from protocol.errors import ProtocolError
 from protocol.files import write_json
-from protocol.latency import LatencyHistogram
+from protocol.latency import LatencyHistogram, StageClock
 from protocol.messages import CommandKind, FrameFlag, RigDescription, TimingMode
 from protocol.node import Node, NodeState, RateMeter
 from protocol.session import FRAME_QOS, INFO_ENCODING, TransportConfig
 
+PLANT_STAGES = ("copy", "decode", "compute", "encode", "put")
+"""A lockstep plant exchange: command bytes out of the sample, decode and checks, the rig (apply + read),
+frame encode, Zenoh put."""
 
 class SafeAction(enum.StrEnum):
     """What the plant's safe state applies."""
@@ -80,6 +83,8 @@ class PlantService(Node):
         self.frame_rate = RateMeter()
         self.command_age = LatencyHistogram()
         self.compute = LatencyHistogram()
+        self.stages = StageClock(PLANT_STAGES)
+        """Lockstep: where a plant's exchange goes (docs/benchmarks.md, "Where the time goes")."""
         """Lockstep: command bytes received -> frame handed to Zenoh (decode, guard, apply, measure, encode)."""
         self.command_age_frames_total = 0
         self.command_age_frames_max = 0
@@ -170,6 +175,8 @@ class PlantService(Node):
         out: dict = {"counters": counters, "mode": self.config.mode.value, "frames": self.frames_published}
         if self.compute.count:
             out.update({k.replace("compute", "plant_compute"): v for k, v in self.compute.summary("compute").items()})
+        if self.stages.count:
+            out["stages_us"] = self.stages.summary()
         if self.command_age.count:
             ages = self.command_age
             out.update(
@@ -201,22 +208,28 @@ class PlantService(Node):
 
     def _run_lockstep(self) -> None:
         core = self.core
+        clock = time.perf_counter_ns
         while not self.stop_event.is_set():
             sample = self._commands.recv()
-            t_recv = time.perf_counter_ns()
+            t_recv = clock()
             payload = sample.payload.to_bytes()
             if payload == self.wake_token:
                 continue
+            t_copy = clock()
             command = self._decode(payload)
             if command is None:
                 continue
+            t_decode = clock()
             self.state = NodeState.RUNNING
             self._last_command_time = time.monotonic()
             frame = core.handle(command)
             if frame is not None:
+                t_compute = clock()
                 payload = encode_frame(frame)
-                self.compute.add(time.perf_counter_ns() - t_recv)
+                t_encode = clock()
+                self.compute.add(t_encode - t_recv)
                 self._put(frame, payload)
+                self.stages.add((t_recv, t_copy, t_decode, t_compute, t_encode, clock()))
 
     def _account_age(self, command) -> None:
         now = time.time_ns()

@@ -114,6 +114,26 @@ def _pooled(parts: list[tuple[dict, list[float]]]) -> dict:
     return out
 
 
+def breakdown(rows: list[dict], rtt_mean_us: float) -> dict | None:
+    """Where a lockstep exchange's time goes (mean us per stage, the median over the rounds): the controller's
+    and the plant's stages (controller.service.CONTROLLER_STAGES, plant.service.PLANT_STAGES) and the transport,
+    the part of the RTT that neither side spends in its own code: RTT mean - controller put - plant stages. The
+    exchange is the RTT plus the controller's stages before its put."""
+    controller = [row.get("stages_us") for row in rows]
+    plant = [row.get("plant_stages_us") for row in rows]
+    if not all(controller) or not all(plant):
+        return None
+
+    def medians(parts: list[dict]) -> dict[str, float]:
+        return {k: float(np.median([p[k] for p in parts])) for k in parts[0]}
+
+    ctl, pla = medians(controller), medians(plant)
+    transport = rtt_mean_us - ctl["put"] - sum(pla.values())
+    exchange = rtt_mean_us + sum(v for k, v in ctl.items() if k != "put")
+    return {"controller_us": ctl, "plant_us": pla, "transport_us": transport, "rtt_mean_us": rtt_mean_us,
+            "exchange_us": exchange}
+
+
 def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_rate_hz: float = 500.0,
                   rig: str = "bench", progress: Callable[[str], None] | None = None,
                   keep_samples: bool = False, rounds: int = 3) -> dict:
@@ -138,7 +158,8 @@ def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_ra
                 summary, rtt, plant = _loop_case(tmp / f"r{r}", name, controller, part, rig, budget_us)
                 parts[name].append((summary, rtt))
                 extra[name].append({**summary, **{k: plant.get(k) for k in ("plant_compute_p50_us",
-                                                                          "plant_compute_p99_us")}})
+                                                                          "plant_compute_p99_us")},
+                                    "plant_stages_us": plant.get("stages_us")})
         for name, pieces in parts.items():
             cases[name] = _pooled(pieces)
             samples[name] = [x for _, s in pieces for x in s]
@@ -148,6 +169,7 @@ def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_ra
             for key in ("compute_p50_us", "compute_p99_us", "plant_compute_p50_us", "plant_compute_p99_us"):
                 values = [row[key] for row in rows if row.get(key) is not None]
                 cases[name][key] = float(np.median(values)) if values else None
+            cases[name]["breakdown"] = breakdown(rows, cases[name]["rtt_mean_us"])
         (tmp / "freerun").mkdir()
         say(f"freerun: plant at {freerun_rate_hz:g} Hz, SPGD, {duration_s:g} s")
         summary, samples["freerun"], plant = _loop_case(tmp / "freerun", "freerun", "spgd", duration_s, rig, budget_us,

@@ -28,9 +28,11 @@ def bench_group() -> None:
               help="free-run frame rate, Hz")
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False), default=None,
               help="write RTT histograms (log scale) to this PNG")
+@click.option("--breakdown", is_flag=True,
+              help="also print where each lockstep exchange's time goes (controller, plant and transport stages)")
 @click.option("--json", "as_json", is_flag=True)
 @click.option("--quiet", is_flag=True, help="no progress messages")
-def latency_command(duration, rounds, budget_us, freerun_rate, plot_path, as_json, quiet):
+def latency_command(duration, rounds, budget_us, freerun_rate, plot_path, breakdown, as_json, quiet):
     """Raw Zenoh ping-pong vs the plant<->controller loop (none, SPGD), plus free-run command age."""
     from powerbeam.bench import bench_latency, plot_latency
 
@@ -40,10 +42,28 @@ def latency_command(duration, rounds, budget_us, freerun_rate, plot_path, as_jso
         plot_latency(result, plot_path)
         result.pop("samples_us")
         result["plot"] = plot_path
-    click.echo(json.dumps(result, indent=2) if as_json else format_latency(result))
+    click.echo(json.dumps(result, indent=2) if as_json else format_latency(result, breakdown))
 
 
-def format_latency(r: dict) -> str:
+def format_breakdown(r: dict) -> list[str]:
+    """The breakdown table of each loop case: mean us per stage."""
+    lines = ["where a lockstep exchange's time goes (mean us per exchange, median over the rounds):"]
+    for name in ("loop_null", "loop_spgd"):
+        b = r["cases"][name].get("breakdown")
+        if b is None:
+            lines.append(f"  {name}: no stage times (a service that does not report them)")
+            continue
+        lines.append(f"  {name}: exchange {b['exchange_us']:.0f} = RTT {b['rtt_mean_us']:.0f} + controller before "
+                     f"its put {b['exchange_us'] - b['rtt_mean_us']:.0f}")
+        for side in ("controller", "plant"):
+            parts = "  ".join(f"{k} {v:.1f}" for k, v in b[f"{side}_us"].items())
+            lines.append(f"    {side:10s} {parts}  (sum {sum(b[f'{side}_us'].values()):.1f})")
+        lines.append(f"    {'transport':10s} {b['transport_us']:.1f}  (RTT - controller put - plant; raw ping-pong "
+                     f"RTT mean {r['cases']['raw']['rtt_mean_us']:.0f})")
+    return lines
+
+
+def format_latency(r: dict, breakdown: bool = False) -> str:
     head = f"{'case':10s} {'p50':>7s} {'p90':>7s} {'p99':>7s} {'p99.9':>7s} {'max':>8s} {'mean':>7s} {'jitter':>7s} " \
            f"{'exch/s':>7s} {'overruns':>8s}"
     lines = [f"RTT in us, {r['duration_s']:g} s per case in {r['rounds']} interleaved rounds, payloads "
@@ -69,6 +89,8 @@ def format_latency(r: dict) -> str:
                      f"p99 {f['command_age_p99_us']:.0f} us, mean {f['command_age_mean_frames']:.2f} frames; "
                      f"{100 * f['answered_in_budget_fraction']:.1f}% of frames answered within "
                      f"{r['budget_us']:g} us")
+    if breakdown:
+        lines += format_breakdown(r)
     return "\n".join(lines)
 
 

@@ -69,3 +69,28 @@ def latency_summary(samples_ns: np.ndarray, prefix: str = "rtt") -> dict[str, fl
         f"{prefix}_mean_us": float(us.mean()),
         "jitter_us": float(us.std()),
     }
+
+
+class StageClock:
+    """Mean time per exchange of each stage of a loop (the stages run one after another, so their means add up).
+
+    A loop stamps ``perf_counter_ns()`` at the start and after each stage and hands the stamps to
+    :meth:`add` once per exchange: len(stamps) == len(stages) + 1. Bounded memory, ~0.2 us per exchange.
+    """
+
+    def __init__(self, stages: tuple[str, ...]) -> None:
+        self.stages = stages
+        self.totals = [0] * len(stages)
+        self.count = 0
+
+    def add(self, stamps: tuple[int, ...]) -> None:
+        totals = self.totals
+        for i in range(len(totals)):
+            totals[i] += stamps[i + 1] - stamps[i]
+        self.count += 1
+
+    def summary(self) -> dict[str, float]:
+        """Mean microseconds per stage (empty before the first exchange)."""
+        if not self.count:
+            return {}
+        return {name: total / self.count / 1e3 for name, total in zip(self.stages, self.totals, strict=True)}

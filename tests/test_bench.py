@@ -39,6 +39,15 @@ def test_bench_latency_reports_every_figure(tmp_path) -> None:
     f = r["freerun"]
     assert f["command_age_p50_us"] > 0 and 0 <= f["answered_in_budget_fraction"] <= 1
     assert plot.stat().st_size > 1000
+    # --breakdown's table: every stage of both sides, each a positive mean; the parts add up to the RTT.
+    for name in ("loop_null", "loop_spgd"):
+        b = r["cases"][name]["breakdown"]
+        assert list(b["controller_us"]) == ["copy", "parse", "step", "encode", "put"]
+        assert list(b["plant_us"]) == ["copy", "decode", "compute", "encode", "put"]
+        assert all(v > 0 for v in [*b["controller_us"].values(), *b["plant_us"].values()])
+        parts = b["controller_us"]["put"] + sum(b["plant_us"].values()) + b["transport_us"]
+        assert parts == pytest.approx(b["rtt_mean_us"])
+        assert b["exchange_us"] > b["rtt_mean_us"]
 
 
 def test_bench_recorder_has_zero_loss() -> None:
