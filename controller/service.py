@@ -33,7 +33,7 @@ from protocol.files import write_json
 from protocol.latency import StageClock
 from protocol.messages import ControlReply, ControlRequest, RigDescription, TimingMode
 from protocol.node import Node, NodeError, NodeState, RateMeter
-from protocol.session import COMMAND_QOS, CONTROL_REPLY_ENCODING, TransportConfig
+from protocol.session import COMMAND_QOS, CONTROL_REPLY_ENCODING, TransportConfig, WaitConfig
 
 CONTROLLER_STAGES = ("copy", "parse", "step", "encode", "put")
 """A controller exchange: frame bytes out of the sample, decode and frame accounting, the controller's step,
@@ -83,6 +83,8 @@ class ControllerServiceConfig(BaseModel):
     """Save the learning controller's state here when the run ends."""
     transport: TransportConfig = Field(default_factory=TransportConfig)
     """Zenoh endpoints and mode."""
+    wait: WaitConfig = Field(default_factory=WaitConfig)
+    """How the loop waits for frames (block, or spin first; CPU affinity)."""
 
 
 class ControllerService(Node):
@@ -250,6 +252,7 @@ class ControllerService(Node):
     def run(self) -> dict:
         """Run the loop and return the summary (also written to ``summary_path`` if set)."""
         cfg = self.config
+        cfg.wait.apply_affinity()
         session = self.open()
         try:
             frames = self.declare(
@@ -321,10 +324,11 @@ class ControllerService(Node):
         t_start = time.perf_counter()
         self._last_activity = last_frame_time = time.monotonic()
         end = time.monotonic() + cfg.duration_s if cfg.duration_s else float("inf")
+        receive = cfg.wait.receiver(frames)
         while not self.stop_event.is_set() and (cfg.exchanges is None or core.stats.exchanges < cfg.exchanges):
             if time.monotonic() >= end:
                 break
-            sample = frames.recv()
+            sample = receive()
             t_recv = time.perf_counter_ns()
             payload = sample.payload.to_bytes()
             t_copy = time.perf_counter_ns()

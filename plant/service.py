@@ -26,7 +26,7 @@ from protocol.files import write_json
 from protocol.latency import LatencyHistogram, StageClock
 from protocol.messages import CommandKind, FrameFlag, RigDescription, TimingMode
 from protocol.node import Node, NodeState, RateMeter
-from protocol.session import FRAME_QOS, INFO_ENCODING, TransportConfig
+from protocol.session import FRAME_QOS, INFO_ENCODING, TransportConfig, WaitConfig
 
 PLANT_STAGES = ("copy", "decode", "compute", "encode", "put")
 """A lockstep plant exchange: command bytes out of the sample, decode and checks, the rig (apply + read),
@@ -68,6 +68,8 @@ class PlantServiceConfig(BaseModel):
     """Write the plant's summary (counters, free-run command age) here as JSON on exit."""
     transport: TransportConfig = Field(default_factory=TransportConfig)
     """Zenoh endpoints and mode."""
+    wait: WaitConfig = Field(default_factory=WaitConfig)
+    """How the lockstep loop waits for commands (block, or spin first; CPU affinity)."""
 
 
 class PlantService(Node):
@@ -133,6 +135,7 @@ class PlantService(Node):
 
     def run(self) -> None:
         """Configure and activate the rig, serve until a stop is requested, then shut everything down."""
+        self.config.wait.apply_affinity()
         self.rig.configure()
         self.rig.activate()
         desc = dataclasses.replace(
@@ -209,8 +212,9 @@ class PlantService(Node):
     def _run_lockstep(self) -> None:
         core = self.core
         clock = time.perf_counter_ns
+        receive = self.config.wait.receiver(self._commands)
         while not self.stop_event.is_set():
-            sample = self._commands.recv()
+            sample = receive()
             t_recv = clock()
             payload = sample.payload.to_bytes()
             if payload == self.wake_token:

@@ -6,7 +6,7 @@ import json
 
 import click
 
-from powerbeam.options import make_transport, transport_options
+from powerbeam.options import make_transport, make_wait, transport_options, wait_options
 
 
 def _progress(quiet: bool):
@@ -28,16 +28,21 @@ def bench_group() -> None:
               help="free-run frame rate, Hz")
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False), default=None,
               help="write RTT histograms (log scale) to this PNG")
+@click.option("--spin-us", type=click.FloatRange(min=0), default=0.0, show_default=True,
+              help="every process (ping, pong, plant, controller) spins on try_recv this long before blocking")
+@click.option("--pin", is_flag=True, help="pin the responder (pong, plant) to CPU 0 and the initiator (ping, "
+              "controller) to CPU 1")
 @click.option("--breakdown", is_flag=True,
               help="also print where each lockstep exchange's time goes (controller, plant and transport stages)")
 @click.option("--json", "as_json", is_flag=True)
 @click.option("--quiet", is_flag=True, help="no progress messages")
-def latency_command(duration, rounds, budget_us, freerun_rate, plot_path, breakdown, as_json, quiet):
+def latency_command(duration, rounds, budget_us, freerun_rate, plot_path, spin_us, pin, breakdown, as_json, quiet):
     """Raw Zenoh ping-pong vs the plant<->controller loop (none, SPGD), plus free-run command age."""
     from powerbeam.bench import bench_latency, plot_latency
 
+    wait = make_wait(spin_us, (0, 1) if pin else ())
     result = bench_latency(duration, budget_us, freerun_rate, progress=_progress(quiet),
-                           keep_samples=plot_path is not None, rounds=rounds)
+                           keep_samples=plot_path is not None, rounds=rounds, wait=wait)
     if plot_path:
         plot_latency(result, plot_path)
         result.pop("samples_us")
@@ -68,7 +73,7 @@ def format_latency(r: dict, breakdown: bool = False) -> str:
            f"{'exch/s':>7s} {'overruns':>8s}"
     lines = [f"RTT in us, {r['duration_s']:g} s per case in {r['rounds']} interleaved rounds, payloads "
              f"{r['payload_bytes']['command']} B / "
-             f"{r['payload_bytes']['frame']} B", head]
+             f"{r['payload_bytes']['frame']} B; every process waits: {r['wait']['strategy']}", head]
     for name, c in list(r["cases"].items()) + [("freerun", r["freerun"])]:
         lines.append(f"{name:10s} {c['rtt_p50_us']:7.0f} {c['rtt_p90_us']:7.0f} {c['rtt_p99_us']:7.0f} "
                      f"{c['rtt_p999_us']:7.0f} {c['rtt_max_us']:8.0f} {c['rtt_mean_us']:7.0f} {c['jitter_us']:7.0f} "
@@ -178,21 +183,25 @@ def watchdog_bench_command(frame_rate, watchdog_ms, trials, as_json, quiet):
 
 @bench_group.command("pong", hidden=True)
 @transport_options()
+@wait_options
 @click.option("--bytes", "reply_bytes", type=int, required=True)
-def pong_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, reply_bytes):
+def pong_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, spin_us, cpus, reply_bytes):
     """Raw ping-pong responder (used by bench latency)."""
     from protocol.pingpong import run_pong
 
-    run_pong(rig, make_transport(listen, connect, zenoh_config, zenoh_mode), reply_bytes)
+    run_pong(rig, make_transport(listen, connect, zenoh_config, zenoh_mode), reply_bytes, make_wait(spin_us, cpus))
 
 
 @bench_group.command("ping", hidden=True)
 @transport_options()
+@wait_options
 @click.option("--bytes", "ping_bytes", type=int, required=True)
 @click.option("--duration", type=float, required=True)
 @click.option("--out", type=click.Path(dir_okay=False), required=True)
-def ping_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, ping_bytes, duration, out):
+def ping_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, spin_us, cpus, ping_bytes, duration,
+                 out):
     """Raw ping-pong initiator (used by bench latency)."""
     from protocol.pingpong import run_ping
 
-    run_ping(rig, make_transport(listen, connect, zenoh_config, zenoh_mode), ping_bytes, duration, out=out)
+    run_ping(rig, make_transport(listen, connect, zenoh_config, zenoh_mode), ping_bytes, duration, out=out,
+             wait=make_wait(spin_us, cpus))

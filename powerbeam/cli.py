@@ -27,9 +27,11 @@ from powerbeam.launcher import launch
 from powerbeam.options import (
     config_option,
     make_transport,
+    make_wait,
     service_model,
     train_exchanges_option,
     transport_options,
+    wait_options,
 )
 from powerbeam.plant_cli import plant_command
 from powerbeam.recorder_cli import record_command, recover_command, replay_command, report_command
@@ -83,11 +85,12 @@ for command in (record_command, replay_command, report_command, recover_command,
               help="start from a saved AI controller (its config and weights)")
 @click.option("--save", "save_path", type=click.Path(dir_okay=False), default=None,
               help="save the AI controller (weights + config) when the run ends")
+@wait_options
 @config_option("controller (controller.service.ControllerServiceConfig)")
 @click.pass_context
 def controller_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, name, exchanges, seed,
                        budget_us, wait_for, wait_timeout, node, settings, summary_path, as_json, quiet, duration,
-                       warmup, samples_path, train_exchanges, load_path, save_path, config_path):
+                       warmup, samples_path, train_exchanges, load_path, save_path, spin_us, cpus, config_path):
     """Run a controller against a live plant until it has done --exchanges."""
     if config_path:
         config = service_model(ctx, ControllerServiceConfig, config_path)
@@ -100,7 +103,7 @@ def controller_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, pare
             save_path=save_path, exchanges=exchanges or None, budget_us=budget_us, wait_for=tuple(wait_for),
             wait_timeout_s=wait_timeout, summary_path=summary_path, duration_s=duration,
             warmup_exchanges=warmup, samples_path=samples_path,
-            transport=make_transport(listen, connect, zenoh_config, zenoh_mode))
+            transport=make_transport(listen, connect, zenoh_config, zenoh_mode), wait=make_wait(spin_us, cpus))
     summary = ControllerService(config).serve(parent_pid)
     if not quiet:
         click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))

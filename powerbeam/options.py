@@ -9,7 +9,7 @@ from click.core import ParameterSource
 from pydantic import BaseModel
 
 from powerbeam.config import ConfigError, read_config_file
-from protocol.session import TransportConfig
+from protocol.session import TransportConfig, WaitConfig
 from protocol.settings import validate_settings
 
 PRESENTATION = ("config_path", "parent_pid", "quiet", "as_json")
@@ -37,6 +37,18 @@ def transport_options(default_listen: tuple[str, ...] = (), default_connect: tup
 
 def make_transport(listen, connect, zenoh_config, zenoh_mode) -> TransportConfig:
     return TransportConfig(mode=zenoh_mode, listen=tuple(listen), connect=tuple(connect), config_file=zenoh_config)
+
+
+def wait_options(fn):
+    """``--spin-us US`` and ``--cpu N`` (protocol.session.WaitConfig): how a loop waits for its samples."""
+    fn = click.option("--cpu", "cpus", type=click.IntRange(min=0), multiple=True,
+                      help="pin the process to this CPU (repeatable; default: the OS decides)")(fn)
+    return click.option("--spin-us", type=click.FloatRange(min=0), default=0.0, show_default=True,
+                        help="spin on try_recv for up to this many microseconds before blocking (0: block)")(fn)
+
+
+def make_wait(spin_us: float, cpus) -> WaitConfig:
+    return WaitConfig(spin_us=spin_us, cpus=tuple(cpus))
 
 
 def train_exchanges_option(fn):

@@ -7,7 +7,14 @@ import click
 from plant.scenarios import SCENARIOS, Scenario, parse_overrides
 from plant.service import PlantService, PlantServiceConfig, SafeAction
 from powerbeam.config import PlantConfig
-from powerbeam.options import config_option, make_transport, service_model, transport_options
+from powerbeam.options import (
+    config_option,
+    make_transport,
+    make_wait,
+    service_model,
+    transport_options,
+    wait_options,
+)
 from protocol.messages import TimingMode
 
 
@@ -30,13 +37,15 @@ from protocol.messages import TimingMode
               help="free-run: safe state after this long without a valid command (default 5 frame periods, >= 20 ms)")
 @click.option("--safe-action", type=click.Choice(["safe", "hold"]), default="safe", show_default=True,
               help="safe state: apply the rig's safe command, or hold the last valid one")
+@wait_options
 @config_option("plant (powerbeam.config.PlantConfig)")
 @click.option("--driver", default=None, metavar="MODULE:CLASS",
               help="run a hardware driver (a plant.rig.Rig subclass) instead of an emulated scenario; "
                    "--set KEY=VALUE go to its constructor (docs/hardware.md)")
 @click.pass_context
 def plant_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, scenario, preset, seed, mode,
-                  frame_rate, node, settings, budget_us, summary_path, watchdog_ms, safe_action, config_path, driver):
+                  frame_rate, node, settings, budget_us, summary_path, watchdog_ms, safe_action, spin_us, cpus,
+                  config_path, driver):
     """Run an emulated rig (tracking or beam) or a hardware driver as a plant service until stopped (Ctrl-C)."""
     if config_path:
         config = service_model(ctx, PlantConfig, config_path)
@@ -47,5 +56,6 @@ def plant_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, parent_pi
                                        budget_us=budget_us, summary_path=summary_path,
                                        safe_action=SafeAction(safe_action),
                                        watchdog_s=watchdog_ms / 1e3 if watchdog_ms else None,
-                                       transport=make_transport(listen, connect, zenoh_config, zenoh_mode)))
+                                       transport=make_transport(listen, connect, zenoh_config, zenoh_mode),
+                                       wait=make_wait(spin_us, cpus)))
     PlantService(config.build_rig(), config.service).serve(parent_pid)

@@ -20,15 +20,17 @@ from protocol import keys
 from protocol.files import write_json
 from protocol.latency import latency_summary
 from protocol.node import Node
-from protocol.session import COMMAND_QOS, FRAME_QOS, TransportConfig
+from protocol.session import COMMAND_QOS, FRAME_QOS, TransportConfig, WaitConfig
 
 
 def _keys(rig: str) -> tuple[str, str]:
     return f"{keys.prefix(rig)}/bench/ping", f"{keys.prefix(rig)}/bench/pong"
 
 
-def run_pong(rig: str, transport: TransportConfig, reply_bytes: int) -> int:
+def run_pong(rig: str, transport: TransportConfig, reply_bytes: int, wait: WaitConfig | None = None) -> int:
     """Answer every ping with ``reply_bytes`` bytes until stopped; returns the number answered."""
+    wait = wait or WaitConfig()
+    wait.apply_affinity()
     node = Node(rig, "pong", "bench", transport)
     ping_key, pong_key = _keys(rig)
     session = node.open()
@@ -39,11 +41,12 @@ def run_pong(rig: str, transport: TransportConfig, reply_bytes: int) -> int:
         node.wake_on_stop(ping_key)
         node.announce()
         template = np.arange(reply_bytes, dtype=np.uint8)
+        receive = wait.receiver(sub)
 
         def loop() -> None:
             nonlocal answered
             while not node.stop_event.is_set():
-                data = sub.recv().payload.to_bytes()
+                data = receive().payload.to_bytes()
                 if data == node.wake_token:
                     continue
                 pub.put(template.tobytes())  # a fresh buffer each time, like an encoded frame
@@ -57,8 +60,10 @@ def run_pong(rig: str, transport: TransportConfig, reply_bytes: int) -> int:
 
 
 def run_ping(rig: str, transport: TransportConfig, ping_bytes: int, duration_s: float, warmup: int = 200,
-             wait_timeout_s: float = 30.0, out: str | None = None) -> dict:
+             wait_timeout_s: float = 30.0, out: str | None = None, wait: WaitConfig | None = None) -> dict:
     """Ping for ``duration_s`` after a warm-up; returns the RTT samples' summary (and writes it to ``out``)."""
+    wait = wait or WaitConfig()
+    wait.apply_affinity()
     node = Node(rig, "ping", "bench", transport)
     ping_key, pong_key = _keys(rig)
     session = node.open()
@@ -69,6 +74,7 @@ def run_ping(rig: str, transport: TransportConfig, ping_bytes: int, duration_s: 
         node.wait_for_nodes(["pong"], wait_timeout_s)
         node.wait_for_status_replies(["pong"], wait_timeout_s)
         payload = bytes(ping_bytes)
+        receive = wait.receiver(sub)
         rtts = []
         end = None
         i = 0
@@ -76,7 +82,7 @@ def run_ping(rig: str, transport: TransportConfig, ping_bytes: int, duration_s: 
         while end is None or time.perf_counter() < end:
             t0 = time.perf_counter_ns()
             pub.put(payload)
-            sample = sub.recv()
+            sample = receive()
             t1 = time.perf_counter_ns()
             sample.payload.to_bytes()
             i += 1

@@ -8,6 +8,9 @@ passing ``connect``/``listen`` endpoints or a Zenoh config file.
 from __future__ import annotations
 
 import json
+import os
+import time
+from collections.abc import Callable
 from enum import StrEnum
 from pathlib import Path
 from typing import Any
@@ -132,3 +135,46 @@ STATUS_QOS = dict(
 INFO_ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema("powerbeam.v1.RigDescription")
 CONTROL_REQUEST_ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema("powerbeam.v1.ControlRequest")
 CONTROL_REPLY_ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema("powerbeam.v1.ControlReply")
+
+
+class WaitConfig(BaseModel):
+    """How a loop waits for its next sample (issue 16): block in ``recv`` (default), or spin on ``try_recv`` for
+    up to ``spin_us`` first, and optionally pinned to CPUs. Real-time AO controllers (DARC, CACAO) busy-wait on
+    pinned cores; in lockstep only one side works at a time, so on two cores a spinning side costs the other
+    nothing but the core it already has."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    spin_us: float = Field(0.0, ge=0)
+    """Spin on ``try_recv`` for up to this long before blocking (0: block at once)."""
+    cpus: tuple[int, ...] = ()
+    """Pin the process to these CPUs (``os.sched_setaffinity``; empty: leave it to the OS)."""
+
+    def apply_affinity(self) -> None:
+        """Pin this process to ``cpus`` (TransportConfigError if the OS refuses, e.g. a CPU that is not there)."""
+        if self.cpus:
+            try:
+                os.sched_setaffinity(0, set(self.cpus))
+            except (OSError, ValueError) as exc:
+                raise TransportConfigError(f"cannot pin the process to CPUs {list(self.cpus)}: {exc}") from None
+
+    def receiver(self, handler) -> Callable[[], Any]:
+        """The handler's blocking ``recv``, or a ``recv`` that spins on ``try_recv`` for ``spin_us`` first."""
+        if self.spin_us <= 0:
+            return handler.recv
+        spin_ns = int(self.spin_us * 1000)
+        try_recv, recv, clock = handler.try_recv, handler.recv, time.perf_counter_ns
+
+        def receive():
+            deadline = clock() + spin_ns
+            while clock() < deadline:
+                sample = try_recv()
+                if sample is not None:
+                    return sample
+            return recv()
+
+        return receive
+
+    def describe(self) -> str:
+        where = f", pinned to CPUs {list(self.cpus)}" if self.cpus else ""
+        return (f"spin {self.spin_us:g} us, then block" if self.spin_us > 0 else "block") + where

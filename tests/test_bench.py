@@ -28,6 +28,7 @@ def test_bench_latency_reports_every_figure(tmp_path) -> None:
     plot = tmp_path / "rtt.png"
     r = bench("latency", "--duration", "1", "--rounds", "2", "--quiet", "--plot", str(plot))
     assert set(r["cases"]) == {"raw", "loop_null", "loop_spgd"} and r["rounds"] == 2
+    assert r["wait"] == {"spin_us": 0.0, "cpus": [], "strategy": "block"}  # every process alike, and said
     for name, case in r["cases"].items():
         for key in FIGURES:
             assert isinstance(case[key], (int, float)), (name, key)
