@@ -95,7 +95,8 @@ def _probe(address: str) -> None:
 
 @contextlib.contextmanager
 def _stderr_to(path: Path):
-    """File descriptor 2 into ``path`` for the block (what C++ libraries write too), removed if it stays empty."""
+    """File descriptor 2 into ``path`` for the block (what C++ libraries write too); the file is removed when it
+    holds nothing but the expected start-up notes."""
     sys.stderr.flush()
     saved = os.dup(2)
     try:
@@ -107,12 +108,12 @@ def _stderr_to(path: Path):
                 os.dup2(saved, 2)
     finally:
         os.close(saved)
-        if path.is_file() and path.stat().st_size == 0 or path.is_file() and _only_expected(path):
+        if path.is_file() and _only_expected(path):
             path.unlink(missing_ok=True)
 
 
 def _only_expected(path: Path) -> bool:
-    """True when the start-up log holds nothing but Ray's note that it could not reach the internet."""
+    """True when the start-up log is empty or holds nothing but Ray's note that it could not reach the internet."""
     lines = [line for line in path.read_text(errors="replace").splitlines() if line.strip()]
     return all("external connectivity" in line or "Set ray log level" in line for line in lines)
 
