@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from plant.fft import FFTBackend, get_backend
+from plant.fft import FFTBackend, TorchBackend, get_backend
 from protocol.errors import UserError
 
 
@@ -256,6 +256,8 @@ class SplitStepPropagator:
             self._absorb = be.asarray(self.absorber.window(self.n, self.delta).astype(dtype))
         self._k_index = np.fft.fftfreq(self.n) * self.n  # integer FFT frequency index
         self._ramp_buf: dict[tuple[int, ...], Any] = {}
+        # On a torch device the shift ramps are made there, so no per-exchange vectors cross to it.
+        self._device_ramps = _DeviceRamps(self) if isinstance(be, TorchBackend) else None
 
     def _add_kernel(self, dz: float) -> None:
         f = np.fft.fftfreq(self.n, self.delta)
@@ -291,6 +293,8 @@ class SplitStepPropagator:
         if buf is None:
             buf = be.empty(shape[-2:])
             self._ramp_buf[shape[-2:]] = buf
+        if self._device_ramps is not None:
+            return self._device_ramps.kernel(kid, dy, dx, buf)
         ry = np.exp(-2j * math.pi * self._k_index * dy / self.n)
         rx = np.exp(-2j * math.pi * self._k_index * dx / self.n)
         axes = self._kernel_axes[kid]
@@ -373,3 +377,31 @@ class SplitStepPropagator:
             k = self.backend.asarray(np.conj(self.backend.to_numpy(self._kernels[kid])).astype(np.complex64))
             cache[kid] = k
         return k
+
+
+class _DeviceRamps:
+    """The ramped transfer functions of :meth:`SplitStepPropagator._ramped_kernel` computed on a torch device:
+    the frequency index and each paraxial kernel's axis factors live there (complex128, as the numpy path
+    computes them), so a sub-pixel shift costs two small device vectors instead of two uploads."""
+
+    def __init__(self, prop: SplitStepPropagator) -> None:
+        import torch
+
+        self._torch = torch
+        device = prop.backend.device
+        self.n = prop.n
+        self.k = torch.as_tensor(prop._k_index, dtype=torch.float64, device=device)
+        self.axes = [None if a is None else torch.as_tensor(a, dtype=torch.complex128, device=device)
+                     for a in prop._kernel_axes]
+        self.kernels = prop._kernels
+
+    def kernel(self, kid: int, dy: float, dx: float, out):
+        torch = self._torch
+        ry = torch.exp((-2j * math.pi * dy / self.n) * self.k)
+        rx = torch.exp((-2j * math.pi * dx / self.n) * self.k)
+        axes = self.axes[kid]
+        if axes is not None:
+            col, row = (axes * ry).to(torch.complex64), (axes * rx).to(torch.complex64)
+            return torch.mul(col[:, None], row[None, :], out=out)
+        torch.mul(self.kernels[kid], ry.to(torch.complex64)[:, None], out=out)
+        return torch.mul(out, rx.to(torch.complex64)[None, :], out=out)
