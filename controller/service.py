@@ -39,6 +39,7 @@ CONTROLLER_STAGES = ("copy", "parse", "step", "encode", "put")
 """A controller exchange: frame bytes out of the sample, decode and frame accounting, the controller's step,
 command encode, Zenoh put (the RTT span starts before the put)."""
 
+
 class ControllerServiceConfig(BaseModel):
     """Which controller the service runs and how (frozen; ``powerbeam controller --config`` reads it as JSON)."""
 

@@ -32,6 +32,7 @@ PLANT_STAGES = ("copy", "decode", "compute", "encode", "put")
 """A lockstep plant exchange: command bytes out of the sample, decode and checks, the rig (apply + read),
 frame encode, Zenoh put."""
 
+
 class SafeAction(enum.StrEnum):
     """What the plant's safe state applies."""
 
