@@ -98,6 +98,9 @@ def test_estimate_for_nodes(tmp_path: Path) -> None:
     bad = CliRunner().invoke(experiment_command, ["fig11", "--preset", "tiny", "--estimate", "--nodes", "0",
                                                   "--out", str(tmp_path)])
     assert bad.exit_code == 1 and "--nodes and --workers must be >= 1" in bad.output
+    alone = CliRunner().invoke(experiment_command, ["fig6", "--preset", "tiny", "--nodes", "2", "--out", str(tmp_path)])
+    assert alone.exit_code == 1 and alone.output.strip().splitlines() == [
+        "Error: --nodes goes with --estimate (a sweep runs on the nodes of its Ray cluster: --ray-address)"]
 
 
 def _namespaces() -> bool:

@@ -109,6 +109,9 @@ def experiment_command(name, preset, device, seed, seeds, conditioning, train_fa
             raise ExperimentError(f"unknown experiment {name!r}; choose one of {', '.join(NAMES)}")
         if preset not in PRESETS:
             raise ExperimentError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        if nodes != 1 and not only_estimate:
+            raise ExperimentError("--nodes goes with --estimate (a sweep runs on the nodes of its Ray cluster: "
+                                  "--ray-address)")
         names = list(EXPERIMENTS) if name == "all" else [name]
         say = (lambda m: click.echo(m, err=True)) if progress else None
         for one in names:
