@@ -103,8 +103,8 @@ def wait_exit(child: Child, timeout_s: float = 60.0) -> int:
 def descendants() -> list[psutil.Process]:
     """Live child processes of the test process, except multiprocessing's resource tracker.
 
-    The tracker is started once by the first spawn-context pool (the experiment sweep's) and lives,
-    by design, until the interpreter exits: it is not a leaked service.
+    The tracker, once a library starts it (a multiprocessing pool or shared memory), lives by design until the
+    interpreter exits: it is not a leaked service.
     """
     out = []
     for child in psutil.Process().children(recursive=True):
