@@ -30,7 +30,7 @@ from protocol.codec import (
 )
 from protocol.errors import ProtocolError
 from protocol.files import write_json
-from protocol.latency import StageClock
+from protocol.latency import StageClock, latency_summary
 from protocol.messages import ControlReply, ControlRequest, RigDescription, TimingMode
 from protocol.node import Node, NodeError, NodeState, RateMeter
 from protocol.session import COMMAND_QOS, CONTROL_REPLY_ENCODING, TransportConfig, WaitConfig
@@ -146,9 +146,8 @@ class ControllerService(Node):
         self._rtt_seen = count
         if new <= 0:
             return {}
-        index = np.arange(count - new, count) % ring.size
-        p50, p99 = np.percentile(ring[index], (50, 99)) / 1e3
-        return {"rtt_p50_us": float(p50), "rtt_p99_us": float(p99)}
+        recent = latency_summary(ring[np.arange(count - new, count) % ring.size])
+        return {key: recent[key] for key in ("rtt_p50_us", "rtt_p99_us")}
 
     def update_rates(self) -> None:
         if self.core is None:

@@ -244,11 +244,9 @@ class TorchTransmitter:
             rows = np.minimum(np.arange(h) + b.ys.start, n - 1)
             cols = np.minimum(np.arange(w) + b.xs.start, n - 1)
             index[k] = rows[:, None] * n + cols[None, :]
-        as_device = lambda a, dtype: torch.as_tensor(a, dtype=dtype, device=self.device)  # noqa: E731
-        self._amp = as_device(amp, torch.float64)
-        self._x = as_device(x, torch.float64)
-        self._y = as_device(y, torch.float64)
-        self._index = as_device(index.reshape(-1), torch.int64)
+        self._amp, self._x, self._y = (torch.as_tensor(a, dtype=torch.float64, device=self.device)
+                                       for a in (amp, x, y))
+        self._index = torch.as_tensor(index.reshape(-1), dtype=torch.int64, device=self.device)
         self._zeros = torch.zeros(s, dtype=torch.float64, device=self.device)
 
     def field_into(self, controls: np.ndarray, out: Any) -> Any:

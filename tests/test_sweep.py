@@ -8,10 +8,8 @@ namespace with one node killed mid-sweep (tests/ray_two_nodes.py).
 
 from __future__ import annotations
 
-import contextlib
 import json
 import shutil
-import socket
 import subprocess
 import sys
 from dataclasses import replace
@@ -23,16 +21,9 @@ from powerbeam.experiments.definitions import runs
 from powerbeam.experiments.estimate import makespan
 from powerbeam.experiments.spec import ExperimentError
 from powerbeam.experiments.sweep import RAY_ADDRESS_ENV, Engine, choose_engine, run_all
+from powerbeam.launcher import free_port
 
 HERE = Path(__file__).parent
-
-
-@contextlib.contextmanager
-def socket_bound():
-    """A free loopback port (bound while the block runs, free after it)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        yield s.getsockname()[1]
 
 
 def test_engine_choice(monkeypatch) -> None:
@@ -138,8 +129,7 @@ def test_a_cluster_address_that_refuses_is_one_line(tmp_path: Path) -> None:
 
     from powerbeam.experiments.cli import experiment_command
 
-    with socket_bound() as port:  # a port nothing listens on
-        pass
+    port = free_port()  # a port nothing listens on
     result = CliRunner().invoke(experiment_command, ["fig6", "--preset", "tiny", "--ray-address", f"127.0.0.1:{port}",
                                                      "--out", str(tmp_path), "--no-progress"])
     assert result.exit_code == 1

@@ -36,7 +36,9 @@ def _fmt(value) -> str:
 
 
 def _engine_text(cluster: dict) -> str:
-    if cluster["engine"] == "local":
+    from powerbeam.experiments.sweep import EngineKind  # not at import: `powerbeam --help` need not load the runner
+
+    if cluster["engine"] == EngineKind.LOCAL:
         return "this process"
     if cluster["nodes"] is None:
         return "nothing (every run was finished before)"

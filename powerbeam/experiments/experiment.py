@@ -19,7 +19,7 @@ from powerbeam.experiments.definitions import experiment, runs
 from powerbeam.experiments.figures import FIGURES
 from powerbeam.experiments.runner import machine
 from powerbeam.experiments.spec import ExperimentError
-from powerbeam.experiments.sweep import choose_engine, run_all
+from powerbeam.experiments.sweep import EngineKind, choose_engine, run_all
 from protocol.files import write_json
 
 SUMMARY = "summary.json"
@@ -78,7 +78,7 @@ def run_experiment(
     specs = runs(name, preset, seed, seeds, conditioning, train_factor)
     directory = experiment_directory(out, name, preset, conditioning, train_factor)
     directory.mkdir(parents=True, exist_ok=True)
-    where = ("in process" if engine.kind == "local" else f"Ray cluster {engine.address}" if engine.address
+    where = ("in process" if engine.kind is EngineKind.LOCAL else f"Ray cluster {engine.address}" if engine.address
              else f"local Ray, {engine.workers} workers")
     say(f"{name} ({preset}): {len(specs)} runs, {sum(s.exchanges for s in specs)} exchanges, "
         f"{where}, into {directory}")

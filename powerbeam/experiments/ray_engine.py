@@ -37,7 +37,7 @@ from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from powerbeam.experiments.runner import RunResult, run_spec
 from powerbeam.experiments.spec import ExperimentError, RunSpec
-from powerbeam.experiments.sweep import Engine, Failure, SweepBar, last_line, runnable
+from powerbeam.experiments.sweep import Engine, EngineKind, Failure, SweepBar, last_line, runnable
 from protocol.errors import UserError
 
 MAX_RETRIES = 3
@@ -165,7 +165,6 @@ class RaySweep:
     def run(self, stage: list[RunSpec], runs_dir: Path, results: dict, failures: list[Failure],
             bar: SweepBar) -> None:
         """Submit the stage's runs (at most ``engine.workers`` in flight on a cluster when set) and collect them."""
-        gpus = 1 if self.engine.device == "cuda" else 0
         cap = self.engine.workers if self.engine.address is not None and self.engine.workers > 0 else len(stage)
         queue = list(stage)
         flight: dict[ray.ObjectRef, RunSpec] = {}
@@ -174,7 +173,8 @@ class RaySweep:
             while queue and len(flight) < cap:
                 spec = queue.pop(0)
                 ref = run_task.options(
-                    name=f"{spec.experiment}/{spec.name}", num_cpus=self.engine.threads, num_gpus=gpus,
+                    name=f"{spec.experiment}/{spec.name}", num_cpus=self.engine.threads,
+                    num_gpus=self.engine.gpus_per_run,
                     max_retries=MAX_RETRIES, retry_exceptions=False,
                 ).remote(spec, absolute, self.engine.device, self.engine.threads, self.progress)
                 flight[ref] = spec
@@ -203,11 +203,11 @@ class RaySweep:
                   "runs": self.nodes_used.get(n["NodeID"], 0)} for n in ray.nodes()]
         isolation = ("cluster" if self.engine.address else
                      "loopback-only network namespace" if self.isolated else "token authentication")
-        return {"engine": "ray", "address": self.engine.address or "embedded (127.0.0.1)",
+        return {"engine": EngineKind.RAY, "address": self.engine.address or "embedded (127.0.0.1)",
                 "embedded": self.engine.address is None, "isolation": isolation, "nodes": nodes,
                 "nodes_used": sum(1 for n in nodes if n["runs"]),
                 "resources": {k: v for k, v in ray.cluster_resources().items() if k in ("CPU", "GPU")},
-                "per_run": {"num_cpus": self.engine.threads, "num_gpus": 1 if self.engine.device == "cuda" else 0},
+                "per_run": {"num_cpus": self.engine.threads, "num_gpus": self.engine.gpus_per_run},
                 "ray_version": ray.__version__}
 
 

@@ -23,6 +23,7 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 
 from powerbeam.experiments.runner import RunResult, finished, run_spec
@@ -32,12 +33,20 @@ RAY_ADDRESS_ENV = "RAY_ADDRESS"
 """Ray's own convention for the address of an existing cluster (``ray start --head`` prints it)."""
 
 
+class EngineKind(StrEnum):
+    """Where an experiment's runs execute (the summary's ``engine``)."""
+
+    LOCAL = "local"
+    """One after another in this process."""
+    RAY = "ray"
+    """Ray tasks: an embedded instance, or a cluster."""
+
+
 @dataclass(frozen=True)
 class Engine:
     """Where an experiment's runs execute: ``local`` (in process) or ``ray`` (embedded or a cluster)."""
 
-    kind: str
-    """``local`` or ``ray``."""
+    kind: EngineKind
     workers: int
     """local: 1; embedded Ray: its CPUs; cluster: the most runs in flight (0: as many as the cluster takes)."""
     address: str | None = None
@@ -45,6 +54,14 @@ class Engine:
     device: str = "cpu"
     threads: int = 1
     """CPUs (torch and FFTW threads) per run, the ``num_cpus`` each Ray task declares."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "kind", EngineKind(self.kind))  # "local" / "ray" from callers' data too
+
+    @property
+    def gpus_per_run(self) -> int:
+        """The ``num_gpus`` each Ray task declares: one with ``cuda``."""
+        return 1 if self.device == "cuda" else 0
 
 
 def choose_engine(workers: int | None, default_workers: int, address: str | None = None, device: str = "cpu",
@@ -58,9 +75,9 @@ def choose_engine(workers: int | None, default_workers: int, address: str | None
         raise ExperimentError(f"workers must be >= 1, got {workers}")
     address = address or os.environ.get(RAY_ADDRESS_ENV) or None
     if address is not None:
-        return Engine("ray", workers or 0, address, device, threads)
+        return Engine(EngineKind.RAY, workers or 0, address, device, threads)
     count = default_workers if workers is None else workers
-    return Engine("local" if count <= 1 else "ray", count, None, device, threads)
+    return Engine(EngineKind.LOCAL if count <= 1 else EngineKind.RAY, count, None, device, threads)
 
 
 @dataclass
@@ -147,7 +164,7 @@ def run_all(
     say: Callable[[str], None] | None = None,
 ) -> SweepResult:
     """Run (or load) every spec on ``engine`` (default: in process); results by run name, in the order of ``specs``."""
-    engine = engine or Engine("local", 1)
+    engine = engine or Engine(EngineKind.LOCAL, 1)
     runs_dir = Path(runs_dir)
     results: dict[str, RunResult] = {}
     pending: list[RunSpec] = []
@@ -163,8 +180,8 @@ def run_all(
         if not pending:  # everything finished before: nothing to start
             info = {"engine": engine.kind, "address": engine.address, "nodes": None, "resources": None,
                     "resumed": True}
-        elif engine.kind == "local":
-            info = {"engine": "local", "address": None, "nodes": None, "resources": {"CPU": engine.threads}}
+        elif engine.kind is EngineKind.LOCAL:
+            info = {"engine": EngineKind.LOCAL, "address": None, "nodes": None, "resources": {"CPU": engine.threads}}
             for stage in stages(pending):
                 _run_local(stage, runs_dir, engine, results, failures, bar)
         elif engine.address is None:
@@ -199,8 +216,6 @@ def _run_local(stage: list[RunSpec], runs_dir: Path, engine: Engine, results: di
         try:
             results[spec.name] = run_spec(spec, runs_dir, device=engine.device, threads=None,
                                           on_progress=bar.report)
-        except (KeyboardInterrupt, SystemExit):
-            raise
         except Exception as exc:  # noqa: BLE001 - one run's own failure must not stop the sweep
             failures.append(Failure(spec.name, f"{last_line(exc)} (after {time.perf_counter() - t0:.0f} s)"))
         bar.run_finished(spec.name)
