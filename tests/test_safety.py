@@ -89,17 +89,31 @@ def test_safe_state_slew_watchdog_and_invalid_commands(plant: FreeRunPlant) -> N
     assert idle and all(f.flags & FrameFlag.SAFE_STATE and _near(f.control, safe) for f in idle)
 
     # A target 1 rad away on every channel: each frame moves at most SLEW towards it, flagged SLEW_LIMITED.
+    # Sent at the frame rate for at least 0.4 s and until a frame reaches the target. A loaded machine may pause
+    # this sender past the watchdog: the plant then goes safe and starts over from the safe command, so each
+    # frame's step is measured from the frame before it, the safe command after a SAFE_STATE frame.
     target = np.clip(safe + 1.0, plant.desc.lower_limits, plant.desc.upper_limits)
     start = len(plant.since(0))
-    t_end = time.monotonic() + 0.4
-    while time.monotonic() < t_end:
+    t_min, t_max = time.monotonic() + 0.4, time.monotonic() + 10.0
+    while time.monotonic() < t_min or not any(
+            _near(f.control, target) and not f.flags & FrameFlag.SAFE_STATE for f in plant.since(start)[-3:]):
+        assert time.monotonic() < t_max, "the plant never reached the target"
         plant.send(target)
         time.sleep(1.0 / RATE_HZ)
     t_last = plant.send(target)
-    running = [f for f in plant.since(start) if not f.flags & FrameFlag.SAFE_STATE]
+    frames = plant.since(start)
+    assert [f.seq for f in frames] == list(range(frames[0].seq, frames[0].seq + len(frames)))  # none lost
+    running = [f for f in frames if not f.flags & FrameFlag.SAFE_STATE]
     assert running and any(f.flags & FrameFlag.SLEW_LIMITED for f in running)
-    steps = np.abs(np.diff(np.array([safe] + [f.control for f in running]), axis=0))
-    assert steps.max() <= SLEW + DAC, steps.max()
+    previous, steps = safe, []
+    for f in frames:
+        if f.flags & FrameFlag.SAFE_STATE:
+            assert _near(f.control, safe)
+            previous = safe
+        else:
+            steps.append(np.abs(f.control - previous).max())
+            previous = f.control
+    assert max(steps) <= SLEW + DAC, max(steps)
     assert _near(running[-1].control, target)
 
     # No command: SAFE_STATE with the safe command, within the watchdog plus two frame periods of the frame that
