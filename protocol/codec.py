@@ -44,23 +44,27 @@ from protocol.messages import (
     Status,
     TimingMode,
 )
+from protocol.wire import IMAGE_TAG, encode_varint, split_frame
 
 _PIXEL = np.dtype("<f4")
 _TIMING_TO_WIRE = {TimingMode.LOCKSTEP: pb.TIMING_MODE_LOCKSTEP, TimingMode.FREERUN: pb.TIMING_MODE_FREERUN}
 _TIMING_FROM_WIRE = {v: k for k, v in _TIMING_TO_WIRE.items()}
 
 
-def _parse(message: Message, data: bytes, name: str) -> Message:
+def _parse(message: Message, data: bytes, name: str, size: int | None = None) -> Message:
+    """``message`` parsed from ``data`` with its version checked; ``size`` is the payload's length for the
+    errors when ``data`` is part of it."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise MalformedMessage(name, f"payload must be bytes, got {type(data).__name__}")
+    size = len(data) if size is None else size
     try:
         message.ParseFromString(bytes(data) if not isinstance(data, bytes) else data)
     except (DecodeError, ValueError, RuntimeError) as exc:
-        raise MalformedMessage(name, f"not a valid {name} message ({len(data)} bytes): {exc}") from None
+        raise MalformedMessage(name, f"not a valid {name} message ({size} bytes): {exc}") from None
     if message.version != PROTOCOL_VERSION:
         if message.version == 0:
             raise VersionMismatch(
-                name, f"no protocol version in payload ({len(data)} bytes); expected {PROTOCOL_VERSION}"
+                name, f"no protocol version in payload ({size} bytes); expected {PROTOCOL_VERSION}"
             )
         raise VersionMismatch(name, f"protocol version {message.version}, this build speaks {PROTOCOL_VERSION}")
     return message
@@ -120,19 +124,6 @@ def decode_command(data: bytes, *, channels: int | None = None) -> Command:
 # --- Frame -------------------------------------------------------------------
 
 
-def _varint(value: int) -> bytes:
-    out = bytearray()
-    while value > 0x7F:
-        out.append((value & 0x7F) | 0x80)
-        value >>= 7
-    out.append(value)
-    return bytes(out)
-
-
-# Tag byte of field 15, wire type 2 (length-delimited): Frame.image and Image.data.
-_TAG_15_LEN = bytes([(15 << 3) | 2])
-
-
 def encode_frame(frame: Frame) -> bytes:
     """Serialize a :class:`Frame` (image as float32 little-endian, row-major).
 
@@ -158,9 +149,9 @@ def encode_frame(frame: Frame) -> bytes:
         width=image.shape[1], height=image.shape[0], pixel_pitch_m=frame.pixel_pitch_m, encoding=IMAGE_ENCODING
     ).SerializeToString()
     pixels = memoryview(image).cast("B")
-    data_field_head = _TAG_15_LEN + _varint(pixels.nbytes)
+    data_field_head = IMAGE_TAG + encode_varint(pixels.nbytes)
     image_len = len(image_head) + len(data_field_head) + pixels.nbytes
-    return b"".join((head, _TAG_15_LEN, _varint(image_len), image_head, data_field_head, pixels))
+    return b"".join((head, IMAGE_TAG, encode_varint(image_len), image_head, data_field_head, pixels))
 
 
 def decode_frame(
@@ -168,37 +159,47 @@ def decode_frame(
 ) -> Frame:
     """Parse and validate a frame; ``channels`` (K) and ``image_shape`` (height, width) when known.
 
-    The returned image is a read-only float32 view of the payload (no extra copy).
+    The returned image is a read-only float32 view of the pixels in ``data`` itself: protobuf parses the
+    message around them (:func:`protocol.wire.split_frame`), so the pixels are not copied.
     """
-    msg = _parse(pb.Frame(), data, "Frame")
+    if isinstance(data, (bytearray, memoryview)):
+        data = bytes(data)  # a view of a buffer its owner may still change is not a frame
+    parts = split_frame(data) if isinstance(data, bytes) else None
+    if parts is None:  # not the plain layout, or not a frame: protobuf parses it whole and says what is wrong
+        msg = _parse(pb.Frame(), data, "Frame")
+        img = msg.image if msg.HasField("image") else None
+        buffer, offset = (img.data, 0) if img is not None else (b"", 0)
+        nbytes = len(buffer)
+    else:
+        msg = _parse(pb.Frame(), parts.head, "Frame", size=len(data))
+        img = msg.image
+        buffer, offset, nbytes = data, parts.offset, parts.nbytes
     if msg.seq == 0:
         raise InvalidField("Frame", "seq must be >= 1")
-    if not msg.HasField("image"):
+    if img is None:
         raise ImageShapeMismatch("Frame", "no image in frame (payload truncated?)")
-    img = msg.image
     if img.encoding != IMAGE_ENCODING:
         raise ImageShapeMismatch("Frame", f"image encoding {img.encoding!r}, expected {IMAGE_ENCODING!r}")
     if image_shape is not None and (img.height, img.width) != tuple(image_shape):
         raise ImageShapeMismatch(
             "Frame", f"image is {img.height}x{img.width}, the rig publishes {image_shape[0]}x{image_shape[1]}"
         )
-    pixels = img.data
-    if len(pixels) != img.width * img.height * _PIXEL.itemsize or img.width == 0 or img.height == 0:
+    if nbytes != img.width * img.height * _PIXEL.itemsize or img.width == 0 or img.height == 0:
         raise ImageShapeMismatch(
-            "Frame", f"image {img.height}x{img.width} needs {img.width * img.height * 4} bytes, got {len(pixels)}"
+            "Frame", f"image {img.height}x{img.width} needs {img.width * img.height * 4} bytes, got {nbytes}"
         )
     if not math.isfinite(msg.metric):
         raise NonFiniteValue("Frame", f"metric {msg.metric!r} is not finite")
     if msg.flags & ~KNOWN_FRAME_FLAGS:
         raise InvalidField("Frame", f"unknown flag bits set: {msg.flags:#x}")
     control = _control_vector(msg.control, "Frame", channels)
-    image = np.frombuffer(pixels, dtype=_PIXEL).reshape(img.height, img.width)
+    image = np.frombuffer(buffer, dtype=_PIXEL, count=nbytes // _PIXEL.itemsize, offset=offset)
     return Frame(
         seq=msg.seq,
         command_seq=msg.command_seq,
         sim_time_s=msg.sim_time_s,
         metric=msg.metric,
-        image=image,
+        image=image.reshape(img.height, img.width),
         control=control,
         pixel_pitch_m=img.pixel_pitch_m,
         publish_time_ns=msg.publish_time_ns,

@@ -1,0 +1,117 @@
+"""Where a v1 frame's pixels lie in its payload: a protobuf wire-format walk (docs/protocol.md, "Frames").
+
+A frame is a 256 KiB protobuf message of which all but a few hundred bytes are one length-delimited field,
+``Frame.image.data``. Parsing it with protobuf copies those pixels into a new ``bytes`` object; the
+receiver then views that copy. :func:`split_frame` instead walks the wire format (tags and lengths only,
+never the pixels) and returns the message without its pixels, for protobuf to parse, and where the
+pixels are, for ``np.frombuffer`` to view in the payload itself. The wire format is unchanged: any
+protobuf encoder's frame is read the same way, and a generic decoder still reads every frame.
+
+Only the plain layout is split: one ``image`` field holding one ``data`` field, which every protobuf
+encoder writes. Anything else (a repeated field that protobuf would merge, a malformed tag or length)
+returns ``None`` and the caller lets protobuf parse the whole payload, so its semantics and its errors
+stay the reference.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+_LEN = 2  # wire type of length-delimited fields (bytes, strings, embedded messages)
+_FIXED = {1: 8, 5: 4}  # wire types of fixed-size fields: their sizes in bytes
+_IMAGE = 15  # Frame.image
+_DATA = 15  # Image.data
+IMAGE_TAG = bytes([(_IMAGE << 3) | _LEN])
+"""The tag byte of ``Frame.image`` and of ``Image.data`` (both field 15, length-delimited)."""
+SPLIT_MIN_BYTES = 64 * 1024
+"""Smaller frames are parsed whole: below about 64-128 KiB the walk costs more than the copy it saves
+(measured, docs/benchmarks.md)."""
+
+
+class FrameParts(NamedTuple):
+    """A frame payload split around its pixels."""
+
+    head: bytes
+    """The Frame message with an ``image`` field that lacks its ``data`` field."""
+    offset: int
+    """Where the pixels start in the payload."""
+    nbytes: int
+    """How many bytes of pixels."""
+
+
+def _varint(data: bytes, pos: int) -> tuple[int, int]:
+    """The varint at ``pos`` and the position after it (IndexError past the end)."""
+    value, shift = 0, 0
+    while True:
+        byte = data[pos]
+        pos += 1
+        value |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            return value, pos
+        shift += 7
+        if shift > 63:
+            raise ValueError("varint longer than 10 bytes")
+
+
+def encode_varint(value: int) -> bytes:
+    """``value`` (>= 0) as a protobuf varint."""
+    out = bytearray()
+    while value > 0x7F:
+        out.append((value & 0x7F) | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)
+
+
+def _only_field(data: bytes, start: int, end: int, number: int) -> tuple[int, int, int] | None:
+    """(tag start, value start, value end) of the one length-delimited field ``number`` in
+    ``data[start:end]``, a well-formed run of fields; None if it is absent, repeated or malformed."""
+    found = None
+    pos = start
+    while pos < end:
+        tag_start = pos
+        tag = data[pos]  # field numbers below 16 (all of v1's) make one-byte tags
+        pos += 1
+        if tag >= 0x80:
+            tag, pos = _varint(data, tag_start)
+        wire_type = tag & 7
+        if wire_type == _LEN:
+            size = data[pos]
+            pos += 1
+            if size >= 0x80:
+                size, pos = _varint(data, pos - 1)
+            value_start, pos = pos, pos + size
+            if tag >> 3 == number:
+                if found is not None:
+                    return None
+                found = (tag_start, value_start, pos)
+        elif wire_type == 0:
+            while data[pos] >= 0x80:
+                pos += 1
+            pos += 1
+        elif wire_type in _FIXED:
+            pos += _FIXED[wire_type]
+        else:  # groups (3, 4) and the undefined 6, 7: protobuf's parser says what is wrong
+            return None
+    return found if pos == end else None
+
+
+def split_frame(data: bytes) -> FrameParts | None:
+    """The parts of a frame payload in the plain layout, or None (let protobuf parse it whole): always None
+    for payloads under :data:`SPLIT_MIN_BYTES`."""
+    if len(data) < SPLIT_MIN_BYTES:
+        return None
+    try:
+        image = _only_field(data, 0, len(data), _IMAGE)
+        if image is None:
+            return None
+        image_tag, image_start, image_end = image
+        pixels = _only_field(data, image_start, image_end, _DATA)
+    except (IndexError, ValueError):
+        return None
+    if pixels is None:
+        return None
+    data_tag, offset, end = pixels
+    image_head = data[image_start:data_tag] + data[end:image_end]
+    head = b"".join((data[:image_tag], IMAGE_TAG, encode_varint(len(image_head)), image_head, data[image_end:]))
+    return FrameParts(head=head, offset=offset, nbytes=end - offset)
