@@ -40,6 +40,19 @@ CONTROLLER_STAGES = ("copy", "parse", "step", "encode", "put")
 command encode, Zenoh put (the RTT span starts before the put)."""
 
 
+def newest_payload(payload: bytes, frames, wake_token: bytes) -> tuple[bytes, int]:
+    """The newest frame payload queued in ``frames`` after ``payload`` (itself if none), and how many
+    frames were passed over. In free run older frames are stale by definition, so only the newest is
+    copied out of its sample; wake-up tokens are not frames."""
+    newest, skipped = None, 0
+    while (sample := frames.try_recv()) is not None:
+        data = sample.payload
+        if len(data) != len(wake_token) or data.to_bytes() != wake_token:
+            newest = data
+            skipped += 1
+    return (payload if newest is None else newest.to_bytes()), skipped
+
+
 class ControllerServiceConfig(BaseModel):
     """Which controller the service runs and how (frozen; ``powerbeam controller --config`` reads it as JSON)."""
 
@@ -353,12 +366,7 @@ class ControllerService(Node):
                     continue
             skipped = 0
             if freerun:
-                # Act on the newest frame; older queued ones are stale by definition.
-                while (newer := frames.try_recv()) is not None:
-                    data = newer.payload.to_bytes()
-                    if data != self.wake_token:
-                        payload = data
-                        skipped += 1
+                payload, skipped = newest_payload(payload, frames, self.wake_token)
                 core.stale_frames += skipped
             t_copy = time.perf_counter_ns() if skipped else t_copy
             try:

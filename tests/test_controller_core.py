@@ -1,12 +1,16 @@
 """The controller's I/O-free core: matching frames to commands (stale frames) and the frame accounting
-(missed, duplicate, late frames, plant restarts) that its status counters report."""
+(missed, duplicate, late frames, plant restarts) that its status counters report; and which queued frame
+the free-running service acts on."""
 
 from __future__ import annotations
+
+from types import SimpleNamespace
 
 import numpy as np
 
 from controller.core import ControllerCore, FrameAccounting
 from controller.registry import build_controller
+from controller.service import newest_payload
 from plant.scenarios import make_rig
 from protocol.messages import Frame
 
@@ -57,3 +61,37 @@ def test_a_frame_older_than_the_budget_on_arrival_is_late() -> None:
     acc.observe(1, publish_time_ns=1_000, now_ns=1_500, budget_ns=500)
     acc.observe(2, publish_time_ns=1_000, now_ns=1_501, budget_ns=500)
     assert acc.late == 1
+
+
+class _Payload:
+    """A Zenoh payload stand-in that counts its copies."""
+
+    copies = 0
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def to_bytes(self) -> bytes:
+        _Payload.copies += 1
+        return self.data
+
+
+class _Queue:
+    def __init__(self, *payloads: bytes) -> None:
+        self.samples = [SimpleNamespace(payload=_Payload(p)) for p in payloads]
+
+    def try_recv(self):
+        return self.samples.pop(0) if self.samples else None
+
+
+def test_free_run_acts_on_the_newest_queued_frame_and_copies_only_it() -> None:
+    wake = b"wake"
+    _Payload.copies = 0
+    assert newest_payload(b"frame1", _Queue(b"frame2", wake, b"frame3"), wake) == (b"frame3", 2)
+    assert _Payload.copies == 2  # the token's check and the newest frame: frame2 is never copied
+    assert newest_payload(b"frame1", _Queue(b"frame2", b"wak!"), wake) == (b"wak!", 2)  # as long as the token
+    assert newest_payload(b"frame1", _Queue(wake), wake) == (b"frame1", 0)
+    assert newest_payload(b"frame1", _Queue(), wake) == (b"frame1", 0)
