@@ -1,4 +1,4 @@
-"""Where a v1 frame's pixels lie in its payload: a protobuf wire-format walk (docs/protocol.md, "Frames").
+"""Where a v1 frame's pixels lie in its payload: a protobuf wire-format walk (docs/protocol.md, section 3).
 
 A frame is a 256 KiB protobuf message of which all but a few hundred bytes are one length-delimited field,
 ``Frame.image.data``. Parsing it with protobuf copies those pixels into a new ``bytes`` object; the
