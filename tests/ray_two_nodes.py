@@ -21,6 +21,12 @@ from powerbeam.experiments.ray_engine import bring_up_loopback
 
 PORT = 6390
 RAY = [sys.executable, "-m", "ray.scripts.scripts"]
+# Ray's GCS marks a node dead after failed health checks, by default about 30 s after it went: longer than
+# the rest of this sweep on a fast machine, which then ended with the killed node still listed alive.
+# Checked every second, three failures: a few seconds (and a raylet answers them from a C++ thread, so a
+# loaded machine does not fail them).
+HEALTH_CHECK = json.dumps({"health_check_period_ms": 1000, "health_check_timeout_ms": 1000,
+                           "health_check_failure_threshold": 3})
 NODE = ["--num-cpus", "1", "--object-store-memory", str(80 * 1024 * 1024), "--disable-usage-stats", "--block"]
 
 
@@ -62,7 +68,8 @@ def failing_run(runs_dir: Path) -> dict:
 def main(out: Path) -> dict:
     bring_up_loopback()
     out.mkdir(parents=True, exist_ok=True)
-    head = start(["--head", "--port", str(PORT), "--include-dashboard", "false"], out / "head.log")
+    head = start(["--head", "--port", str(PORT), "--include-dashboard", "false", "--system-config", HEALTH_CHECK],
+                 out / "head.log")
     worker = None
     try:
         deadline = time.monotonic() + 90
