@@ -159,8 +159,9 @@ def decode_frame(
 ) -> Frame:
     """Parse and validate a frame; ``channels`` (K) and ``image_shape`` (height, width) when known.
 
-    The returned image is a read-only float32 view of the pixels in ``data`` itself: protobuf parses the
-    message around them (:func:`protocol.wire.split_frame`), so the pixels are not copied.
+    The returned image is a read-only float32 view. For frames of 64 KiB and more it views the pixels in
+    ``data`` itself: protobuf parses the message around them (:func:`protocol.wire.split_frame`), so they
+    are not copied; smaller frames are parsed whole and view protobuf's copy.
     """
     if isinstance(data, (bytearray, memoryview)):
         data = bytes(data)  # a view of a buffer its owner may still change is not a frame
@@ -168,7 +169,7 @@ def decode_frame(
     if parts is None:  # not the plain layout, or not a frame: protobuf parses it whole and says what is wrong
         msg = _parse(pb.Frame(), data, "Frame")
         img = msg.image if msg.HasField("image") else None
-        buffer, offset = (img.data, 0) if img is not None else (b"", 0)
+        buffer, offset = (b"" if img is None else img.data), 0
         nbytes = len(buffer)
     else:
         msg = _parse(pb.Frame(), parts.head, "Frame", size=len(data))
