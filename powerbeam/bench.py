@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from powerbeam.launcher import Child, free_port, powerbeam_argv
+from powerbeam.launcher import Child, free_port, free_ports, powerbeam_argv
 from protocol.codec import encode_command, encode_frame
 from protocol.latency import latency_summary
 from protocol.messages import Command, Frame
@@ -96,7 +96,7 @@ def _loop_case(tmp: Path, name: str, controller: str, duration_s: float, rig: st
                mode: str = "lockstep", frame_rate: float = 1000.0,
                wait: WaitConfig | None = None) -> tuple[dict, list[float], dict]:
     wait = wait or WaitConfig()
-    plant_ep, ctrl_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    plant_ep, ctrl_ep = (f"tcp/127.0.0.1:{port}" for port in free_ports(2))
     summary, samples, plant_summary = tmp / f"{name}.json", tmp / f"{name}_rtt.json", tmp / f"{name}_plant.json"
     plant = Child(f"{name}-plant", powerbeam_argv() + ["plant", "--rig", rig, "--listen", plant_ep, "--mode", mode,
                                                "--frame-rate", str(frame_rate), "--budget-us", str(budget_us),

@@ -1,17 +1,18 @@
 """``powerbeam run``: plant, controller (and recorder) as separate OS processes.
 
-The launcher picks free loopback ports, hands every service its configuration
-(powerbeam.config.RunConfig's per-service model) as a file, starts it as a child
-process in Zenoh peer mode with explicit endpoints and multicast scouting off, lets the
-controller gate the loop on the liveliness of the others, waits for the
-controller's summary, stops the rest cleanly, and reports any child that
-failed by name with the last line it printed.
+The launcher picks free loopback ports (outside the kernel's ephemeral range:
+:func:`free_ports`), hands every service its configuration (powerbeam.config.RunConfig's
+per-service model) as a file, starts it as a child process in Zenoh peer mode with
+explicit endpoints and multicast scouting off, lets the controller gate the loop on the
+liveliness of the others, waits for the controller's summary, stops the rest cleanly,
+and reports any child that failed by name with the last line it printed.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -30,10 +31,56 @@ class LaunchError(UserError, RuntimeError):
     """A child process failed; the message names it and says why."""
 
 
-def free_port() -> int:
+EPHEMERAL_RANGE = Path("/proc/sys/net/ipv4/ip_local_port_range")
+LISTEN_PORTS = range(10000, 65536)
+"""Where listen ports are drawn from, less the kernel's ephemeral range."""
+
+
+def _ephemeral_range() -> range:
+    try:
+        low, high = (int(v) for v in EPHEMERAL_RANGE.read_text().split())
+    except (OSError, ValueError):
+        low, high = 32768, 60999  # Linux's default
+    return range(low, high + 1)
+
+
+def _bindable(port: int) -> bool:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def free_ports(count: int, taken: set[int] | None = None) -> list[int]:
+    """``count`` distinct loopback TCP ports, free now, outside the kernel's ephemeral port range.
+
+    A port from ``bind(0)`` is an ephemeral one, and the kernel gives those out as the local end of outgoing
+    connections too: between the pick and the service's bind, the controller's connection to the plant (or any
+    other on this machine) may get it, and the listen fails with "Address already in use". Outside that range
+    only an explicit bind can take a port. ``taken`` (updated) holds ports already handed out.
+    """
+    taken = set() if taken is None else taken
+    ephemeral = _ephemeral_range()
+    draw = random.SystemRandom()
+    out: list[int] = []
+    for _ in range(1000 * count):
+        if len(out) == count:
+            break
+        port = draw.randrange(LISTEN_PORTS.start, LISTEN_PORTS.stop)
+        if port in ephemeral or port in taken or not _bindable(port):
+            continue
+        taken.add(port)
+        out.append(port)
+    if len(out) < count:
+        raise LaunchError(f"no free loopback port outside the ephemeral range {ephemeral.start}-{ephemeral.stop - 1}")
+    return out
+
+
+def free_port() -> int:
+    """One port of :func:`free_ports`."""
+    return free_ports(1)[0]
 
 
 @dataclass
@@ -94,7 +141,7 @@ def launch(config: RunConfig, *, workdir: str | None = None, on_start=None) -> d
     """
     tmp = Path(workdir or tempfile.mkdtemp(prefix="powerbeam-run-"))
     tmp.mkdir(parents=True, exist_ok=True)
-    plant_ep, controller_ep, recorder_ep = (f"tcp/127.0.0.1:{free_port()}" for _ in range(3))
+    plant_ep, controller_ep, recorder_ep = (f"tcp/127.0.0.1:{port}" for port in free_ports(3))
     summary_path = tmp / "summary.json"
     recording_path = tmp / "recording.json"
     record = config.recorder.enabled

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from powerbeam.launcher import Child, LaunchError, free_port, powerbeam_argv
+from powerbeam.launcher import Child, LaunchError, free_ports, powerbeam_argv
 from protocol import FrameFlag, decode_frame, keys
 from protocol.session import TransportConfig
 
@@ -64,7 +64,7 @@ def _wait(condition: Callable[[], bool], timeout_s: float, what: str, children: 
 
 def _trial(tmp: Path, index: int, frame_rate_hz: float, watchdog_ms: float, run_s: float) -> dict:
     rig = f"wd{index}"
-    plant_ep, ctrl_ep = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
+    plant_ep, ctrl_ep = (f"tcp/127.0.0.1:{port}" for port in free_ports(2))
     common = ["--rig", rig]
     plant = Child("plant", powerbeam_argv() + ["plant", *common, "--listen", plant_ep, "--mode", "freerun",
                                        "--frame-rate", str(frame_rate_hz), "--watchdog-ms", str(watchdog_ms)],

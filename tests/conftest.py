@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
 import tempfile
 
 import pytest
@@ -55,30 +54,22 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(skip_gpu)
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    return _free_port()
+    """A TCP port on 127.0.0.1, free a moment ago and outside the ephemeral range (powerbeam.launcher.free_ports)."""
+    from powerbeam.launcher import free_ports
+
+    return free_ports(1)[0]
 
 
 @pytest.fixture
 def free_ports():
-    """Factory of distinct free loopback ports."""
+    """Factory of distinct free loopback ports (outside the ephemeral range, distinct within the test)."""
+    from powerbeam.launcher import free_ports as pick
+
     taken: set[int] = set()
 
     def make(n: int = 1) -> list[int]:
-        out = []
-        while len(out) < n:
-            p = _free_port()
-            if p not in taken:
-                taken.add(p)
-                out.append(p)
-        return out
+        return pick(n, taken)
 
     return make
