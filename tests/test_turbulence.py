@@ -91,6 +91,22 @@ def test_aliased_fft_screen_matches_its_discrete_expectation():
     assert np.all(np.abs(ratio - 1) < 0.05), ratio
 
 
+@pytest.mark.parametrize(("L0", "l0", "subharmonics", "aliases"), [(math.inf, 0.0, 0, 0), (50.0, 0.0, 3, 4),
+                                                                   (20.0, 0.004, 2, 1)])
+def test_screens_scale_as_r0_to_the_minus_five_sixths(L0, l0, subharmonics, aliases):
+    """Same random numbers, r0 doubled: the screen is exactly 2^(-5/6) times the first (Phi ~ r0^(-5/3)), whichever
+    was generated first. The amplitude of the FFT grid is shared between screens of the same parameters, so this
+    also catches a shared amplitude that ignores r0 (or any other parameter: the other cases differ)."""
+    n, delta = (96, 80), 0.01
+    first = {r0: phase_screen(n, delta, r0, L0, l0, subharmonics, rng=5, aliases=aliases) for r0 in (0.05, 0.1)}
+    again = {r0: phase_screen(n, delta, r0, L0, l0, subharmonics, rng=5, aliases=aliases) for r0 in (0.1, 0.05)}
+    for r0 in (0.05, 0.1):
+        np.testing.assert_array_equal(first[r0], again[r0])
+    np.testing.assert_allclose(first[0.1], 2.0 ** (-5.0 / 6.0) * first[0.05], rtol=1e-12, atol=1e-12)
+    other = phase_screen(n, delta, 0.05, L0, l0, subharmonics, rng=5, aliases=aliases + 1)
+    assert np.abs(other - first[0.05]).max() > 1e-6 * np.abs(first[0.05]).max()  # folded power: ~1e-4 of it
+
+
 def test_extruded_rows_match_von_karman_theory():
     """Only the extruded rows (2N after the start), along and across rows, 1-16 px, against the von Karman
     structure function itself (not the generator's expectation), within 8%.

@@ -6,6 +6,7 @@ Part of :mod:`plant.turbulence`; units and conventions as stated there.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -50,14 +51,7 @@ def phase_screen(
     """
     ny, nx = _shape(n)
     gen = _rng(rng)
-    fx = np.fft.fftfreq(nx, delta)
-    fy = np.fft.fftfreq(ny, delta)
-    psd = np.zeros((ny, nx))
-    for ay in range(-aliases, aliases + 1):
-        for ax in range(-aliases, aliases + 1):
-            psd += von_karman_psd(np.hypot(fx[None, :] + ax / delta, fy[:, None] + ay / delta), r0, L0, l0)
-    psd[0, 0] = 0.0
-    amp = np.sqrt(psd / (nx * delta * ny * delta))
+    amp = _amplitude(ny, nx, float(delta), float(r0), float(L0), float(l0), int(aliases))
     coeff = gen.standard_normal((ny, nx)) + 1j * gen.standard_normal((ny, nx))
     coeff *= amp
     screen = scipy.fft.ifft2(coeff, norm="forward", workers=-1, overwrite_x=True).real
@@ -75,6 +69,37 @@ def phase_screen(
             low += (ey @ c @ ex).real
         screen += low - low.mean()
     return screen
+
+
+_AMPLITUDE_CACHE_MAX_CELLS = 1 << 21
+"""Amplitude arrays up to this many cells (16 MiB of float64) are kept for the next screen of the same grid."""
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_amplitude(ny: int, nx: int, delta: float, r0: float, L0: float, l0: float, aliases: int) -> np.ndarray:
+    amp = _amplitude_of(ny, nx, delta, r0, L0, l0, aliases)
+    amp.setflags(write=False)
+    return amp
+
+
+def _amplitude(ny: int, nx: int, delta: float, r0: float, L0: float, l0: float, aliases: int) -> np.ndarray:
+    """sqrt(Phi(f_k) df_x df_y) on the FFT grid (zero at f = 0), the same array for every screen of these
+    parameters: a rig's layers and a sweep's runs share their grid and r0, and with aliases the PSD is
+    (2 aliases + 1)^2 evaluations of the spectrum over the grid, more than the screen's own FFT costs."""
+    if ny * nx > _AMPLITUDE_CACHE_MAX_CELLS:
+        return _amplitude_of(ny, nx, delta, r0, L0, l0, aliases)
+    return _cached_amplitude(ny, nx, delta, r0, L0, l0, aliases)
+
+
+def _amplitude_of(ny: int, nx: int, delta: float, r0: float, L0: float, l0: float, aliases: int) -> np.ndarray:
+    fx = np.fft.fftfreq(nx, delta)
+    fy = np.fft.fftfreq(ny, delta)
+    psd = np.zeros((ny, nx))
+    for ay in range(-aliases, aliases + 1):
+        for ax in range(-aliases, aliases + 1):
+            psd += von_karman_psd(np.hypot(fx[None, :] + ax / delta, fy[:, None] + ay / delta), r0, L0, l0)
+    psd[0, 0] = 0.0
+    return np.sqrt(psd / (nx * delta * ny * delta))
 
 
 # --- infinite ("add row") screens -----------------------------------------------------------
