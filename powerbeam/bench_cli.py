@@ -143,8 +143,10 @@ def recorder_bench_command(duration, compressions, as_json, quiet):
 @bench_group.command("controller")
 @click.option("--duration", type=click.FloatRange(min=0.1), default=1.0, show_default=True)
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@click.option("--repeats", type=click.IntRange(min=1), default=200, show_default=True,
+              help="AI: timed calls per figure (after a tenth as many warm-up calls, at least 10)")
 @click.option("--json", "as_json", is_flag=True)
-def controller_bench_command(duration, device, as_json):
+def controller_bench_command(duration, device, repeats, as_json):
     """SPGD step cost (K = 57) and, when available, AI inference and training-update cost per preset."""
     from powerbeam.bench import bench_spgd
 
@@ -154,7 +156,7 @@ def controller_bench_command(duration, device, as_json):
     except ImportError:
         bench_ai = None
     if bench_ai is not None:
-        r["ai"] = bench_ai(device=device)
+        r["ai"] = bench_ai(device=device, repeats=repeats)
     if as_json:
         click.echo(json.dumps(r, indent=2))
         return

@@ -26,7 +26,7 @@ def bench(*args: str) -> dict:
 
 def test_bench_latency_reports_every_figure(tmp_path) -> None:
     plot = tmp_path / "rtt.png"
-    r = bench("latency", "--duration", "1", "--rounds", "2", "--quiet", "--plot", str(plot))
+    r = bench("latency", "--duration", "0.5", "--rounds", "2", "--quiet", "--plot", str(plot))
     assert set(r["cases"]) == {"raw", "loop_null", "loop_spgd"} and r["rounds"] == 2
     assert r["wait"] == {"spin_us": 0.0, "cpus": [], "strategy": "block"}  # every process alike, and said
     for name, case in r["cases"].items():
@@ -81,8 +81,12 @@ def test_bench_plant() -> None:
 
 
 def test_bench_controller() -> None:
-    r = bench("controller", "--duration", "0.1")
+    r = bench("controller", "--duration", "0.1", "--repeats", "20")
     assert r["spgd"]["k"] == 57 and r["spgd"]["step_us"] > 0
+    for preset in ("paper", "compact"):
+        ai = r["ai"][preset]
+        assert ai["parameters"] > 0 and 0 < ai["inference_ms"] <= ai["inference_p90_ms"], (preset, ai)
+        assert 0 < ai["train_update_ms"] <= ai["train_update_p90_ms"], (preset, ai)
 
 
 @pytest.mark.slow

@@ -175,7 +175,10 @@ def test_a_plant_with_one_defect_fails_that_check(free_port, monkeypatch, defect
     watchdog = 1e6 if defect == "no watchdog" else None
     plant = ServedMopa("mopa", free_port, mode=mode, frame_rate_hz=100.0, watchdog_s=watchdog)
     try:
-        results = run_conformance("mopa", TransportConfig(connect=(loopback(free_port),)), timeout_s=3.0)
+        # A defect is seen in milliseconds on loopback; the waits that expire here (a counter that never moves, a
+        # reply that never comes) are this test's cost, so they are shorter than the CLI's defaults.
+        results = run_conformance("mopa", TransportConfig(connect=(loopback(free_port),)), timeout_s=1.5,
+                                  quiet_s=0.25)
     finally:
         plant.close(expect_errors=True)  # an unclamped or NaN command makes the driver refuse and the service fail
     failed = {r.name for r in results if not r.passed}
