@@ -35,11 +35,24 @@ def start(args: list[str], log: Path) -> subprocess.Popen:
                             start_new_session=True)
 
 
-def alive_nodes() -> int:
-    code = (f"import ray, logging; ray.init(address='127.0.0.1:{PORT}', logging_level=logging.ERROR); "
-            "print(sum(n['Alive'] for n in ray.nodes()))")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    return int(done.stdout.strip().splitlines()[-1]) if done.returncode == 0 and done.stdout.strip() else 0
+def wait_for_nodes(count: int, deadline: float) -> None:
+    """Until ``count`` nodes are alive, asked as a driver of this process (a fresh ``ray.init`` per question
+    would cost an interpreter and Ray's import each time)."""
+    import logging
+
+    import ray
+
+    while not ray.is_initialized():
+        try:
+            ray.init(address=f"127.0.0.1:{PORT}", logging_level=logging.ERROR)
+        except ConnectionError:
+            if time.monotonic() > deadline:
+                raise RuntimeError("the head node did not come up") from None
+            time.sleep(0.5)
+    while sum(n["Alive"] for n in ray.nodes()) < count:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"fewer than {count} nodes came up")
+        time.sleep(0.2)
 
 
 def end(child: subprocess.Popen) -> None:
@@ -73,15 +86,12 @@ def main(out: Path) -> dict:
     worker = None
     try:
         deadline = time.monotonic() + 90
-        while alive_nodes() < 1:
-            if time.monotonic() > deadline:
-                raise RuntimeError("the head node did not come up")
-            time.sleep(1)
+        wait_for_nodes(1, deadline)
         worker = start(["--address", f"127.0.0.1:{PORT}"], out / "worker.log")
-        while alive_nodes() < 2:
-            if time.monotonic() > deadline:
-                raise RuntimeError("the worker node did not join")
-            time.sleep(1)
+        wait_for_nodes(2, deadline)
+        import ray
+
+        ray.shutdown()  # the sweep is a driver of its own; this process drives the failing pair below
         results = out / "results"
         sweep = subprocess.Popen([sys.executable, "-m", "powerbeam", "experiment", "fig11", "--preset", "tiny",
                                   "--out", str(results), "--ray-address", f"127.0.0.1:{PORT}", "--no-progress"],

@@ -31,13 +31,13 @@ def test_ai_train_save_then_load_and_infer_over_zenoh(tmp_path) -> None:
     That the network learns is tested in process (tests/test_ai.py); that an AI run over Zenoh is the
     in-process run bit for bit, on the beam, by tests/test_run_config.py."""
     net = tmp_path / "net.pt"
-    out = subprocess.run(POWERBEAM + ["run", "--controller", "ai", "--train-exchanges", "600", "--exchanges",
-                                      "900", "--seed", "1", "--no-record", "--save", str(net), "--json"],
+    out = subprocess.run(POWERBEAM + ["run", "--controller", "ai", "--train-exchanges", "200", "--exchanges",
+                                      "300", "--seed", "1", "--no-record", "--save", str(net), "--json"],
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     s = json.loads(out.stdout)
     phases = {p["name"]: p for p in s["phases"]}
-    assert phases["train"]["exchanges"] == 600 and phases["inference"]["exchanges"] == 300
+    assert phases["train"]["exchanges"] == 200 and phases["inference"]["exchanges"] == 100
     assert s["updates"] > 0 and net.stat().st_size > 1000
     again = launch(parse_run_config({"seed": 1, "recorder": {"enabled": False}, "controller": {
         "name": "ai", "exchanges": 300, "train_exchanges": 0, "load": str(net)}}), workdir=str(tmp_path / "again"))

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import shutil
 import signal
 import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import psutil
 import pytest
@@ -56,28 +58,60 @@ def test_run_human_summary_and_none_controller(tmp_path) -> None:
     assert "controller none" in out.stdout and "mean 0.422" in out.stdout
 
 
+CONFIG_ERRORS = [
+    (["run", "--set", "plant.beta1=-1"], "beta1"),
+    (["run", "--set", "controller.a_gamma=x"], "a_gamma"),
+    (["run", "--set", "nonsense"], "must start with plant."),
+    (["run", "--scenario", "moon"], "moon"),
+    (["run", "--iterations", "0"], "exchanges"),
+    (["plant", "--set", "grid=3"], "grid"),
+    (["run", "--scenario", "beam", "--set", "plant.grid_size=64"], "grid pixels"),
+    (["run", "--scenario", "beam", "--set", "plant.cn2=1e-12"], "cn2"),
+    (["run", "--controller", "ai", "--set", "controller.window=0"], "window"),
+]
+"""Refused while the configuration is checked, before any service or session starts."""
+
+
+def _one_line(stderr: str, text: str) -> None:
+    assert "Traceback" not in stderr
+    assert text in stderr
+    assert len([ln for ln in stderr.splitlines() if ln.strip().startswith(("powerbeam:", "Error:"))]) == 1
+
+
+def test_user_errors_are_one_line_from_the_console_script() -> None:
+    """The installed console script (a process of its own), on one configuration error."""
+    args, text = CONFIG_ERRORS[0]
+    script = Path(sys.executable).parent / "powerbeam"  # where pip put it for this interpreter, on PATH or not
+    out = subprocess.run([str(script if script.is_file() else shutil.which("powerbeam")), *args],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0
+    _one_line(out.stderr, text)
+
+
+@pytest.mark.parametrize(("args", "text"), CONFIG_ERRORS)
+def test_config_errors_are_one_line(capsys, args: list[str], text: str) -> None:
+    """The console entry point in this process (what the console script calls; one interpreter start fewer
+    per case): a non-zero exit, one line, no traceback."""
+    from powerbeam.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(args)
+    assert exit_.value.code not in (0, None)
+    _one_line(capsys.readouterr().err, text)
+
+
 @pytest.mark.parametrize(
     "args, text",
     [
-        (["run", "--set", "plant.beta1=-1"], "beta1"),
-        (["run", "--set", "controller.a_gamma=x"], "a_gamma"),
-        (["run", "--set", "nonsense"], "must start with plant."),
-        (["run", "--scenario", "moon"], "moon"),
-        (["run", "--iterations", "0"], "exchanges"),
-        (["plant", "--set", "grid=3"], "grid"),
-        (["run", "--scenario", "beam", "--set", "plant.grid_size=64"], "grid pixels"),
-        (["run", "--scenario", "beam", "--set", "plant.cn2=1e-12"], "cn2"),
-        (["run", "--controller", "ai", "--set", "controller.window=0"], "window"),
         (["plant", "--listen", "bogus/endpoint"], "endpoint"),
         (["controller", "--connect", "tcp/127.0.0.1:1", "--wait-timeout", "0.5"], "not found within"),
     ],
 )
-def test_user_errors_are_one_line(args: list[str], text: str) -> None:
+def test_service_errors_are_one_line(args: list[str], text: str) -> None:
+    """Refused by a service that has started (its session, its endpoints): as a process, as a user runs it."""
     out = powerbeam(*args, timeout=60)
     assert out.returncode != 0
-    assert "Traceback" not in out.stderr
-    assert text in out.stderr
-    assert len([ln for ln in out.stderr.splitlines() if ln.strip().startswith(("powerbeam:", "Error:"))]) == 1
+    _one_line(out.stderr, text)
 
 
 def test_failed_child_is_named_and_others_stopped(tmp_path) -> None:

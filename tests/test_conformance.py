@@ -23,6 +23,9 @@ from tests.helpers import ServedMopa, descendants, service
 pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
 
 SMALL = ("--set", "grid=64")
+QUIET_S = 0.25
+"""How long the in-process runs watch for a frame that must not come (the CLI's default, 0.5 s, is run by the
+CLI test): on loopback one comes within milliseconds."""
 
 
 def _failures(results) -> list[str]:
@@ -45,7 +48,7 @@ def test_tracking_rig_freerun_passes(tmp_path, free_port) -> None:
     plant = service("plant", tmp_path, "plant", "--listen", loopback(free_port), "--rig", "conf", "--mode", "freerun",
                     "--frame-rate", "100", *SMALL)
     try:
-        results = run_conformance("conf", TransportConfig(connect=(loopback(free_port),)))
+        results = run_conformance("conf", TransportConfig(connect=(loopback(free_port),)), quiet_s=QUIET_S)
     finally:
         plant.stop()
     assert not _failures(results), format_results(results)
@@ -58,7 +61,7 @@ def test_tracking_rig_freerun_passes(tmp_path, free_port) -> None:
 def test_example_mopa_driver_passes_behind_the_plant_service(free_port, mode) -> None:
     plant = ServedMopa("mopa", free_port, mode=mode, frame_rate_hz=100.0)
     try:
-        results = run_conformance("mopa", TransportConfig(connect=(loopback(free_port),)))
+        results = run_conformance("mopa", TransportConfig(connect=(loopback(free_port),)), quiet_s=QUIET_S)
     finally:
         plant.close()
     rig = plant.rig
@@ -178,7 +181,7 @@ def test_a_plant_with_one_defect_fails_that_check(free_port, monkeypatch, defect
         # A defect is seen in milliseconds on loopback; the waits that expire here (a counter that never moves, a
         # reply that never comes) are this test's cost, so they are shorter than the CLI's defaults.
         results = run_conformance("mopa", TransportConfig(connect=(loopback(free_port),)), timeout_s=1.5,
-                                  quiet_s=0.25)
+                                  quiet_s=QUIET_S)
     finally:
         plant.close(expect_errors=True)  # an unclamped or NaN command makes the driver refuse and the service fail
     failed = {r.name for r in results if not r.passed}

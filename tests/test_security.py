@@ -265,7 +265,8 @@ def test_loop_over_mutual_tls_and_clients_without_a_valid_certificate(tmp_path, 
         recording = json.loads((tmp_path / "recording.json").read_text())["channels"]
         assert recording[keys.command(RIG)]["messages"] == 300 and recording[keys.frame(RIG)]["messages"] == 300
         # The conformance suite, with the controller's identity, passes through TLS and access control.
-        results = run_conformance(RIG, sec.secure(TransportConfig(connect=(plant_ep,)), ca.tls("controller")))
+        results = run_conformance(RIG, sec.secure(TransportConfig(connect=(plant_ep,)), ca.tls("controller")),
+                                  quiet_s=0.25)
         assert all(r.passed for r in results), format_results(results)
         # Clients the plant must refuse: no certificate at all, and a "controller" certificate of another CA.
         no_cert = {"transport/link/tls": {"root_ca_certificate": str(ca.ca_path), "enable_mtls": True},
