@@ -29,6 +29,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from plant.denormals import flush_denormals
 from plant.fft import TorchBackend, get_backend
 from plant.fiber_array import FiberArray, TorchTransmitter
 from plant.propagation import Absorber, SamplingError, SplitStepPropagator
@@ -46,13 +47,6 @@ from plant.turbulence import (
 from protocol.messages import ChannelSpec, Geometry, ImageSpec, RigDescription, TimingMode
 
 CN2_RANGE = (5e-16, 1.5e-15)
-
-
-def _flush_denormals() -> None:
-    """Set flush-to-zero for the calling thread (torch exposes the x86 FTZ/DAZ switch)."""
-    import torch
-
-    torch.set_flush_denormal(True)
 WIND_RANGE = (1.0, 6.0)
 SCREENS_RANGE = (5, 10)
 
@@ -287,7 +281,7 @@ class BeamRig(EmulatedRig):
         """
         if self._setup_done:
             return
-        _flush_denormals()  # the J_vac optimization propagates too (see _propagate)
+        flush_denormals()  # the J_vac optimization propagates too (see _propagate)
         c = self.config
         self.backend = get_backend(c.backend, c.device, c.fft_threads, c.fftw_planner)
         pva_corner = self.pva.side / math.sqrt(2)
@@ -440,7 +434,7 @@ class BeamRig(EmulatedRig):
         # Fields decaying into the absorber reach float32 denormals, which make every
         # FFT and product ~30x slower (120 ms vs 3.4 ms per frame on the fast grid):
         # flush them to zero (sets the CPU's FTZ/DAZ bits for this thread).
-        _flush_denormals()
+        flush_denormals()
         self.setup()
         be, prop = self.backend, self.propagator
         screens, shifts = self.screens_at(t)

@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from plant.denormals import flush_denormals
+
 DEFAULT_THREADS = 2
 
 
@@ -179,13 +181,6 @@ class _FFTWWorkspace(FFTWorkspace):
         self._inv(normalise_idft=False)
 
 
-def _flush_denormals() -> None:
-    """Flush-to-zero in a worker thread, as in the thread that drives the propagation (plant/beam.py)."""
-    import torch
-
-    torch.set_flush_denormal(True)
-
-
 class FFTWBackend(FFTBackend):
     """numpy arrays with pyfftw (FFTW) plans; element-wise work by numpy ufuncs with ``out=``."""
 
@@ -226,7 +221,7 @@ class FFTWBackend(FFTBackend):
             from concurrent.futures import ThreadPoolExecutor
 
             self._pool = ThreadPoolExecutor(self.threads - 1, thread_name_prefix="powerbeam-mul",
-                                            initializer=_flush_denormals)
+                                            initializer=flush_denormals)  # as the propagation's thread
         bounds = [rows * i // self.threads for i in range(self.threads + 1)]
         futures = [self._pool.submit(part, bounds[i], bounds[i + 1]) for i in range(1, self.threads)]
         part(bounds[0], bounds[1])

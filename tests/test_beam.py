@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import platform
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -223,6 +226,30 @@ def test_rig_lifecycle_lockstep():
         assert probe.sim_time_s == pytest.approx(1.5 * 5e-5)  # half a step after the 2nd APPLY (t = dt)
         assert probe.image.shape == (40, 40)
     assert r.state is RigState.FINALIZED
+
+
+_DENORMALS = """
+import sys
+import numpy as np
+from plant.denormals import flush_denormals
+tiny = np.full(4, 1e-37, np.float32)  # normal: the smallest normal float32 is 1.18e-38
+denormal = np.full(4, 1, np.uint32).view(np.float32)  # the smallest denormal float32, 1.4e-45
+bits = lambda a: a.view(np.uint32)  # with DAZ on, a float comparison reads a denormal as 0: compare bits
+assert bits(tiny * np.float32(1e-3)).all() and bits(denormal * np.float32(1e30)).all()  # a fresh process
+flush_denormals()
+assert not bits(tiny * np.float32(1e-3)).any(), "FTZ: a denormal result is not zero"
+assert not bits(denormal * np.float32(1e30)).any(), "DAZ: a denormal input is not read as zero"
+print("torch" in sys.modules)
+"""
+
+
+@pytest.mark.skipif(not (sys.platform == "linux" and platform.machine() == "x86_64"), reason="x86-64 Linux only")
+def test_denormals_are_flushed_without_importing_torch() -> None:
+    """The plant's flush-to-zero (fields decaying in the absorber: a fast frame 35x slower without it) takes
+    effect in the calling thread, results (FTZ) and inputs (DAZ), and costs a plant process no torch import."""
+    out = subprocess.run([sys.executable, "-c", _DENORMALS], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
 
 
 def test_vacuum_cache_roundtrip(tmp_path, monkeypatch):
