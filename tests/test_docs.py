@@ -22,8 +22,9 @@ def _api_docs():
 
 
 def test_docs_api_md_is_what_the_code_says() -> None:
-    out = subprocess.run([sys.executable, str(SCRIPT), "--check"], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
+    """What ``scripts/api_docs.py --check`` compares, rendered in this process (the modules are imported already)."""
+    text = (ROOT / "docs" / "api.md").read_text()
+    assert _api_docs().render() == text, "docs/api.md is stale: run python3 scripts/api_docs.py"
 
 
 def test_every_listed_callable_has_its_parameter_section() -> None:

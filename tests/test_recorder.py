@@ -172,7 +172,7 @@ def test_a_command_with_too_few_channels_is_not_a_command(recorded_run, tmp_path
 
 
 @pytest.mark.hil
-def test_truncated_and_bad_files(recorded_run, tmp_path) -> None:
+def test_truncated_and_bad_files(recorded_run, tmp_path, capsys) -> None:
     path, _ = recorded_run
     data = path.read_bytes()
     broken = tmp_path / "broken.mcap"
@@ -188,12 +188,17 @@ def test_truncated_and_bad_files(recorded_run, tmp_path) -> None:
         fixed = make_reader(fh).get_summary()
     assert fixed.statistics.message_count == r["messages"]
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap at all")
+    from powerbeam.cli import main  # the console entry point, in this process (one interpreter start per case less)
+
     for args in (["report", str(tmp_path / "junk.mcap")], ["replay", str(tmp_path / "junk.mcap")],
                  ["recover", str(tmp_path / "junk.mcap"), "-o", str(tmp_path / "o.mcap")],
                  ["report", str(tmp_path / "missing.mcap")], ["replay", str(path), "--speed", "-1"]):
-        out = subprocess.run(POWERBEAM + args, capture_output=True, text=True)
-        assert out.returncode != 0 and "Traceback" not in out.stderr, args
-        assert len(out.stderr.strip().splitlines()) == 1, out.stderr
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as exit_:
+            main(args)
+        err = capsys.readouterr().err
+        assert exit_.value.code not in (0, None) and "Traceback" not in err, args
+        assert len(err.strip().splitlines()) == 1, err
     with pytest.raises(RecordingError, match="differ"):
         recover(path, path)
 

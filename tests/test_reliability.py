@@ -200,11 +200,12 @@ def _iterations(port: int) -> int:
 
 @pytest.mark.hil
 def test_soak_short(tmp_path) -> None:
-    out = subprocess.run([sys.executable, "-m", "powerbeam.cli", "soak", "--duration", "6", "--out",
+    out = subprocess.run([sys.executable, "-m", "powerbeam.cli", "soak", "--duration", "12", "--out",
                           str(tmp_path / "soak.mcap"), "--json"], capture_output=True, text=True, timeout=300)
     r = json.loads(out.stdout)
     checks = r["checks"]
-    # 6 s is too short for allocator arenas to plateau: memory growth is asserted by the 10-minute soak.
+    # 12 s is too short for allocator arenas to plateau: memory growth is asserted by the 10-minute soak. It is
+    # still measured (5 s warm-up, 2 s windows: a run under 9 s measures nothing, so 12 s, not less).
     assert all(ok for name, ok in checks.items() if name != "memory_growth_below_limit"), checks
     assert r["exchanges"] > 1000 and set(r["memory"]) == {"plant", "controller", "recorder"}
     assert not list(tmp_path.glob("soak*.mcap"))  # audited and deleted

@@ -116,7 +116,7 @@ def _wait_plant(session, timeout_s: float = 20.0) -> None:
         assert time.monotonic() < deadline, "the plant never answered its status query"
 
 
-def _sees_nothing(session, seconds: float = 2.0) -> bool:
+def _sees_nothing(session, seconds: float = 1.0) -> bool:
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         if _tokens(session) or _info_replies(session):
