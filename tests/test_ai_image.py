@@ -208,10 +208,16 @@ def _tracking_spgd(frames: int, a_gamma: float = 2.0, b_gamma: float = 1.0):
     return rig.describe(), np.stack(images), np.stack(controls), np.asarray(metrics)
 
 
+@pytest.fixture(scope="module")
+def recorded_spgd():
+    """One recorded SPGD run for both cases below (supervised_fit only reads it)."""
+    return _tracking_spgd(6000)
+
+
 @pytest.mark.long
 @pytest.mark.parametrize("blank", [False, True])
-def test_the_supervised_fit_learns_the_tracking_law_from_a_recorded_run(blank: bool) -> None:
-    description, images, controls, metrics = _tracking_spgd(6000)
+def test_the_supervised_fit_learns_the_tracking_law_from_a_recorded_run(recorded_spgd, blank: bool) -> None:
+    description, images, controls, metrics = recorded_spgd
     if blank:
         images = np.zeros_like(images)  # the defect: no image information reaches the network
     ctl = build_controller("ai", description, {"topology": "compact", "train_exchanges": 0}, seed=4)
