@@ -100,6 +100,13 @@ def wait_exit(child: Child, timeout_s: float = 60.0) -> int:
     return child.poll()
 
 
+def assert_one_line(stderr: str, text: str) -> None:
+    """A user error as the CLI must report it: one ``powerbeam:``/``Error:`` line naming ``text``, no traceback."""
+    assert "Traceback" not in stderr
+    assert text in stderr
+    assert len([ln for ln in stderr.splitlines() if ln.strip().startswith(("powerbeam:", "Error:"))]) == 1
+
+
 def descendants() -> list[psutil.Process]:
     """Live child processes of the test process, except multiprocessing's resource tracker.
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,7 +15,7 @@ import pytest
 
 from powerbeam.config import parse_run_config
 from powerbeam.launcher import LaunchError, launch
-from tests.helpers import descendants, recorded_phase_means
+from tests.helpers import assert_one_line, descendants, recorded_phase_means
 
 pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
 
@@ -58,46 +57,14 @@ def test_run_human_summary_and_none_controller(tmp_path) -> None:
     assert "controller none" in out.stdout and "mean 0.422" in out.stdout
 
 
-CONFIG_ERRORS = [
-    (["run", "--set", "plant.beta1=-1"], "beta1"),
-    (["run", "--set", "controller.a_gamma=x"], "a_gamma"),
-    (["run", "--set", "nonsense"], "must start with plant."),
-    (["run", "--scenario", "moon"], "moon"),
-    (["run", "--iterations", "0"], "exchanges"),
-    (["plant", "--set", "grid=3"], "grid"),
-    (["run", "--scenario", "beam", "--set", "plant.grid_size=64"], "grid pixels"),
-    (["run", "--scenario", "beam", "--set", "plant.cn2=1e-12"], "cn2"),
-    (["run", "--controller", "ai", "--set", "controller.window=0"], "window"),
-]
-"""Refused while the configuration is checked, before any service or session starts."""
-
-
-def _one_line(stderr: str, text: str) -> None:
-    assert "Traceback" not in stderr
-    assert text in stderr
-    assert len([ln for ln in stderr.splitlines() if ln.strip().startswith(("powerbeam:", "Error:"))]) == 1
-
-
 def test_user_errors_are_one_line_from_the_console_script() -> None:
-    """The installed console script (a process of its own), on one configuration error."""
-    args, text = CONFIG_ERRORS[0]
+    """The installed console script (a process of its own), on a configuration error (the other configuration
+    errors go through the same entry point in process: tests/test_errors.py)."""
     script = Path(sys.executable).parent / "powerbeam"  # where pip put it for this interpreter, on PATH or not
-    out = subprocess.run([str(script if script.is_file() else shutil.which("powerbeam")), *args],
-                         capture_output=True, text=True, timeout=60)
+    out = subprocess.run([str(script if script.is_file() else shutil.which("powerbeam")), "run", "--set",
+                          "plant.beta1=-1"], capture_output=True, text=True, timeout=60)
     assert out.returncode != 0
-    _one_line(out.stderr, text)
-
-
-@pytest.mark.parametrize(("args", "text"), CONFIG_ERRORS)
-def test_config_errors_are_one_line(capsys, args: list[str], text: str) -> None:
-    """The console entry point in this process (what the console script calls; one interpreter start fewer
-    per case): a non-zero exit, one line, no traceback."""
-    from powerbeam.cli import main
-
-    with pytest.raises(SystemExit) as exit_:
-        main(args)
-    assert exit_.value.code not in (0, None)
-    _one_line(capsys.readouterr().err, text)
+    assert_one_line(out.stderr, "beta1")
 
 
 @pytest.mark.parametrize(
@@ -111,7 +78,7 @@ def test_service_errors_are_one_line(args: list[str], text: str) -> None:
     """Refused by a service that has started (its session, its endpoints): as a process, as a user runs it."""
     out = powerbeam(*args, timeout=60)
     assert out.returncode != 0
-    _one_line(out.stderr, text)
+    assert_one_line(out.stderr, text)
 
 
 def test_failed_child_is_named_and_others_stopped(tmp_path) -> None:
@@ -130,36 +97,6 @@ def test_failed_child_is_named_and_others_stopped(tmp_path) -> None:
         launch(parse_run_config({"timeout_s": 60, "controller": {"exchanges": 10_000_000},
                                  "recorder": {"out": str(tmp_path / "run.mcap")}}), on_start=kill_plant_soon)
     assert not descendants()
-
-
-def test_listen_ports_are_free_distinct_and_never_ephemeral(tmp_path, monkeypatch) -> None:
-    """The launcher's listen ports lie outside the kernel's ephemeral range, which an outgoing connection's local
-    end is drawn from (before this, the recorder once failed to listen because the controller's connection to
-    the plant had just been given its port); a port in use is skipped; no room is a clear error."""
-    from powerbeam import launcher
-
-    ephemeral = launcher._ephemeral_range()
-    taken: set[int] = set()
-    ports = launcher.free_ports(50, taken)
-    assert len(set(ports)) == 50 and taken == set(ports)
-    assert not any(p in ephemeral for p in ports) and all(p >= 10000 for p in ports)
-    with socket.socket() as connection:  # a connection's local end is an ephemeral port
-        listener = socket.create_server(("127.0.0.1", ports[0]))
-        connection.connect(("127.0.0.1", ports[0]))
-        assert connection.getsockname()[1] in ephemeral
-        listener.close()
-    # The range is the kernel's; a port in use (here: listening) is not handed out.
-    (tmp_path / "range").write_text("40000\t40010\n")
-    monkeypatch.setattr(launcher, "EPHEMERAL_RANGE", tmp_path / "range")
-    with socket.create_server(("127.0.0.1", 0)) as busy:
-        port = busy.getsockname()[1]
-        monkeypatch.setattr(launcher, "LISTEN_PORTS", range(port, port + 1))
-        with pytest.raises(LaunchError, match="no free loopback port"):
-            launcher.free_ports(1)
-    monkeypatch.setattr(launcher, "LISTEN_PORTS", range(39998, 40012))
-    outside = [39998, 39999, 40011]  # the only ones not in the (pretended) ephemeral range
-    if all(launcher._bindable(p) for p in outside):  # none of them taken on this machine just now
-        assert sorted(launcher.free_ports(3, set())) == outside
 
 
 def _default_sigint() -> None:

@@ -18,6 +18,7 @@ from protocol.node import NodeError
 from protocol.security import SecurityConfigError
 from protocol.session import TransportConfigError
 from recorder.reading import RecordingError
+from tests.helpers import assert_one_line
 
 USER_ERRORS = (ProtocolError, SecurityConfigError, TransportConfigError, NodeError, SamplingError, ScenarioError,
                RigError, SpaceError, ControllerConfigError, GeometryError, RecordingError, LaunchError,
@@ -35,3 +36,27 @@ def test_the_cli_reports_a_user_error_in_one_line(tmp_path, capsys) -> None:
     err = capsys.readouterr().err
     assert exit_info.value.code == 1
     assert err.startswith("powerbeam: error: ") and err.count("\n") == 1 and "Traceback" not in err
+
+
+CONFIG_ERRORS = [
+    (["run", "--set", "plant.beta1=-1"], "beta1"),
+    (["run", "--set", "controller.a_gamma=x"], "a_gamma"),
+    (["run", "--set", "nonsense"], "must start with plant."),
+    (["run", "--scenario", "moon"], "moon"),
+    (["run", "--iterations", "0"], "exchanges"),
+    (["plant", "--set", "grid=3"], "grid"),
+    (["run", "--scenario", "beam", "--set", "plant.grid_size=64"], "grid pixels"),
+    (["run", "--scenario", "beam", "--set", "plant.cn2=1e-12"], "cn2"),
+    (["run", "--controller", "ai", "--set", "controller.window=0"], "window"),
+]
+"""Refused while the configuration is checked, before any service or session starts (the console script on
+the first of them, and errors of running services, as processes: tests/test_cli.py)."""
+
+
+@pytest.mark.parametrize(("args", "text"), CONFIG_ERRORS)
+def test_config_errors_are_one_line(capsys, args: list[str], text: str) -> None:
+    """The console entry point (what the console script calls): a non-zero exit, one line, no traceback."""
+    with pytest.raises(SystemExit) as exit_:
+        main(args)
+    assert exit_.value.code not in (0, None)
+    assert_one_line(capsys.readouterr().err, text)
