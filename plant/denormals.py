@@ -57,11 +57,11 @@ def flush_denormals() -> None:
     global _use_torch
     if getattr(_state, "done", False):
         return
-    if _use_torch is None:
+    if _use_torch is None:  # the first call: set the bits natively and see that they took
         native = sys.platform == "linux" and platform.machine() in ("x86_64", "AMD64")
         _use_torch = not (native and _set_mxcsr() and _flushes())
+    elif not _use_torch:
+        _set_mxcsr()
     if _use_torch:
         _set_by_torch()
-    else:
-        _set_mxcsr()
     _state.done = True

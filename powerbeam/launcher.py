@@ -63,16 +63,15 @@ def free_ports(count: int, taken: set[int] | None = None) -> list[int]:
     """
     taken = set() if taken is None else taken
     ephemeral = _ephemeral_range()
-    draw = random.SystemRandom()
+    candidates = [p for p in LISTEN_PORTS if p not in ephemeral and p not in taken]
+    start = random.SystemRandom().randrange(len(candidates)) if candidates else 0  # two launches rarely collide
     out: list[int] = []
-    for _ in range(1000 * count):
+    for port in candidates[start:] + candidates[:start]:
         if len(out) == count:
             break
-        port = draw.randrange(LISTEN_PORTS.start, LISTEN_PORTS.stop)
-        if port in ephemeral or port in taken or not _bindable(port):
-            continue
-        taken.add(port)
-        out.append(port)
+        if _bindable(port):
+            taken.add(port)
+            out.append(port)
     if len(out) < count:
         raise LaunchError(f"no free loopback port outside the ephemeral range {ephemeral.start}-{ephemeral.stop - 1}")
     return out

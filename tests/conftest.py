@@ -12,6 +12,8 @@ import tempfile
 
 import pytest
 
+from powerbeam.launcher import free_ports as pick_ports
+
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption(
@@ -57,19 +59,15 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 @pytest.fixture
 def free_port() -> int:
     """A TCP port on 127.0.0.1, free a moment ago and outside the ephemeral range (powerbeam.launcher.free_ports)."""
-    from powerbeam.launcher import free_ports
-
-    return free_ports(1)[0]
+    return pick_ports(1)[0]
 
 
 @pytest.fixture
 def free_ports():
     """Factory of distinct free loopback ports (outside the ephemeral range, distinct within the test)."""
-    from powerbeam.launcher import free_ports as pick
-
     taken: set[int] = set()
 
     def make(n: int = 1) -> list[int]:
-        return pick(n, taken)
+        return pick_ports(n, taken)
 
     return make

@@ -10,12 +10,15 @@ Usage: python3 ray_two_nodes.py OUT_DIR
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+import ray
 
 from powerbeam.experiments.ray_engine import bring_up_loopback
 
@@ -38,10 +41,6 @@ def start(args: list[str], log: Path) -> subprocess.Popen:
 def wait_for_nodes(count: int, deadline: float) -> None:
     """Until ``count`` nodes are alive, asked as a driver of this process (a fresh ``ray.init`` per question
     would cost an interpreter and Ray's import each time)."""
-    import logging
-
-    import ray
-
     while not ray.is_initialized():
         try:
             ray.init(address=f"127.0.0.1:{PORT}", logging_level=logging.ERROR)
@@ -89,8 +88,6 @@ def main(out: Path) -> dict:
         wait_for_nodes(1, deadline)
         worker = start(["--address", f"127.0.0.1:{PORT}"], out / "worker.log")
         wait_for_nodes(2, deadline)
-        import ray
-
         ray.shutdown()  # the sweep is a driver of its own; this process drives the failing pair below
         results = out / "results"
         sweep = subprocess.Popen([sys.executable, "-m", "powerbeam", "experiment", "fig11", "--preset", "tiny",
