@@ -1,8 +1,8 @@
-"""A tiny figure 11 sweep on a two-node Ray cluster, one node killed mid-sweep (run by tests/test_sweep.py).
+"""A tiny figure 8 sweep on a two-node Ray cluster, one node killed mid-sweep (run by tests/test_sweep.py).
 
 Runs inside the test's own network namespace (``unshare --net``), where ``lo`` is the only
 interface: the head and the worker node are ``ray start ... --block`` processes, each in its own
-process group (ended by group id); the sweep is ``powerbeam experiment fig11 --ray-address``.
+process group (ended by group id); the sweep is ``powerbeam experiment fig8 --ray-address``.
 Prints one JSON line: the experiment's exit code, its summary's cluster record and what happened.
 Usage: python3 ray_two_nodes.py OUT_DIR
 """
@@ -90,10 +90,10 @@ def main(out: Path) -> dict:
         wait_for_nodes(2, deadline)
         ray.shutdown()  # the sweep is a driver of its own; this process drives the failing pair below
         results = out / "results"
-        sweep = subprocess.Popen([sys.executable, "-m", "powerbeam", "experiment", "fig11", "--preset", "tiny",
+        sweep = subprocess.Popen([sys.executable, "-m", "powerbeam", "experiment", "fig8", "--preset", "tiny",
                                   "--out", str(results), "--ray-address", f"127.0.0.1:{PORT}", "--no-progress"],
                                  stdout=(out / "sweep.log").open("wb"), stderr=subprocess.STDOUT)
-        runs = results / "tiny" / "fig11" / "runs"
+        runs = results / "tiny" / "fig8" / "runs"
         killed_after = None
         while sweep.poll() is None:
             done = len(list(runs.glob("*/summary.json"))) if runs.is_dir() else 0
@@ -101,7 +101,7 @@ def main(out: Path) -> dict:
                 end(worker)  # mid-sweep: runs are in flight on both nodes
                 killed_after = done
             time.sleep(0.05)
-        summary_path = results / "tiny" / "fig11" / "summary.json"
+        summary_path = results / "tiny" / "fig8" / "summary.json"
         summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
         return {"exit_code": sweep.returncode, "killed_after_runs": killed_after,
                 "cluster": summary.get("cluster"), "runs": summary.get("runs", {}),

@@ -23,9 +23,11 @@ from tests.helpers import ServedMopa, descendants, service
 pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
 
 SMALL = ("--set", "grid=64")
-QUIET_S = 0.25
+QUIET_S = 0.15
 """How long the in-process runs watch for a frame that must not come (the CLI's default, 0.5 s, is run by the
 CLI test): on loopback one comes within milliseconds."""
+DEFECT_TIMEOUT_S = 1.0
+"""How long the defect runs wait for a reply or a counter that never comes (the suite's default is 5 s)."""
 
 
 def _failures(results) -> list[str]:
@@ -180,7 +182,7 @@ def test_a_plant_with_one_defect_fails_that_check(free_port, monkeypatch, defect
     try:
         # A defect is seen in milliseconds on loopback; the waits that expire here (a counter that never moves, a
         # reply that never comes) are this test's cost, so they are shorter than the CLI's defaults.
-        results = run_conformance("mopa", TransportConfig(connect=(loopback(free_port),)), timeout_s=1.5,
+        results = run_conformance("mopa", TransportConfig(connect=(loopback(free_port),)), timeout_s=DEFECT_TIMEOUT_S,
                                   quiet_s=QUIET_S)
     finally:
         plant.close(expect_errors=True)  # an unclamped or NaN command makes the driver refuse and the service fail

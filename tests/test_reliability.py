@@ -200,14 +200,16 @@ def _iterations(port: int) -> int:
 
 @pytest.mark.hil
 def test_soak_short(tmp_path) -> None:
-    out = subprocess.run([sys.executable, "-m", "powerbeam.cli", "soak", "--duration", "12", "--out",
-                          str(tmp_path / "soak.mcap"), "--json"], capture_output=True, text=True, timeout=300)
+    out = subprocess.run([sys.executable, "-m", "powerbeam.cli", "soak", "--duration", "7", "--warmup", "2",
+                          "--out", str(tmp_path / "soak.mcap"), "--json"], capture_output=True, text=True,
+                          timeout=300)
     r = json.loads(out.stdout)
     checks = r["checks"]
-    # 12 s is too short for allocator arenas to plateau: memory growth is asserted by the 10-minute soak. It is
-    # still measured (5 s warm-up, 2 s windows: a run under 9 s measures nothing, so 12 s, not less).
+    # 7 s is too short for allocator arenas to plateau: memory growth is asserted by the 10-minute soak. It is
+    # still measured (2 s warm-up, 2 s windows: RSS peaks at 2-4 s against 5-7 s).
     assert all(ok for name, ok in checks.items() if name != "memory_growth_below_limit"), checks
-    assert r["exchanges"] > 1000 and set(r["memory"]) == {"plant", "controller", "recorder"}
+    assert r["exchanges"] > 1000 and r["warmup_s"] == 2 and set(r["memory"]) == {"plant", "controller", "recorder"}
+    assert all(0 < m["warm_bytes"] and 0 < m["end_bytes"] for m in r["memory"].values())
     assert not list(tmp_path.glob("soak*.mcap"))  # audited and deleted
     assert not descendants()
 

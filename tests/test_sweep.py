@@ -114,9 +114,9 @@ def test_a_two_node_ray_cluster_finishes_the_sweep_when_a_node_dies(tmp_path: Pa
     assert cluster["engine"] == "ray" and cluster["address"] == "127.0.0.1:6390"
     assert len(cluster["nodes"]) == 2 and {n["address"] for n in cluster["nodes"]} == {"127.0.0.1"}
     assert sorted(n["alive"] for n in cluster["nodes"]) == [False, True]  # the killed one is known dead
-    assert sum(n["runs"] for n in cluster["nodes"]) == len(runs("fig11", "tiny", 1))
+    assert sum(n["runs"] for n in cluster["nodes"]) == len(runs("fig8", "tiny", 1))
     assert all(not r["skipped"] and r["exchanges"] > 0 for r in report["runs"].values())
-    assert set(report["runs"]) == {s.name for s in runs("fig11", "tiny", 1)}
+    assert set(report["runs"]) == {s.name for s in runs("fig8", "tiny", 1)}
     failing = report["failing"]
     assert failing["finished"] == [failing["good"]]
     assert [name for name, _ in failing["failures"]] == [failing["bad"]]
