@@ -24,7 +24,7 @@ from controller.ai.supervised import supervised_fit
 from controller.registry import build_controller
 from controller.space import ControlSpace
 from controller.spgd import SPGD, SPGDConfig
-from controller.zernike import focus_command
+from controller.zernike import ZernikeBasis, focus_command
 from plant.scenarios import make_rig
 from powerbeam.loop import run_inprocess
 from protocol.messages import FrameFlag, ImageSpec
@@ -162,6 +162,46 @@ def test_the_image_conditioning_starts_focused_and_stays_in_its_bound() -> None:
     np.testing.assert_allclose(ctl.space.to_rig(np.zeros(ctl.space.dimension)), focus)
 
 
+@pytest.mark.parametrize("basis", ["space", "zernike"])
+def test_modal_probes_lie_in_the_zernike_modes_within_their_amplitude(basis: str) -> None:
+    """``probe_basis = "zernike"`` on the channels: each probe (MEASURE minus the APPLY before it, in rig units)
+    is a combination of the Q = 14 Zernike modes with every coefficient within the amplitude sigma; the
+    per-channel probes of ``space`` are not (their least-squares residual is most of the probe)."""
+    rig = fast_beam(6)
+    description = rig.describe()
+    ctl = build_controller("ai", description, {"space": "channels", "channel_scale": "aperture",
+                                               "probe_basis": basis, "a_sigma": 0.08, "b_sigma": 0.01}, seed=6)
+    commands = []
+    run_inprocess(rig, ctl, 40, on_frame=lambda f, c: commands.append(c))
+    modes = ZernikeBasis.from_description(description, 4).matrix  # (14, 57), independent of the controller's copy
+    fits, residuals = [], []
+    for before, probe in zip(commands[:-1], commands[1:], strict=True):
+        if before.kind.name == "APPLY" and probe.kind.name == "MEASURE":
+            du = np.asarray(probe.control) - np.asarray(before.control)
+            xi, *_ = np.linalg.lstsq(modes.T, du, rcond=None)
+            fits.append(xi)
+            residuals.append(np.linalg.norm(du - xi @ modes) / np.linalg.norm(du))
+    assert len(fits) >= 15
+    # The paper's widths 10K / 6K count what the network can learn: the Q = 14 probe modes, else K = 57 channels.
+    assert (ctl.topology()["gru_units"], ctl.topology()["dense_units"]) == ((140, 84) if basis == "zernike"
+                                                                            else (570, 342))
+    if basis == "zernike":
+        assert max(residuals) < 1e-9
+        assert np.max(np.abs(fits)) <= 0.08 + 0.01 + 1e-9 and np.std(fits) > 0.02  # uniform in +-sigma, sigma ~0.09
+    else:
+        assert min(residuals) > 0.5
+
+
+def test_modal_probes_are_a_channels_setting() -> None:
+    from controller.settings import ControllerConfigError
+
+    description = fast_beam(6).describe()
+    for name, settings in (("ai", {"space": "zernike", "probe_basis": "zernike"}),
+                           ("ai-spgd", {"space": "channels", "probe_basis": "zernike"})):
+        with pytest.raises(ControllerConfigError, match="probe_basis = zernike"):
+            build_controller(name, description, settings, seed=6)
+
+
 SHORT_RUN_INFERENCE_FRACTION = 0.7
 """Inference mean J over training mean J that the short fast-beam run must keep (seed 12: measured 0.92;
 training 0.589, inference 0.543)."""
@@ -175,7 +215,7 @@ def test_a_short_fast_run_keeps_its_image_law_in_inference() -> None:
     """100 ms of training (figure 8's periodic screens), then 50 ms of inference, Zernike space."""
     rig = make_rig("beam", preset="fast", rig_name="beam", seed=12, overrides=dict(
         screens="periodic", screen_cells=256, subharmonics=0, num_screens=5, wind_speed_m_s=5.0, cn2=1e-15,
-        fft_threads=1))
+        fft_threads=2))
     train_steps, infer_steps = 2000, 1000
     ctl = build_controller("ai", rig.describe(), {"space": "zernike", "train_exchanges": 2 * train_steps,
                                                   "diagnostics_every": 25}, seed=12)

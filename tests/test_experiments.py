@@ -17,6 +17,7 @@ from click.testing import CliRunner
 
 from powerbeam.experiments import EXPERIMENTS, ExperimentError, RunSpec, runs
 from powerbeam.experiments.cli import experiment_command
+from powerbeam.experiments.experiment import experiment_directory
 from powerbeam.experiments.trace import Trace
 from protocol.codec import decode_command, decode_frame, decode_rig_description
 from recorder.reading import RecordingScan
@@ -197,3 +198,23 @@ def test_run_lists_per_conditioning_seeds_and_train_factor() -> None:
         assert b.steps - (b.train_steps or 0) == a.steps - (a.train_steps or 0) or b.train_steps in (None, 0)
         assert b.steps == a.steps + 40
     assert runs("fig6", "tiny", 1, seeds=3) == runs("fig6", "tiny", 1)  # figure 6 has its own seed list
+
+
+def test_zernike_probes_change_only_the_channel_networks(tmp_path: Path) -> None:
+    """``--probes zernike``: figure 10's AI runs and its bound (the same network) probe in Zernike modes; the
+    references, the Zernike-space figures and the combined mode (its SPGD draws the probes) do not change."""
+    for name in ("fig8", "fig10", "fig11"):
+        base, modal = runs(name, "tiny", 1), runs(name, "tiny", 1, probes="zernike")
+        assert [s.name for s in base] == [s.name for s in modal]
+        for a, b in zip(base, modal, strict=True):
+            changed = a.controller == "ai" and a.settings.get("space") == "channels"
+            assert b.settings == ({**a.settings, "probe_basis": "zernike", "a_sigma": 0.08, "b_sigma": 0.01}
+                                  if changed else a.settings), a.name
+    assert {s.name for s in runs("fig10", "tiny", 1, probes="zernike") if "probe_basis" in s.settings} == {
+        "ai-soft-s1", "ai-aggressive-s1", "bound-s1"}
+    with pytest.raises(ExperimentError, match="unknown probes 'modes'"):
+        runs("fig10", "tiny", 1, probes="modes")
+    folder = experiment_directory(tmp_path, "fig10", "fast", probes="zernike")
+    assert folder == tmp_path / "fast-zernike-probes" / "fig10"
+    result = invoke("fig10", "--preset", "tiny", "--probes", "modes", "--out", str(tmp_path), "--no-progress")
+    assert result.exit_code == 2 and "'modes' is not one of 'channels', 'zernike'" in result.output

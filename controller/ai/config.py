@@ -121,6 +121,11 @@ class AIConfig(BaseModel):
         "a_sigma", description="divide dJ du by a_sigma (eqs. (ts), (os)) or by sigma_t (eq. (08))"
     )
     perturbation: Literal["uniform", "bernoulli"] = "uniform"
+    probe_basis: Literal["space", "zernike"] = Field(
+        "space", description="draw the probes du per coordinate of the control space (sections 2.1, 2.3), or, on "
+        "the channels, as the Q Zernike modes of zernike_order mapped onto them (du = sigma xi R / s, xi per mode): "
+        "the probes of a Zernike-space network on a network that outputs the K channels, its widths 10Q / 6Q "
+        "(the modes it can learn) unless gru_units / dense_units say otherwise (beyond the paper)")
     credit: Literal["next", "applied"] = Field(
         "next",
         description="train U(I_t, u_t, J_t), the output computing u_{t+1} (eqs. (ts), (os) as written), or the "
@@ -210,6 +215,10 @@ class AIConfig(BaseModel):
         pools = () if self.pool_sizes == "auto" else self.pool_sizes
         if min(self.conv_channels + self.conv_kernels + self.conv_strides + pools) < 1:
             raise ValueError("convolution channels, kernels, strides and pools must be >= 1")
+        if self.probe_basis == "zernike" and self.space != "channels":
+            raise ValueError("probe_basis = zernike applies to the channels space (Zernike space already probes modes)")
+        if self.probe_basis == "zernike" and self.algorithm == "ai_spgd":
+            raise ValueError("probe_basis = zernike with ai_spgd: the SPGD part draws the probes (SPGD's space)")
         if self.update_every is not None and self.update_every > self.window:
             raise ValueError(f"update_every = {self.update_every} exceeds the window N_ws = {self.window}")
         return self

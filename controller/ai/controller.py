@@ -30,6 +30,7 @@ from controller.base import Action, Controller
 from controller.perturbation import PerturbationSchedule, perturbation_rng
 from controller.space import ControlSpace
 from controller.spgd import SPGD, SPGDConfig
+from controller.zernike import GeometryError, ZernikeBasis, mode_count
 from protocol.messages import Frame, RigDescription
 
 SAVE_FORMAT = "powerbeam-ai-1"
@@ -41,8 +42,10 @@ def _spec_dict(spec: dict) -> dict:
 
 
 def topology_for(config: AIConfig, description: RigDescription, space: ControlSpace) -> TopologySpec:
-    """The network widths of section 2.2 for a rig: K outputs in the controller's space, 10K / 6K by default."""
+    """The network widths of section 2.2 for a rig: K outputs in the controller's space, 10K / 6K by default
+    (K counts the Q probe modes with ``probe_basis = "zernike"``: what the network can learn)."""
     d = space.dimension
+    learnable = mode_count(config.zernike_order) if config.probe_basis == "zernike" else d
     extra = 1 + d + (d if config.algorithm == "ai_spgd" else 0)
     shape = description.image_shape
     pools = auto_pools(min(shape)) if config.pool_sizes == "auto" else tuple(config.pool_sizes)
@@ -55,8 +58,8 @@ def topology_for(config: AIConfig, description: RigDescription, space: ControlSp
         conv_kernels=tuple(config.conv_kernels),
         conv_strides=tuple(config.conv_strides),
         pool_sizes=pools,
-        gru_units=config.gru_width(d),
-        dense_units=config.dense_width(d),
+        gru_units=config.gru_width(learnable),
+        dense_units=config.dense_width(learnable),
         output=config.output,
         feature_norm_steps=config.feature_norm_steps,
         head_norm_steps=config.head_norm_steps,
@@ -118,7 +121,8 @@ class AIController(Controller):
         # SPGD's own gain schedule; its draws are then the perturbations the network learns from.
         self.perturbations = PerturbationSchedule(
             a_sigma=c.a_sigma, b_sigma=c.b_sigma, mu=c.mu, a_gamma=c.a_gamma, b_gamma=c.b_gamma,
-            distribution=c.perturbation, dimension=self.space.dimension, rng=perturbation_rng(c.seed))
+            distribution=c.perturbation, dimension=self.space.dimension, rng=perturbation_rng(c.seed),
+            basis=self._probe_basis(description))
         self.spgd: SPGD | None = None
         if c.algorithm == "ai_spgd":
             a_gamma, b_gamma = self._spgd_gains(description)
@@ -136,6 +140,20 @@ class AIController(Controller):
         self._resumed = False
         self.step_training = False
         self.exchanges = 0
+
+    def _probe_basis(self, description: RigDescription) -> np.ndarray | None:
+        """Modal probes on the channels (``probe_basis = "zernike"``): the Zernike modes R (section 2.6) in the
+        channel coordinates x = (u - u_0) / s, one row per mode, so xi = 1 is 1 rad RMS of that mode."""
+        c = self.config
+        if c.probe_basis != "zernike":
+            return None
+        try:
+            basis = ZernikeBasis.from_description(description, c.zernike_order, c.tilt_scaling)
+        except GeometryError as exc:
+            from controller.settings import ControllerConfigError
+
+            raise ControllerConfigError(f"{self.name}: probe_basis = zernike: {exc}") from None
+        return basis.matrix / self.space.scale
 
     def _spgd_gains(self, description: RigDescription) -> tuple[float, float]:
         """(a_gamma, b_gamma) of the SPGD part w in the combined mode: the settings, else SPGD's defaults."""

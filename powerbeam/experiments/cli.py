@@ -11,7 +11,7 @@ from pathlib import Path
 
 import click
 
-from powerbeam.experiments.definitions import CONDITIONINGS, EXPERIMENTS, PRESETS
+from powerbeam.experiments.definitions import CONDITIONINGS, EXPERIMENTS, PRESETS, PROBES
 from powerbeam.experiments.spec import ExperimentError
 
 NAMES = (*EXPERIMENTS, "all")
@@ -86,6 +86,9 @@ def format_numbers(summary: dict) -> str:
               "references; paper-literal: the section 2.2 network as the earlier runs had it")
 @click.option("--train-factor", type=float, default=1.0, show_default=True,
               help="beyond the paper: lengthen every training window by this factor (inference windows unchanged)")
+@click.option("--probes", type=click.Choice(list(PROBES)), default="channels", show_default=True,
+              help="beyond the paper: zernike probes the AI on the channels (figures 10, 11) in the 14 Zernike modes, "
+              "its network 10Q / 6Q wide (<out>/<preset>-zernike-probes/...)")
 @click.option("--out", "out", type=click.Path(file_okay=False), default="experiment_results", show_default=True,
               help="results directory (<out>/<preset>/<experiment>/; <out>/<preset>-paper-literal/... for that "
               "conditioning)")
@@ -102,8 +105,8 @@ def format_numbers(summary: dict) -> str:
               help="with --estimate: the sweep's wall time on this many nodes like this one")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="progress bars on stderr")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
-def experiment_command(name, preset, device, seed, seeds, conditioning, train_factor, out, workers, ray_address,
-                       only_estimate, nodes, progress, as_json):
+def experiment_command(name, preset, device, seed, seeds, conditioning, train_factor, probes, out, workers,
+                       ray_address, only_estimate, nodes, progress, as_json):
     """Run the paper's experiment NAME (fig6, fig8, fig9, fig10, fig11 or all) and write recordings, figures and
     summary.json under --out. Finished runs are kept: rerunning resumes where an interrupted run stopped."""
     try:
@@ -123,8 +126,9 @@ def experiment_command(name, preset, device, seed, seeds, conditioning, train_fa
 
                 check_device(device)
                 result = estimate(one, preset, seed, device, say=say, seeds=seeds, conditioning=conditioning,
-                                  train_factor=train_factor, nodes=nodes, per_node=workers)
-                write_estimate(experiment_directory(Path(out), one, preset, conditioning, train_factor), result)
+                                  train_factor=train_factor, nodes=nodes, per_node=workers, probes=probes)
+                write_estimate(experiment_directory(Path(out), one, preset, conditioning, train_factor, probes),
+                               result)
                 click.echo(json.dumps(result, indent=2) if as_json else
                            f"{one} ({preset}): {result['runs']} runs, {result['exchanges']} exchanges, estimated "
                            f"{result['total_s']:.0f} s = {result['total_h']:.2f} h = {result['total_days']:.2f} days "
@@ -135,8 +139,8 @@ def experiment_command(name, preset, device, seed, seeds, conditioning, train_fa
             from powerbeam.experiments.experiment import run_experiment
 
             summary = run_experiment(one, preset=preset, seed=seed, seeds=seeds, conditioning=conditioning,
-                                     train_factor=train_factor, out=Path(out), device=device, workers=workers,
-                                     ray_address=ray_address, progress=progress, say=say)
+                                     train_factor=train_factor, probes=probes, out=Path(out), device=device,
+                                     workers=workers, ray_address=ray_address, progress=progress, say=say)
             click.echo(json.dumps(summary, indent=2) if as_json else format_numbers(summary))
     except _user_errors() as exc:
         raise click.ClickException(str(exc)) from None

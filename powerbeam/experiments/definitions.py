@@ -82,6 +82,13 @@ IMAGE_ZERNIKE = dict(space="zernike", zernike_order=4, strategy="soft")
 IMAGE_CHANNELS = dict(space="channels", channel_scale="aperture", a_sigma=0.2, b_sigma=0.03)
 """On the K = 57 channels the image conditioning's a_sigma = 0.08 probes at 0.7x the dJ ~ 0.01 (1 - J) rule
 (figure 10, seeds 101, 102); 0.2 / 0.03 probes at 1.7-1.9x it, as 0.08 does in Zernike space (2.5x)."""
+PROBES = ("channels", "zernike")
+"""How the AI runs on the channels (figures 10, 11) probe: ``channels`` (the paper: one perturbation per channel),
+``zernike`` (beyond the paper: :data:`MODAL_PROBES`)."""
+MODAL_PROBES = dict(probe_basis="zernike", a_sigma=0.08, b_sigma=0.01)
+"""``--probes zernike``: the Q = 14 Zernike modes as probes of the K = 57 channel network, at the Zernike
+network's amplitudes, the network 10Q / 6Q wide (controller.ai.config.AIConfig.probe_basis; chosen on figure 10,
+seeds 101, 102: docs/results.md)."""
 SPGD_FROM_FOCUS = dict(offset="focus")
 """SPGD starts where the AI starts (the geometric focus), so the two compare on the same footing."""
 SPGD_ZERNIKE = dict(SPGD_FROM_FOCUS, space="zernike", zernike_order=4)
@@ -282,12 +289,14 @@ def experiment(name: str) -> Experiment:
 
 
 def runs(name: str, preset: str, seed: int, seeds: int = 1, conditioning: str = "image",
-         train_factor: float = 1.0) -> list[RunSpec]:
+         train_factor: float = 1.0, probes: str = "channels") -> list[RunSpec]:
     """The runs of experiment ``name`` on ``preset`` for seeds ``seed .. seed + seeds - 1``.
 
     ``train_factor`` (beyond the paper) lengthens the training window (AI training, SPGD iterating) by
     that factor and every run by the same number of steps, so the inference window keeps its length:
-    node perturbation needs roughly K times the samples of true gradient descent.
+    node perturbation needs roughly K times the samples of true gradient descent. ``probes = "zernike"``
+    (beyond the paper) gives every AI network on the channels :data:`MODAL_PROBES` (the supervised bound's
+    network too, so it stays the AI's network).
     """
     if preset not in PRESETS:
         raise ExperimentError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
@@ -299,9 +308,14 @@ def runs(name: str, preset: str, seed: int, seeds: int = 1, conditioning: str = 
         raise ExperimentError(f"unknown conditioning {conditioning!r}; choose one of {', '.join(CONDITIONINGS)}")
     if not train_factor >= 1.0:
         raise ExperimentError(f"train factor must be >= 1, got {train_factor}")
+    if probes not in PROBES:
+        raise ExperimentError(f"unknown probes {probes!r}; choose one of {', '.join(PROBES)}")
     definition = experiment(name)
     count = seeds if definition.multi_seed else 1
     specs = [spec for s in range(seed, seed + count) for spec in definition.build(preset, s, conditioning)]
+    if probes == "zernike":
+        specs = [replace(spec, settings={**spec.settings, **MODAL_PROBES})
+                 if spec.controller == "ai" and spec.settings.get("space") == "channels" else spec for spec in specs]
     if train_factor == 1.0:
         return specs
     train = max(spec.train_steps or 0 for spec in specs)

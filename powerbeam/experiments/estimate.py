@@ -77,7 +77,7 @@ def default_slots(device: str) -> int:
 
 def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=None, seeds: int = 1,
              conditioning: str = "image", train_factor: float = 1.0, nodes: int = 1,
-             per_node: int | None = None) -> dict:
+             per_node: int | None = None, probes: str = "channels") -> dict:
     """Estimated wall time of experiment ``name`` on ``preset``: one run after another on this machine, and on
     ``nodes`` nodes like this one running ``per_node`` runs each (default :func:`default_slots`).
 
@@ -91,7 +91,7 @@ def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=Non
         raise ExperimentError(f"--nodes and --workers must be >= 1, got {nodes} and {per_node}")
     per_node = per_node or default_slots(device)
     say = say or (lambda _m: None)
-    specs = runs(name, preset, seed, seeds, conditioning, train_factor)
+    specs = runs(name, preset, seed, seeds, conditioning, train_factor, probes)
     costs: dict[str, dict] = {}
     for spec in specs:
         key = _cost_key(spec)

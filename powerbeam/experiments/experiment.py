@@ -40,12 +40,14 @@ def check_device(device: str, local: bool = True) -> None:
 
 
 def experiment_directory(out: Path, name: str, preset: str, conditioning: str = "image",
-                         train_factor: float = 1.0) -> Path:
+                         train_factor: float = 1.0, probes: str = "channels") -> Path:
     """``<out>/<preset>/<experiment>``; ``<preset>-paper-literal`` for that conditioning, ``<preset>-train<F>x``
-    for a longer training."""
+    for a longer training, ``<preset>-zernike-probes`` for modal probes on the channels."""
     folder = preset if conditioning == "image" else f"{preset}-{conditioning}"
     if train_factor != 1.0:
         folder += f"-train{train_factor:g}x"
+    if probes != "channels":
+        folder += f"-{probes}-probes"
     return Path(out) / folder / name
 
 
@@ -57,6 +59,7 @@ def run_experiment(
     seeds: int = 1,
     conditioning: str = "image",
     train_factor: float = 1.0,
+    probes: str = "channels",
     out: Path = Path("experiment_results"),
     device: str = "cpu",
     workers: int | None = None,
@@ -75,8 +78,8 @@ def run_experiment(
     engine = choose_engine(workers, definition.default_workers, ray_address, device)
     # On a cluster the GPUs are the nodes' (each run asks Ray for one), not necessarily this machine's.
     check_device(device, local=engine.address is None)
-    specs = runs(name, preset, seed, seeds, conditioning, train_factor)
-    directory = experiment_directory(out, name, preset, conditioning, train_factor)
+    specs = runs(name, preset, seed, seeds, conditioning, train_factor, probes)
+    directory = experiment_directory(out, name, preset, conditioning, train_factor, probes)
     directory.mkdir(parents=True, exist_ok=True)
     where = ("in process" if engine.kind is EngineKind.LOCAL else f"Ray cluster {engine.address}" if engine.address
              else f"local Ray, {engine.workers} workers")
@@ -98,6 +101,7 @@ def run_experiment(
         "seeds": sorted({s.seed for s in specs}),
         "conditioning": conditioning,
         "train_factor": train_factor,
+        "probes": probes,
         "device": device,
         "workers": engine.workers,
         "engine": sweep.engine["engine"],
