@@ -1,12 +1,15 @@
-"""The AI conditioning's ablation on figure 8's plant (docs/results.md, "Ablation"), one run per row.
+"""The AI conditioning's ablations (docs/results.md, "Ablation" and figure 10's probes), one run per row.
 
-Each row is one AI run of figure 8's fast beam (400 ms of training, 200 ms of inference by default) with
-the experiments' in-process runner, on a *tuning* seed (>= 100: these numbers choose defaults and are not
-results). A row is the ``image`` conditioning with one of its changes removed, or the ``paper-literal``
-network with one change added, given as AI settings (the same fields ``--set controller.<field>=...``
-takes). Finished rows are kept (the runner resumes), so the script can be rerun to add rows.
+Each row is one soft AI run of a figure's fast beam with the experiments' in-process runner, on a *tuning*
+seed (>= 100: these numbers choose defaults and are not results). Figure 8 (400 ms of training, 200 ms of
+inference by default): the ``image`` conditioning with one of its changes removed, or the ``paper-literal``
+network with one change added. Figure 10 (the channels, 1200 ms + 400 ms): the channel probes against the
+modal probes (``probe_basis = "zernike"``) and the network's widths, alone and together. A row's settings
+are AI settings (the same fields ``--set controller.<field>=...`` takes). Finished rows are kept (the
+runner resumes), so the script can be rerun to add rows.
 
     python3 scripts/ablation.py --seed 101 --out ablation_runs [--rows without-keras,literal+keras]
+    python3 scripts/ablation.py --figure fig10 --seed 101 --rows widths,zernike-probes
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-from powerbeam.experiments.definitions import AI_ZERNIKE_SOFT, IMAGE_ZERNIKE, ms, runs
+from powerbeam.experiments.definitions import AI_ZERNIKE_SOFT, IMAGE_CHANNELS, IMAGE_ZERNIKE, MODAL_PROBES, ms, runs
 from powerbeam.experiments.runner import run_spec
 
 LITERAL = dict(AI_ZERNIKE_SOFT)
@@ -42,6 +45,21 @@ ROWS: dict[str, tuple[str, dict]] = {
     "literal+feature-norm": ("... + feature standardization", dict(LITERAL, feature_norm_steps=500)),
 }
 
+CHANNELS = dict(IMAGE_CHANNELS, strategy="soft")
+"""Figure 10's soft AI (image conditioning: channel probes 0.2 / 0.03, the network 10K / 6K = 570 / 342 wide)."""
+WIDE = dict(gru_units=570, dense_units=342)
+
+FIG10_ROWS: dict[str, tuple[str, dict]] = {
+    "channels": ("image conditioning: channel probes 0.2 / 0.03, 570 / 342 wide", dict(CHANNELS)),
+    "modal": ("modal probes 0.08 / 0.01 alone (570 / 342)", dict(CHANNELS, **MODAL_PROBES, **WIDE)),
+    "modal-0.2": ("modal probes 0.2 / 0.03 (570 / 342)",
+                  dict(CHANNELS, **WIDE, probe_basis="zernike", a_sigma=0.2, b_sigma=0.03)),
+    "widths": ("widths 10Q / 6Q = 140 / 84 alone (channel probes)", dict(CHANNELS, gru_units=140, dense_units=84)),
+    "zernike-probes": ("modal probes + widths 140 / 84 (`--probes zernike`)", dict(CHANNELS, **MODAL_PROBES)),
+}
+FIGURES = {"fig8": ("ai-soft-zernike", ROWS, 400.0, 200.0), "fig10": ("ai-soft-s", FIG10_ROWS, 1200.0, 400.0)}
+"""Per figure: the AI spec the rows replace the settings of, its rows, the default training / inference ms."""
+
 
 def row_numbers(summary: dict) -> dict:
     """Training / inference J and the diagnostics of one run's summary."""
@@ -60,34 +78,40 @@ def _fmt(v) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--figure", choices=sorted(FIGURES), default="fig8")
     parser.add_argument("--seed", type=int, default=101)
-    parser.add_argument("--train-ms", type=float, default=400.0)
-    parser.add_argument("--infer-ms", type=float, default=200.0)
-    parser.add_argument("--rows", default=",".join(ROWS), help="comma-separated row names: " + ", ".join(ROWS))
+    parser.add_argument("--train-ms", type=float, help="training window (fig8 400, fig10 1200)")
+    parser.add_argument("--infer-ms", type=float, help="inference window (fig8 200, fig10 400)")
+    parser.add_argument("--rows", help="comma-separated row names (default all): fig8 " + ", ".join(ROWS)
+                        + "; fig10 " + ", ".join(FIG10_ROWS))
     parser.add_argument("--out", default="ablation_runs")
     args = parser.parse_args()
     if args.seed < 100:
         parser.error("ablation rows tune: use a seed >= 100 (seeds 1-3 are for reporting)")
-    names = [r for r in args.rows.split(",") if r]
-    unknown = [r for r in names if r not in ROWS]
+    prefix, rows, train_ms, infer_ms = FIGURES[args.figure]
+    names = [r for r in (args.rows or ",".join(rows)).split(",") if r]
+    unknown = [r for r in names if r not in rows]
     if unknown:
-        parser.error(f"unknown rows {unknown}; choose from {', '.join(ROWS)}")
-    base = next(s for s in runs("fig8", "fast", args.seed) if s.name.startswith("ai-soft-zernike"))
-    train, total = ms(args.train_ms), ms(args.train_ms + args.infer_ms)
+        parser.error(f"unknown rows {unknown} for {args.figure}; choose from {', '.join(rows)}")
+    base = next(s for s in runs(args.figure, "fast", args.seed) if s.name.startswith(prefix))
+    train_ms = train_ms if args.train_ms is None else args.train_ms
+    infer_ms = infer_ms if args.infer_ms is None else args.infer_ms
+    train, total = ms(train_ms), ms(train_ms + infer_ms)
     out = Path(args.out)
     results = {}
+    tag = "" if args.figure == "fig8" else f"{args.figure}-"  # figure 8's rows keep their earlier names
     for name in names:
-        label, settings = ROWS[name]
+        label, settings = rows[name]
         # Frames every 1000th (commands all): 20 000 fast-beam frames are 320 MB a row.
-        spec = replace(base, name=f"{name}-s{args.seed}", steps=total, train_steps=train, settings=settings,
-                       record_every=1000)
+        spec = replace(base, name=f"{tag}{name}-s{args.seed}", steps=total, train_steps=train,
+                       settings=settings, record_every=1000)
         result = run_spec(spec, out, threads=1, progress=True)
         results[name] = {"label": label, "wall_s": result.summary["wall_s"], **row_numbers(result.summary)}
         r = results[name]
         print(f"| {label} | {_fmt(r['train'])} | {_fmt(r['inference'])} | {_fmt(r['tilt_train'])} / "
               f"{_fmt(r['tilt_inference'])} | {_fmt(r['image_share'])} | {_fmt(r['dead'])} | "
               f"{_fmt(r['probe_rule'])} |", flush=True)
-    (out / f"ablation-s{args.seed}.json").write_text(json.dumps(results, indent=2))
+    (out / f"ablation-{tag}s{args.seed}.json").write_text(json.dumps(results, indent=2))
 
 
 if __name__ == "__main__":
