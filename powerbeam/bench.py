@@ -134,11 +134,13 @@ def breakdown(rows: list[dict], rtt_mean_us: float) -> dict | None:
     """Where a lockstep exchange's time goes (mean us per stage, the median over the rounds): the controller's
     and the plant's stages (controller.service.CONTROLLER_STAGES, plant.service.PLANT_STAGES) and the transport,
     the part of the RTT that neither side spends in its own code: RTT mean - controller put - plant stages. The
-    exchange is the RTT plus the controller's stages before its put."""
-    controller = [row.get("stages_us") for row in rows]
-    plant = [row.get("plant_stages_us") for row in rows]
-    if not all(controller) or not all(plant):
+    exchange is the RTT plus the controller's stages before its put. None if no round has both sides' stages."""
+    # A round too short to pass the controller's warm-up has no stages: the rounds that have both sides count.
+    pairs = [(row["stages_us"], row["plant_stages_us"]) for row in rows
+             if row.get("stages_us") and row.get("plant_stages_us")]
+    if not pairs:
         return None
+    controller, plant = [c for c, _ in pairs], [p for _, p in pairs]
 
     def medians(parts: list[dict]) -> dict[str, float]:
         return {k: float(np.median([p[k] for p in parts])) for k in parts[0]}

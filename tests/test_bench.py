@@ -26,7 +26,9 @@ def bench(*args: str) -> dict:
 
 def test_bench_latency_reports_every_figure(tmp_path) -> None:
     plot = tmp_path / "rtt.png"
-    r = bench("latency", "--duration", "0.5", "--rounds", "2", "--quiet", "--plot", str(plot))
+    # 0.5 s per case and round: the controller's 200 warm-up exchanges leave a few hundred measured ones even on a
+    # slow day (at 0.25 s, ~900 exchanges/s left some rounds none and no stages to break down).
+    r = bench("latency", "--duration", "1.0", "--rounds", "2", "--quiet", "--plot", str(plot))
     assert set(r["cases"]) == {"raw", "loop_null", "loop_spgd"} and r["rounds"] == 2
     assert r["wait"] == {"spin_us": 0.0, "cpus": [], "strategy": "block"}  # every process alike, and said
     for name, case in r["cases"].items():
@@ -49,6 +51,18 @@ def test_bench_latency_reports_every_figure(tmp_path) -> None:
         parts = b["controller_us"]["put"] + sum(b["plant_us"].values()) + b["transport_us"]
         assert parts == pytest.approx(b["rtt_mean_us"])
         assert b["exchange_us"] > b["rtt_mean_us"]
+
+
+def test_breakdown_counts_the_rounds_that_passed_the_warm_up() -> None:
+    from powerbeam.bench import breakdown
+
+    ctl = {"copy": 1.0, "parse": 2.0, "step": 3.0, "encode": 4.0, "put": 5.0}
+    pla = {"copy": 1.0, "decode": 1.0, "compute": 10.0, "encode": 2.0, "put": 6.0}
+    short = {"stages_us": None, "plant_stages_us": dict(pla, compute=99.0)}  # a round inside the warm-up
+    b = breakdown([{"stages_us": ctl, "plant_stages_us": pla}, short], rtt_mean_us=100.0)
+    assert b["plant_us"] == pla and b["controller_us"] == ctl  # the short round's plant stages are not mixed in
+    assert b["transport_us"] == pytest.approx(100.0 - 5.0 - 20.0) and b["exchange_us"] == pytest.approx(110.0)
+    assert breakdown([short, short], rtt_mean_us=100.0) is None
 
 
 def test_bench_recorder_has_zero_loss() -> None:
