@@ -127,6 +127,15 @@ class ControlSpace:
         tilt = ZernikeBasis.from_description(description, 1)
         return self.scale[:, None] * np.linalg.pinv(tilt.matrix)
 
+    def mode_map(self, description: RigDescription, zernike_order: int,
+                 tilt_scaling: TiltScaling = "least_squares") -> np.ndarray:
+        """(Q, D) matrix: the Zernike modes R (section 2.6) as changes of the channel coordinates, R / s, so a
+        row times xi = 1 is 1 rad RMS of that mode (the AI's modal probes). Raises GeometryError without a
+        fiber-array geometry."""
+        if self.basis is not None:
+            raise SpaceError("mode_map is a channels-space map (Zernike coordinates are the modes)")
+        return ZernikeBasis.from_description(description, zernike_order, tilt_scaling).matrix / self.scale
+
     def rig_tilt_gain(self, description: RigDescription) -> float | None:
         """Zernike tilt (rad RMS) that moves the target spot by one PVA pixel: k R p / (2 L).
 

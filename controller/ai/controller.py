@@ -30,7 +30,7 @@ from controller.base import Action, Controller
 from controller.perturbation import PerturbationSchedule, perturbation_rng
 from controller.space import ControlSpace
 from controller.spgd import SPGD, SPGDConfig
-from controller.zernike import GeometryError, ZernikeBasis, mode_count
+from controller.zernike import GeometryError, mode_count
 from protocol.messages import Frame, RigDescription
 
 SAVE_FORMAT = "powerbeam-ai-1"
@@ -148,12 +148,11 @@ class AIController(Controller):
         if c.probe_basis != "zernike":
             return None
         try:
-            basis = ZernikeBasis.from_description(description, c.zernike_order, c.tilt_scaling)
+            return self.space.mode_map(description, c.zernike_order, c.tilt_scaling)
         except GeometryError as exc:
             from controller.settings import ControllerConfigError
 
             raise ControllerConfigError(f"{self.name}: probe_basis = zernike: {exc}") from None
-        return basis.matrix / self.space.scale
 
     def _spgd_gains(self, description: RigDescription) -> tuple[float, float]:
         """(a_gamma, b_gamma) of the SPGD part w in the combined mode: the settings, else SPGD's defaults."""
