@@ -1,4 +1,5 @@
-"""Shared pytest set-up: the ``slow`` marker (run with ``--runslow``), free ports, GPU skip, a private cache.
+"""Shared pytest set-up: the ``slow`` marker (run with ``--runslow``), free ports, GPU skip, a private cache,
+one OpenMP thread per pytest-xdist worker.
 
 Shared test helpers (services, taps, rig descriptions) live in ``tests/helpers.py``; no test
 module imports another.
@@ -22,8 +23,19 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 def pytest_configure(config: pytest.Config) -> None:
+    # pytest-xdist's workers (``-n auto`` in pyproject.toml: one per core) share the cores: one OpenMP thread each
+    # for torch (and the services they start), or two workers' thread pools spin against each other (measured on
+    # 2 cores: 470 s with torch's default threads, 326 s with one, 523 s serial). Set before any worker starts.
+    if not hasattr(config, "workerinput") and (getattr(config.option, "numprocesses", 0) or 0) > 1:
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
     # A cache of the session's own (FFTW wisdom, J_vac optima), inherited by every child process:
     # no test may pass or fail because of files an earlier run left in the home directory.
+    # Under pytest-xdist each worker has its own: two workers planning the same FFT shape at once can measure
+    # different plans (different last bits), and a test's child processes must load the plan its own process made.
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker and os.environ.get("POWERBEAM_TEST_CACHE_WORKER") != worker:
+        os.environ.pop("POWERBEAM_TEST_CACHE", None)
+        os.environ["POWERBEAM_TEST_CACHE_WORKER"] = worker
     if "POWERBEAM_TEST_CACHE" not in os.environ:  # a nested pytest (slow fuzz) shares its parent's
         path = tempfile.mkdtemp(prefix="powerbeam-test-cache-")
         config._powerbeam_cache = path  # type: ignore[attr-defined]
@@ -54,6 +66,15 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(skip_slow)
         if "gpu" in item.keywords and not has_cuda:
             item.add_marker(skip_gpu)
+    if hasattr(config, "workerinput"):
+        # Under pytest-xdist the longest work first (the Ray modules, in-process runs, services), so no worker
+        # starts a minute-long test while the other runs out of tests. Every worker sorts alike (xdist checks).
+        def rank(item: pytest.Item) -> int:
+            if item.get_closest_marker("xdist_group"):
+                return 0
+            return 1 if "long" in item.keywords else 2 if "hil" in item.keywords else 3
+
+        items.sort(key=rank)
 
 
 @pytest.fixture

@@ -23,6 +23,9 @@ from protocol.codec import decode_command, decode_frame, decode_rig_description
 from recorder.reading import RecordingScan
 from tests.helpers import recorded_phase_means
 
+# Ray instances (embedded or `ray start`) run one at a time: pytest-xdist keeps these modules on one worker.
+pytestmark = pytest.mark.xdist_group("ray")
+
 
 def invoke(*args: str):
     return CliRunner().invoke(experiment_command, list(args), catch_exceptions=False)

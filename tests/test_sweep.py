@@ -25,6 +25,9 @@ from powerbeam.launcher import free_port
 
 HERE = Path(__file__).parent
 
+# Ray instances (embedded or `ray start`) run one at a time: pytest-xdist keeps these modules on one worker.
+pytestmark = pytest.mark.xdist_group("ray")
+
 
 def test_engine_choice(monkeypatch) -> None:
     monkeypatch.delenv(RAY_ADDRESS_ENV, raising=False)
