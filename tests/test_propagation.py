@@ -38,14 +38,18 @@ def _gaussian_at(n: int, delta: float, w0: float, z: float) -> np.ndarray:
 
 @pytest.mark.parametrize("backend", ["fftw", "torch"])
 def test_vacuum_gaussian_beam_matches_analytic(backend):
-    """W0 = 2 cm over 5 km (W = 8.70 cm): peak-normalized |dI| <= 1e-3, with sub-steps and the absorber."""
+    """W0 = 2 cm over 5 km (W = 8.70 cm): peak-normalized |dI| <= 1e-3, with sub-steps and the absorber;
+    the field itself, phase included, to 1e-4 of its peak (measured 5e-7): the conjugate transfer function
+    (propagation towards -z) gives the same intensity and a field 1.95 of its peak away."""
     n, delta = 256, 0.8 / 256
     prop = SplitStepPropagator(n, delta, LAMBDA, L, backend=backend)
     assert len(prop.step_distances) == math.ceil(L / fresnel_limit(n, delta, LAMBDA))
     out = prop.backend.to_numpy(prop.propagate(_gaussian(n, delta, 0.02)))
+    ref = _gaussian_at(n, delta, 0.02, L)
     i_num = np.abs(out) ** 2
-    i_ref = np.abs(_gaussian_at(n, delta, 0.02, L)) ** 2
+    i_ref = np.abs(ref) ** 2
     assert np.max(np.abs(i_num - i_ref)) / i_ref.max() <= 1e-3
+    assert np.max(np.abs(out - ref)) / np.abs(ref).max() <= 1e-4
     # The 1/e^2 radius W = W0 sqrt(1 + (z/zR)^2) = 8.70 cm.
     x = (np.arange(n) - (n - 1) / 2) * delta
     w2 = 2 * np.sum(i_num * (x[None, :] ** 2 + x[:, None] ** 2)) / np.sum(i_num)
