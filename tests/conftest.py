@@ -22,21 +22,24 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     )
 
 
+def _xdist_workers(config: pytest.Config) -> int:
+    """How many pytest-xdist workers this process starts: 0 in a worker, in a serial run and without xdist."""
+    return 0 if hasattr(config, "workerinput") else int(getattr(config.option, "numprocesses", 0) or 0)
+
+
 def pytest_configure(config: pytest.Config) -> None:
     # pytest-xdist's workers (``-n auto`` in pyproject.toml: one per core) share the cores: one OpenMP thread each
     # for torch (and the services they start), or two workers' thread pools spin against each other (measured on
     # 2 cores: 470 s with torch's default threads, 326 s with one, 523 s serial). Set before any worker starts.
-    if not hasattr(config, "workerinput") and (getattr(config.option, "numprocesses", 0) or 0) > 1:
+    workers = _xdist_workers(config)
+    if workers > 1:
         os.environ.setdefault("OMP_NUM_THREADS", "1")
     # A cache of the session's own (FFTW wisdom, J_vac optima), inherited by every child process:
     # no test may pass or fail because of files an earlier run left in the home directory.
-    # Under pytest-xdist each worker has its own: two workers planning the same FFT shape at once can measure
-    # different plans (different last bits), and a test's child processes must load the plan its own process made.
-    worker = os.environ.get("PYTEST_XDIST_WORKER")
-    if worker and os.environ.get("POWERBEAM_TEST_CACHE_WORKER") != worker:
-        os.environ.pop("POWERBEAM_TEST_CACHE", None)
-        os.environ["POWERBEAM_TEST_CACHE_WORKER"] = worker
-    if "POWERBEAM_TEST_CACHE" not in os.environ:  # a nested pytest (slow fuzz) shares its parent's
+    # Under pytest-xdist the workers make one each, not the process that starts them: two workers planning the
+    # same FFT shape at once can measure different plans (different last bits), and a test's child processes
+    # must load the plan its own process made.
+    if not workers and "POWERBEAM_TEST_CACHE" not in os.environ:  # a nested pytest (slow fuzz) shares its parent's
         path = tempfile.mkdtemp(prefix="powerbeam-test-cache-")
         config._powerbeam_cache = path  # type: ignore[attr-defined]
         os.environ["POWERBEAM_CACHE"] = path
