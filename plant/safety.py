@@ -47,13 +47,14 @@ class CommandGuard:
     def admit(self, control: np.ndarray) -> tuple[np.ndarray, int]:
         """The control to apply and the frame flags it earns (CLAMPED, SLEW_LIMITED)."""
         flags = FrameFlag.NONE
-        applied = np.clip(control, self.lower, self.upper)
-        if not np.array_equal(applied, control):
+        # minimum(maximum()) is np.clip's result for the finite controls the codec admits, at half its cost.
+        applied = np.minimum(np.maximum(control, self.lower), self.upper)
+        if (applied != control).any():
             flags |= FrameFlag.CLAMPED
             self.counters.clamped += 1
         if self._has_slew:
-            limited = np.clip(applied, self._last - self.slew, self._last + self.slew)
-            if not np.array_equal(limited, applied):
+            limited = np.minimum(np.maximum(applied, self._last - self.slew), self._last + self.slew)
+            if (limited != applied).any():
                 flags |= FrameFlag.SLEW_LIMITED
                 self.counters.slew_limited += 1
             applied = limited

@@ -70,6 +70,7 @@ class TrackingRig(EmulatedRig):
         self.pixel_pitch = 2 * c.half_width / c.grid
         # Pixel centres: x_i = -half_width + (i + 1/2) pitch, the same along y (rows).
         self.axis = -c.half_width + (np.arange(c.grid) + 0.5) * self.pixel_pitch
+        self._axes = np.stack((self.axis, self.axis))
         self._metric_window = np.exp(-self.axis**2 / c.beta2**2)
         self._metric_norm = (1 / np.pi) * (1 / c.beta1**2 + 1 / c.beta2**2) * self.pixel_pitch**2
         self.trajectory: Trajectory = (
@@ -95,31 +96,36 @@ class TrackingRig(EmulatedRig):
     def describe(self) -> RigDescription:
         return self._description
 
-    def spot_profiles(self, control: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """The separable factors (along x, along y) of the spot of equation (I).
+    def spot_profiles(self, control: np.ndarray, t: float) -> np.ndarray:
+        """The separable factors of the spot of equation (I): row 0 along x, row 1 along y.
 
-        Values below sqrt(FLT_MIN) ~ 1.1e-19 are set to zero: their products would be
-        float32 denormals, which are ~10x slower to multiply and carry no signal
-        (the image is exact to 1e-19 of its peak).
+        Both rows are computed in one pass of each operation (the loop's per-frame cost is the
+        number of numpy calls, not their size). Values below sqrt(FLT_MIN) ~ 1.1e-19 are set to
+        zero: their products would be float32 denormals, which are ~10x slower to multiply and
+        carry no signal (the image is exact to 1e-19 of its peak).
         """
         x_t, y_t = self.trajectory.position(t)
-        b1 = self.config.beta1
-        gx = np.exp(-((self.axis - x_t + control[0]) ** 2) / b1**2)
-        gy = np.exp(-((self.axis - y_t + control[1]) ** 2) / b1**2)
-        gx[gx < _UNDERFLOW] = 0.0
-        gy[gy < _UNDERFLOW] = 0.0
-        return gx, gy
+        g = self._axes - np.array(((x_t,), (y_t,)))
+        g += control[:2, None]
+        np.square(g, out=g)
+        # -(d^2) / beta1^2, with the sign in the divisor: IEEE division is sign-symmetric, so the same bits.
+        np.divide(g, -self.config.beta1**2, out=g)
+        np.exp(g, out=g)
+        np.putmask(g, g < _UNDERFLOW, 0.0)
+        return g
 
     def measure(self, control: np.ndarray, t: float) -> tuple[float, np.ndarray]:
         """Spot image (I) and metric (M) by grid quadrature; both separable, so O(N) + one outer product."""
-        gx, gy = self.spot_profiles(control, t)
+        g = self.spot_profiles(control, t)
+        gx, gy = g[0], g[1]
         metric = float(self._metric_norm * (gx @ self._metric_window) * (gy @ self._metric_window))
         # Only the rows and columns the spot reaches are multiplied; the rest of the frame is zero.
         image = np.zeros((gy.size, gx.size), dtype=np.float32)
         cols, rows = np.flatnonzero(gx), np.flatnonzero(gy)
         if cols.size and rows.size:
             c0, c1, r0, r1 = cols[0], cols[-1] + 1, rows[0], rows[-1] + 1
-            np.multiply.outer(gy[r0:r1].astype(np.float32), gx[c0:c1].astype(np.float32), out=image[r0:r1, c0:c1])
+            g32 = g.astype(np.float32)
+            np.multiply.outer(g32[1, r0:r1], g32[0, c0:c1], out=image[r0:r1, c0:c1])
         return metric, image
 
     def analytic_metric(self, control: np.ndarray, t: float) -> float:

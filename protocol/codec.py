@@ -145,13 +145,28 @@ def encode_frame(frame: Frame) -> bytes:
         flags=frame.flags,
         control=np.asarray(frame.control, dtype=np.float64).tolist(),
     ).SerializeToString()
-    image_head = pb.Image(
-        width=image.shape[1], height=image.shape[0], pixel_pitch_m=frame.pixel_pitch_m, encoding=IMAGE_ENCODING
-    ).SerializeToString()
-    pixels = memoryview(image).cast("B")
-    data_field_head = IMAGE_TAG + encode_varint(pixels.nbytes)
-    image_len = len(image_head) + len(data_field_head) + pixels.nbytes
-    return b"".join((head, IMAGE_TAG, encode_varint(image_len), image_head, data_field_head, pixels))
+    return b"".join((head, _image_prefix(image.shape, frame.pixel_pitch_m), memoryview(image).cast("B")))
+
+
+_IMAGE_PREFIXES: dict[tuple[int, int, float], bytes] = {}
+
+
+def _image_prefix(shape: tuple[int, int], pixel_pitch_m: float) -> bytes:
+    """The bytes of a frame's image field before its pixels (tag, length, the Image header, the data field's
+    tag and length): the same for every frame of a rig, so they are made once per shape and pitch."""
+    key = (shape[0], shape[1], pixel_pitch_m)
+    prefix = _IMAGE_PREFIXES.get(key)
+    if prefix is None:
+        image_head = pb.Image(
+            width=shape[1], height=shape[0], pixel_pitch_m=pixel_pitch_m, encoding=IMAGE_ENCODING
+        ).SerializeToString()
+        nbytes = shape[0] * shape[1] * _PIXEL.itemsize
+        data_field_head = IMAGE_TAG + encode_varint(nbytes)
+        image_len = len(image_head) + len(data_field_head) + nbytes
+        prefix = IMAGE_TAG + encode_varint(image_len) + image_head + data_field_head
+        if pixel_pitch_m > 0 and len(_IMAGE_PREFIXES) < 64:  # a few rigs per process: bounded, never -0.0 or NaN
+            _IMAGE_PREFIXES[key] = prefix
+    return prefix
 
 
 def decode_frame(

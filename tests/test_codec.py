@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -59,16 +60,19 @@ def test_frame_round_trip() -> None:
 
 
 def test_frame_encoding_is_canonical_protobuf() -> None:
-    """The one-copy framing produces exactly the bytes protobuf itself would."""
-    for shape in [(1, 1), (3, 5), (256, 256), (17, 300)]:
-        f = make_frame(*shape, k=3)
-        ref = pb.Frame(
-            version=1, seq=f.seq, command_seq=f.command_seq, sim_time_s=f.sim_time_s,
-            publish_time_ns=f.publish_time_ns, metric=f.metric, flags=f.flags, control=list(f.control),
-            image=pb.Image(width=shape[1], height=shape[0], pixel_pitch_m=f.pixel_pitch_m, encoding="32FC1",
-                           data=f.image.tobytes()),
-        ).SerializeToString()
-        assert encode_frame(f) == ref
+    """The one-copy framing produces exactly the bytes protobuf itself would, for every shape and pixel pitch
+    encoded one after another (the image field's header is made once per shape and pitch, then reused)."""
+    for _ in range(2):
+        for shape in [(1, 1), (3, 5), (256, 256), (17, 300), (5, 3)]:
+            for pitch in (1.5e-3, 2.5e-4):
+                f = dataclasses.replace(make_frame(*shape, k=3), pixel_pitch_m=pitch)
+                ref = pb.Frame(
+                    version=1, seq=f.seq, command_seq=f.command_seq, sim_time_s=f.sim_time_s,
+                    publish_time_ns=f.publish_time_ns, metric=f.metric, flags=f.flags, control=list(f.control),
+                    image=pb.Image(width=shape[1], height=shape[0], pixel_pitch_m=pitch, encoding="32FC1",
+                                   data=f.image.tobytes()),
+                ).SerializeToString()
+                assert encode_frame(f) == ref, (shape, pitch)
 
 
 def test_command_round_trip() -> None:
