@@ -152,6 +152,51 @@ def breakdown(rows: list[dict], rtt_mean_us: float) -> dict | None:
             "exchange_us": exchange}
 
 
+def hot_exchange(controller: str = "spgd", exchanges: int = 3000, warmup: int = 300) -> dict[str, dict[str, float]]:
+    """The per-exchange work of the lockstep loop run in one process with no transport, its caches hot: the
+    same decode, rig, controller and encode calls as the services' stages (plant decode / compute / encode,
+    controller parse / step / encode), mean us per exchange after ``warmup``. Beside the services' breakdown it
+    says how much of their stage time is the code itself and how much is running it between Zenoh's threads
+    and the other process on a shared machine."""
+    from controller.core import ControllerCore, FrameAccounting
+    from controller.registry import build_controller
+    from plant.core import PlantCore
+    from plant.scenarios import make_rig
+    from protocol.codec import decode_command, decode_frame
+
+    clock = time.perf_counter_ns
+    with make_rig("tracking") as rig:
+        plant = PlantCore(rig)
+        desc = plant.description
+        k, shape = desc.num_channels, desc.image_shape
+        core = ControllerCore(build_controller(controller, desc), desc)
+        accounting = FrameAccounting()
+        sums = np.zeros(6)
+        payload = encode_command(core.start())
+        for i in range(warmup + exchanges):
+            t0 = clock()
+            command = decode_command(payload, channels=k)
+            t1 = clock()
+            frame = plant.handle(command)
+            t2 = clock()
+            data = encode_frame(frame)
+            t3 = clock()
+            frame = decode_frame(data, channels=k, image_shape=shape)
+            accounting.observe(frame.seq, frame.publish_time_ns, time.time_ns(), 1 << 62)
+            t4 = clock()
+            command = core.on_frame(frame)
+            t5 = clock()
+            payload = encode_command(command)
+            t6 = clock()
+            if i >= warmup:
+                sums += (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5)
+        frames = plant.frame_seq
+    mean = sums / exchanges / 1e3
+    return {"plant_us": dict(zip(("decode", "compute", "encode"), mean[:3].tolist(), strict=True)),
+            "controller_us": dict(zip(("parse", "step", "encode"), mean[3:].tolist(), strict=True)),
+            "exchanges": exchanges, "frames": frames}
+
+
 def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_rate_hz: float = 500.0,
                   rig: str = "bench", progress: Callable[[str], None] | None = None,
                   keep_samples: bool = False, rounds: int = 3, wait: WaitConfig | None = None) -> dict:
@@ -191,6 +236,7 @@ def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_ra
                 values = [row[key] for row in rows if row.get(key) is not None]
                 cases[name][key] = float(np.median(values)) if values else None
             cases[name]["breakdown"] = breakdown(rows, cases[name]["rtt_mean_us"])
+            cases[name]["hot"] = hot_exchange("none" if name == "loop_null" else "spgd")
         (tmp / "freerun").mkdir()
         say(f"freerun: plant at {freerun_rate_hz:g} Hz, SPGD, {duration_s:g} s")
         summary, samples["freerun"], plant = _loop_case(tmp / "freerun", "freerun", "spgd", duration_s, rig, budget_us,

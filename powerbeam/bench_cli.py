@@ -65,6 +65,17 @@ def format_breakdown(r: dict) -> list[str]:
             lines.append(f"    {side:10s} {parts}  (sum {sum(b[f'{side}_us'].values()):.1f})")
         lines.append(f"    {'transport':10s} {b['transport_us']:.1f}  (RTT - controller put - plant; raw ping-pong "
                      f"RTT mean {r['cases']['raw']['rtt_mean_us']:.0f})")
+        hot = r["cases"][name].get("hot")
+        if hot:
+            for side in ("controller", "plant"):
+                parts = "  ".join(f"{k} {v:.1f}" for k, v in hot[f"{side}_us"].items())
+                lines.append(f"    {side + ' hot':10s} {parts}  (sum {sum(hot[f'{side}_us'].values()):.1f}; the same "
+                             f"calls in one process, no transport)")
+    raw_p50 = r["cases"]["raw"]["rtt_p50_us"]
+    hot = r["cases"]["loop_spgd"].get("hot")
+    if hot:
+        lines.append(f"  the p50 goal (1.3x) leaves {0.3 * raw_p50:.0f} us (0.3 x raw p50) for the plant's decode, "
+                     f"compute and encode, which take {sum(hot['plant_us'].values()):.0f} us hot in one process")
     return lines
 
 

@@ -51,6 +51,20 @@ def test_bench_latency_reports_every_figure(tmp_path) -> None:
         parts = b["controller_us"]["put"] + sum(b["plant_us"].values()) + b["transport_us"]
         assert parts == pytest.approx(b["rtt_mean_us"])
         assert b["exchange_us"] > b["rtt_mean_us"]
+        # Beside it, the same calls in one process: every stage a positive mean over the measured exchanges.
+        hot = r["cases"][name]["hot"]
+        assert list(hot["plant_us"]) == ["decode", "compute", "encode"]
+        assert list(hot["controller_us"]) == ["parse", "step", "encode"]
+        assert all(v > 0 for v in [*hot["plant_us"].values(), *hot["controller_us"].values()])
+
+
+def test_hot_exchange_runs_the_loop_it_times() -> None:
+    """The in-process reference closes the loop it times: one frame per command, the warm-up's included."""
+    from powerbeam.bench import hot_exchange
+
+    for controller in ("none", "spgd"):
+        hot = hot_exchange(controller, exchanges=40, warmup=10)
+        assert hot["exchanges"] == 40 and hot["frames"] == 50, controller
 
 
 def test_breakdown_counts_the_rounds_that_passed_the_warm_up() -> None:
