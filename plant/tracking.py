@@ -16,6 +16,7 @@ rig description (pixel pitch 10/256 "m" for the default grid).
 from __future__ import annotations
 
 import json
+import math
 from typing import Literal
 
 import numpy as np
@@ -71,6 +72,7 @@ class TrackingRig(EmulatedRig):
         # Pixel centres: x_i = -half_width + (i + 1/2) pitch, the same along y (rows).
         self.axis = -c.half_width + (np.arange(c.grid) + 0.5) * self.pixel_pitch
         self._axes = np.stack((self.axis, self.axis))
+        self._reach = c.beta1 * math.sqrt(-math.log(_UNDERFLOW))
         self._metric_window = np.exp(-self.axis**2 / c.beta2**2)
         self._metric_norm = (1 / np.pi) * (1 / c.beta1**2 + 1 / c.beta2**2) * self.pixel_pitch**2
         self.trajectory: Trajectory = (
@@ -119,14 +121,28 @@ class TrackingRig(EmulatedRig):
         g = self.spot_profiles(control, t)
         gx, gy = g[0], g[1]
         metric = float(self._metric_norm * (gx @ self._metric_window) * (gy @ self._metric_window))
-        # Only the rows and columns the spot reaches are multiplied; the rest of the frame is zero.
+        # Only the rows and columns the spot reaches are multiplied; the rest of the frame is zero. Where it
+        # reaches is known from its centre (a window a pixel wider than the profiles' support: the extra
+        # pixels hold zeros, whose products are the zeros around them), which costs no pass over the profiles.
         image = np.zeros((gy.size, gx.size), dtype=np.float32)
-        cols, rows = np.flatnonzero(gx), np.flatnonzero(gy)
-        if cols.size and rows.size:
-            c0, c1, r0, r1 = cols[0], cols[-1] + 1, rows[0], rows[-1] + 1
+        x_t, y_t = self.trajectory.position(t)
+        c0, c1 = self._support(x_t - control[0])
+        r0, r1 = self._support(y_t - control[1])
+        if c0 < c1 and r0 < r1:
             g32 = g.astype(np.float32)
             np.multiply.outer(g32[1, r0:r1], g32[0, c0:c1], out=image[r0:r1, c0:c1])
         return metric, image
+
+    def _support(self, centre: float) -> tuple[int, int]:
+        """Pixel range [i0, i1) holding every nonzero value of a profile centred at ``centre``, with a pixel
+        to spare on each side: values are nonzero where (x - centre)^2 <= -beta1^2 ln(1.1e-19)."""
+        c = self.config
+        reach = self._reach
+        lo = (centre - reach + c.half_width) / self.pixel_pitch - 0.5
+        hi = (centre + reach + c.half_width) / self.pixel_pitch - 0.5
+        if not (hi >= -1 and lo <= c.grid):  # off the grid (or not finite): nothing to draw
+            return 0, 0
+        return max(math.floor(lo) - 1, 0), min(math.ceil(hi) + 2, c.grid)
 
     def analytic_metric(self, control: np.ndarray, t: float) -> float:
         """Closed form of (M) on the infinite plane, for validation."""

@@ -40,6 +40,26 @@ def test_image_is_the_gaussian_spot_of_equation_I() -> None:
     assert abs(rig.axis[col] - (x_t - u[0])) < rig.pixel_pitch and abs(rig.axis[row] - (y_t - u[1])) < rig.pixel_pitch
 
 
+def test_image_keeps_every_pixel_of_the_spot_to_its_cut() -> None:
+    """The frame draws the spot everywhere both separable factors are above the 1.1e-19 cut (below it they
+    would be float32 denormals), relative error < 1e-6 there, and zero elsewhere: checked against the formula
+    on the whole grid, for spots in the middle, at the edges and off the grid."""
+    for config in (TrackingConfig(), TrackingConfig(grid=64, beta1=0.4), TrackingConfig(beta1=0.17)):
+        rig = TrackingRig(config)
+        rng = np.random.default_rng(4)
+        x_t, y_t = rig.trajectory.position(0.0)
+        offsets = [*rng.uniform(-6, 6, (30, 2)), (4.9, 0.0), (-5.3, 0.2), (0.0, 5.2), (7.6, -7.6), (9.0, 9.0)]
+        for offset in offsets:
+            u = np.array([x_t, y_t]) - np.asarray(offset)  # the spot's centre at ``offset``
+            _, image = rig.measure(u, 0.0)
+            gx = np.exp(-((rig.axis - offset[0]) ** 2) / config.beta1**2)
+            gy = np.exp(-((rig.axis - offset[1]) ** 2) / config.beta1**2)
+            drawn = np.outer(gy >= 1.1e-19, gx >= 1.1e-19)
+            assert np.array_equal(image > 0, drawn), offset
+            expected = np.outer(gy, gx)[drawn]
+            assert np.all(np.abs(image[drawn] - expected) <= 1e-6 * expected), offset
+
+
 def test_circle_makes_one_revolution_per_period() -> None:
     rig = TrackingRig()
     assert rig.trajectory.position(0.0) == pytest.approx((0.0, 1.0))
