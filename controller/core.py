@@ -13,6 +13,8 @@ from controller.base import Action, Controller
 from controller.stats import RunStats
 from protocol.messages import Command, CommandKind, Frame, FrameFlag, RigDescription
 
+_PROBE = int(FrameFlag.PROBE)  # int arithmetic: IntFlag's operators are Python code, run every exchange
+
 
 class ControllerCore:
     """Command numbering, matching of frames to commands, and run statistics."""
@@ -58,7 +60,7 @@ class ControllerCore:
         if not self.answers_last_command(frame):
             self.stale_frames += 1
             return None
-        probe = bool(frame.flags & FrameFlag.PROBE) or self.last_kind is CommandKind.MEASURE
+        probe = bool(frame.flags & _PROBE) or self.last_kind is CommandKind.MEASURE
         self.stats.add_frame(self.controller.phase, frame.metric, probe)
         return self._command(self.controller.step(frame), frame.seq, clock)
 

@@ -16,6 +16,8 @@ from plant.rig import Rig
 from plant.safety import CommandGuard
 from protocol.messages import Command, CommandKind, Frame, FrameFlag, RigDescription
 
+_PROBE = int(FrameFlag.PROBE)  # int arithmetic: IntFlag's operators are Python code, run every exchange
+
 
 class CommandVerdict(enum.StrEnum):
     """What a command's sequence number says (docs/protocol.md, section 4)."""
@@ -62,7 +64,7 @@ class PlantCore:
         self.rig.apply_command(control, command.kind)
         self.last_command_seq = command.seq
         if command.kind is CommandKind.MEASURE:
-            flags |= FrameFlag.PROBE
+            flags |= _PROBE
         return self.measure(flags, clock)
 
     def classify(self, command: Command) -> CommandVerdict:

@@ -13,6 +13,8 @@ import numpy as np
 
 from protocol.messages import FrameFlag, RigDescription
 
+_CLAMPED, _SLEW_LIMITED = int(FrameFlag.CLAMPED), int(FrameFlag.SLEW_LIMITED)
+
 
 @dataclass
 class GuardCounters:
@@ -46,21 +48,21 @@ class CommandGuard:
 
     def admit(self, control: np.ndarray) -> tuple[np.ndarray, int]:
         """The control to apply and the frame flags it earns (CLAMPED, SLEW_LIMITED)."""
-        flags = FrameFlag.NONE
+        flags = 0  # ints, not FrameFlag: IntFlag's operators are Python code, run every exchange
         # minimum(maximum()) is np.clip's result for the finite controls the codec admits, at half its cost.
         applied = np.minimum(np.maximum(control, self.lower), self.upper)
         if (applied != control).any():
-            flags |= FrameFlag.CLAMPED
+            flags |= _CLAMPED
             self.counters.clamped += 1
         if self._has_slew:
             limited = np.minimum(np.maximum(applied, self._last - self.slew), self._last + self.slew)
             if (limited != applied).any():
-                flags |= FrameFlag.SLEW_LIMITED
+                flags |= _SLEW_LIMITED
                 self.counters.slew_limited += 1
             applied = limited
         self._last = applied
         self.counters.accepted += 1
-        return applied, int(flags)
+        return applied, flags
 
     def settle(self, applied: np.ndarray) -> None:
         """The rig now holds ``applied`` without a command (the safe command in the safe state): the next

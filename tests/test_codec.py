@@ -101,6 +101,9 @@ def test_status_round_trip() -> None:
         (lambda m: m.control.append(1.0), ChannelCountMismatch, "58 values"),
         (lambda m: m.control.__setitem__(3, float("nan")), NonFiniteValue, r"control\[3\] = nan"),
         (lambda m: m.control.__setitem__(0, float("inf")), NonFiniteValue, "not finite"),
+        (lambda m: m.control.__setitem__(56, float("-inf")), NonFiniteValue, r"control\[56\] = -inf"),
+        (lambda m: (m.control.__setitem__(0, 1e308), m.control.__setitem__(9, float("nan"))), NonFiniteValue,
+         r"control\[9\] = nan"),
         (lambda m: setattr(m, "kind", 7), InvalidField, "unknown kind"),
         (lambda m: setattr(m, "flags", 1), InvalidField, "reserved flag"),
         (lambda m: setattr(m, "seq", 0), InvalidField, "seq"),
@@ -114,6 +117,15 @@ def test_bad_command_rejected(mutate, error, text) -> None:
         decode_command(msg.SerializeToString(), channels=57)
     assert isinstance(info.value, ProtocolError)
     assert info.value.message_type == "Command"
+
+
+def test_finite_controls_whose_sum_overflows_are_accepted() -> None:
+    """Huge finite controls are finite: a check that summed them first (their sum overflows to inf) would
+    reject them, in commands and frames alike."""
+    c = dataclasses.replace(make_command(), control=np.array([1.7e308] * 3 + [-1.7e308] * 54))
+    assert np.array_equal(decode_command(encode_command(c), channels=57).control, c.control)
+    f = dataclasses.replace(make_frame(), control=np.full(57, 1.7e308))
+    assert np.array_equal(decode_frame(encode_frame(f), channels=57, image_shape=(16, 12)).control, f.control)
 
 
 @pytest.mark.parametrize(
