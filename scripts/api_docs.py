@@ -38,7 +38,7 @@ SURFACE: dict[str, list[str]] = {
     "powerbeam.experiments.experiment": ["run_experiment"],
     "powerbeam.experiments.runner": ["run_spec", "RunResult"],
     "powerbeam.experiments.sweep": ["run_all", "choose_engine", "Engine", "SweepResult"],
-    "powerbeam.experiments.estimate": ["estimate", "makespan"],
+    "powerbeam.experiments.estimate": ["estimate", "scheduled_wall"],
     "powerbeam.bench": ["bench_latency"],
     "powerbeam.soak": ["soak"],
     "powerbeam.watchdog_bench": ["bench_watchdog"],

@@ -18,9 +18,9 @@ from pathlib import Path
 import pytest
 
 from powerbeam.experiments.definitions import runs
-from powerbeam.experiments.estimate import makespan
+from powerbeam.experiments.estimate import scheduled_wall
 from powerbeam.experiments.spec import ExperimentError
-from powerbeam.experiments.sweep import RAY_ADDRESS_ENV, Engine, choose_engine, run_all
+from powerbeam.experiments.sweep import RAY_ADDRESS_ENV, Engine, choose_engine, queue_order, run_all
 from powerbeam.launcher import free_port
 
 HERE = Path(__file__).parent
@@ -43,14 +43,47 @@ def test_engine_choice(monkeypatch) -> None:
         choose_engine(0, 1)
 
 
-def test_makespan_is_the_longest_first_schedule() -> None:
-    # By hand, longest first to the least loaded: three slots 7 | 5+2 | 4+3 -> 7; two slots 7 | 5, then 4 -> the 5
-    # (9), 3 -> the 7 (10), 2 -> the 9 (11) -> 11; one slot: the sum.
-    durations = [7.0, 5.0, 4.0, 3.0, 2.0]
-    assert makespan(durations, 3) == 7.0
-    assert makespan(durations, 2) == 11.0
-    assert makespan(durations, 1) == sum(durations)
-    assert makespan(durations, 10) == 7.0
+def test_scheduled_wall_is_the_drivers_schedule() -> None:
+    # By hand, in queue order to the first free slot: three slots 7 | 5+2 | 4+3 -> 7; two slots 7+3 | 5+4+2
+    # -> 11; one slot: the sum.
+    independent = [(f"r{i}", d, None) for i, d in enumerate([7.0, 5.0, 4.0, 3.0, 2.0])]
+    assert scheduled_wall(independent, 3) == 7.0
+    assert scheduled_wall(independent, 2) == 11.0
+    assert scheduled_wall(independent, 1) == 21.0
+    assert scheduled_wall(independent, 10) == 7.0
+    # A bound run starts when its own teacher has finished and a slot is free, not after every teacher-less
+    # run: two slots, A (10) | B (1) then B's bound (3) -> 10 (waiting for every teacher-less run: 13).
+    assert scheduled_wall([("A", 10.0, None), ("B", 1.0, None), ("bound-B", 3.0, "B")], 2) == 10.0
+    # ... and waits for it when it is the last to finish: A's bound after A -> 10 + 3.
+    assert scheduled_wall([("A", 10.0, None), ("B", 1.0, None), ("bound-A", 3.0, "A")], 2) == 13.0
+
+
+def test_next_ready_starts_a_bound_as_soon_as_its_teacher_has_finished() -> None:
+    """The driver's choice (local and Ray alike): the first queued run that can start; a run whose teacher
+    failed, or waits on nothing that can still finish, fails with that reason instead of holding the queue."""
+    from powerbeam.experiments.sweep import next_ready
+
+    specs = runs("fig8", "tiny", 1)
+    plain, fitted = (next(s for s in specs if (s.teacher is None) == alone) for alone in (True, False))
+
+    def spec(name: str, teacher: str | None = None):
+        return replace(fitted if teacher else plain, name=name, teacher=teacher)
+
+    a, b, bound_a, bound_b = spec("a"), spec("b"), spec("bound-a", "a"), spec("bound-b", "b")
+    queue = queue_order([bound_a, a, bound_b, b])
+    assert [s.name for s in queue] == ["a", "b", "bound-a", "bound-b"]
+    failures: list = []
+    assert next_ready(queue, {}, failures, set()) is a
+    assert next_ready(queue, {}, failures, {"a"}) is b
+    assert next_ready(queue, {}, failures, {"a", "b"}) is None  # both bounds wait: their teachers run
+    assert next_ready(queue, {"b": object()}, failures, {"a"}) is bound_b  # a still runs: b's bound starts
+    assert [s.name for s in queue] == ["bound-a"] and not failures
+    assert next_ready(queue, {"b": object()}, failures, set()) is None  # a failed (not finished, not running)
+    assert not queue and [f.name for f in failures] == ["bound-a"] and "its teacher run a " in failures[0].message
+    # Runs that wait on each other, nothing running: they fail rather than wait forever.
+    loop = [spec("x", "y"), spec("y", "x")]
+    failures = []
+    assert next_ready(loop, {}, failures, set()) is None and not loop and len(failures) == 2
 
 
 @pytest.mark.long
@@ -85,9 +118,8 @@ def test_estimate_for_nodes(tmp_path: Path) -> None:
     assert estimate["nodes"] == 3 and estimate["runs_per_node"] == 2
     assert estimate["total_s"] == pytest.approx(sum(per_run.values()))
     specs = runs("fig6", "tiny", 1)
-    first = makespan([per_run[s.name] for s in specs if s.teacher is None], 6)
-    second = makespan([per_run[s.name] for s in specs if s.teacher is not None], 6)
-    assert estimate["wall_s"] == pytest.approx(first + second)
+    assert estimate["wall_s"] == pytest.approx(
+        scheduled_wall([(s.name, per_run[s.name], s.teacher) for s in queue_order(specs)], 6))
     assert max(per_run.values()) <= estimate["wall_s"] < estimate["total_s"]
     bad = CliRunner().invoke(experiment_command, ["fig11", "--preset", "tiny", "--estimate", "--nodes", "0",
                                                   "--out", str(tmp_path)])

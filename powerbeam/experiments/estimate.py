@@ -20,6 +20,7 @@ from controller.registry import controller_info
 from powerbeam.experiments.definitions import runs
 from powerbeam.experiments.runner import machine, plant_settings, resolve_settings
 from powerbeam.experiments.spec import RunSpec
+from powerbeam.experiments.sweep import queue_order
 from protocol.files import write_json
 
 WARMUP = 8
@@ -61,13 +62,29 @@ def _time_mode(spec: RunSpec, device: str, training: bool) -> tuple[float, float
     return setup, (marks[-1] - marks[WARMUP - 1]) / MEASURED
 
 
-def makespan(durations: list[float], slots: int) -> float:
-    """Wall time of independent runs of ``durations`` on ``slots`` equal workers, longest first to the least loaded
-    (the order a scheduler with all runs queued ends up close to; within 4/3 of the optimum)."""
-    loads = [0.0] * max(slots, 1)
-    for d in sorted(durations, reverse=True):
-        heapq.heapreplace(loads, loads[0] + d)
-    return max(loads)
+def scheduled_wall(queue: list[tuple[str, float, str | None]], slots: int) -> float:
+    """Wall time of the sweep driver's schedule for (name, duration, teacher) runs in its queue order on ``slots``
+    equal workers (powerbeam.experiments.sweep.next_ready): each free slot takes the first queued run that can
+    start, a run fitted to a teacher once its teacher has finished (a teacher outside the queue has already)."""
+    slots = max(slots, 1)
+    pending = list(queue)
+    names = {name for name, _, _ in pending}
+    finished: set[str] = set()
+    running: list[tuple[float, str]] = []  # (end, name), a heap
+    now = 0.0
+    while pending or running:
+        while len(running) < slots:
+            ready = next((run for run in pending if run[2] is None or run[2] not in names or run[2] in finished),
+                         None)
+            if ready is None:
+                break
+            pending.remove(ready)
+            heapq.heappush(running, (now + ready[1], ready[0]))
+        if not running:  # the rest wait on runs that never end
+            break
+        now, name = heapq.heappop(running)
+        finished.add(name)
+    return now
 
 
 def default_slots(device: str) -> int:
@@ -82,8 +99,8 @@ def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=Non
     ``nodes`` nodes like this one running ``per_node`` runs each (default :func:`default_slots`).
 
     The supervised bound's fit (controller.ai.supervised; about a minute per 10^4 frames on fast) is
-    not included: only its inference exchanges are. The runs fitted to a teacher start after every other
-    run (powerbeam.experiments.sweep), so the sweep's wall time is the two stages' makespans added.
+    not included: only its inference exchanges are. The wall time is the sweep driver's schedule of these
+    costs (:func:`scheduled_wall`): runs in its queue order, each fitted to a teacher once that has finished.
     """
     if nodes < 1 or (per_node is not None and per_node < 1):
         from powerbeam.experiments.spec import ExperimentError
@@ -110,8 +127,7 @@ def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=Non
                               + (spec.exchanges - iterating) * c["apply_s_per_exchange"])
     total = sum(per_run.values())
     slots = nodes * per_node
-    wall = sum(makespan([per_run[s.name] for s in specs if (s.teacher is None) == first], slots)
-               for first in (True, False) if any((s.teacher is None) == first for s in specs))
+    wall = scheduled_wall([(s.name, per_run[s.name], s.teacher) for s in queue_order(specs)], slots)
     return {
         "experiment": name, "preset": preset, "device": device, "conditioning": conditioning,
         "seeds": sorted({s.seed for s in specs}), "bound_fits_excluded": sum(s.teacher is not None for s in specs),

@@ -37,7 +37,7 @@ from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from powerbeam.experiments.runner import RunResult, run_spec
 from powerbeam.experiments.spec import ExperimentError, RunSpec
-from powerbeam.experiments.sweep import Engine, EngineKind, Failure, SweepBar, last_line, runnable
+from powerbeam.experiments.sweep import Engine, EngineKind, Failure, SweepBar, last_line, next_ready
 from protocol.errors import UserError
 
 MAX_RETRIES = 3
@@ -162,22 +162,38 @@ class RaySweep:
     def __exit__(self, *exc) -> None:
         ray.shutdown()
 
-    def run(self, stage: list[RunSpec], runs_dir: Path, results: dict, failures: list[Failure],
+    def slots(self) -> int:
+        """Runs in flight at once: ``engine.workers`` when set, else as many as the cluster's CPUs (GPUs with
+        ``cuda``) hold now. The driver keeps the rest queued, so it decides which run starts next."""
+        if self.engine.workers > 0:
+            return self.engine.workers
+        resources = ray.cluster_resources()
+        if self.engine.gpus_per_run:
+            return max(int(resources.get("GPU", 0) // self.engine.gpus_per_run), 1)
+        return max(int(resources.get("CPU", 1) // max(self.engine.threads, 1)), 1)
+
+    def run(self, queue: list[RunSpec], runs_dir: Path, results: dict, failures: list[Failure],
             bar: SweepBar) -> None:
-        """Submit the stage's runs (at most ``engine.workers`` in flight on a cluster when set) and collect them."""
-        cap = self.engine.workers if self.engine.address is not None and self.engine.workers > 0 else len(stage)
-        queue = list(stage)
+        """Start the queued runs as Ray tasks, at most :meth:`slots` in flight, each as soon as a slot is free
+        and its teacher (if any) has finished (:func:`~powerbeam.experiments.sweep.next_ready`), and collect
+        them."""
+        queue = list(queue)
         flight: dict[ray.ObjectRef, RunSpec] = {}
         absolute = str(Path(runs_dir).resolve())
         while queue or flight:
-            while queue and len(flight) < cap:
-                spec = queue.pop(0)
+            cap = self.slots()
+            while len(flight) < cap:
+                spec = next_ready(queue, results, failures, {s.name for s in flight.values()})
+                if spec is None:
+                    break
                 ref = run_task.options(
                     name=f"{spec.experiment}/{spec.name}", num_cpus=self.engine.threads,
                     num_gpus=self.engine.gpus_per_run,
                     max_retries=MAX_RETRIES, retry_exceptions=False,
                 ).remote(spec, absolute, self.engine.device, self.engine.threads, self.progress)
                 flight[ref] = spec
+            if not flight:
+                break
             ready, _ = ray.wait(list(flight), num_returns=1, timeout=POLL_S)
             for ref in ready:
                 spec = flight.pop(ref)
@@ -211,13 +227,11 @@ class RaySweep:
                 "ray_version": ray.__version__}
 
 
-def run_ray(stages: list[list[RunSpec]], runs_dir: Path, engine: Engine, results: dict, failures: list[Failure],
+def run_ray(queue: list[RunSpec], runs_dir: Path, engine: Engine, results: dict, failures: list[Failure],
             bar: SweepBar, isolated: bool = False) -> dict:
-    """Run the stages on Ray (the runnable ones of each stage: a run whose teacher failed fails too); returns the
-    engine record."""
+    """Run the queued runs on Ray (a run whose teacher failed fails too); returns the engine record."""
     with RaySweep(engine, isolated) as sweep:
-        for stage in stages:
-            sweep.run(runnable(stage, results, failures), runs_dir, results, failures, bar)
+        sweep.run(queue, runs_dir, results, failures, bar)
         return sweep.describe()
 
 
@@ -245,19 +259,19 @@ def bring_up_loopback() -> None:
         fcntl.ioctl(s, siocsifflags, struct.pack("16sH14s", b"lo", flags | iff_up, b""))
 
 
-def run_embedded(stages: list[list[RunSpec]], runs_dir: Path, engine: Engine, results: dict,
+def run_embedded(queue: list[RunSpec], runs_dir: Path, engine: Engine, results: dict,
                  failures: list[Failure], bar: SweepBar, say=None) -> dict:
-    """The embedded instance for these stages: in a child process in its own loopback-only network namespace
+    """The embedded instance for these runs: in a child process in its own loopback-only network namespace
     when permitted (it draws the sweep's bar on the same stderr), else here with token authentication."""
     command = _unshare_command()
     if command is None:
         if say is not None:
             say("powerbeam: cannot create a network namespace here (unshare --net not permitted): the local Ray "
                 "instance listens on this machine's interfaces, with Ray's token authentication on")
-        return run_ray(stages, runs_dir, engine, results, failures, bar)
+        return run_ray(queue, runs_dir, engine, results, failures, bar)
     with tempfile.TemporaryDirectory(prefix="powerbeam-ray-") as folder:
         job, answer = Path(folder) / "job.pkl", Path(folder) / "answer.pkl"
-        job.write_bytes(pickle.dumps({"stages": stages, "runs_dir": str(Path(runs_dir).resolve()), "engine": engine,
+        job.write_bytes(pickle.dumps({"queue": queue, "runs_dir": str(Path(runs_dir).resolve()), "engine": engine,
                                       "results": results, "total": bar.bar.total, "enabled": not bar.bar.disable}))
         bar.bar.clear()
         bar.bar.disable = True  # the child draws the sweep's bar from here on
@@ -285,13 +299,13 @@ def run_embedded(stages: list[list[RunSpec]], runs_dir: Path, engine: Engine, re
 
 
 def _isolated_main(job_path: str, answer_path: str) -> int:
-    """The child of :func:`run_embedded`, inside the new namespace: ``lo`` up, Ray, the stages, the answer."""
+    """The child of :func:`run_embedded`, inside the new namespace: ``lo`` up, Ray, the runs, the answer."""
     bring_up_loopback()
     job = pickle.loads(Path(job_path).read_bytes())
     results, failures = dict(job["results"]), []
     bar = SweepBar(job["total"], job["enabled"], done=len(results))
     try:
-        info = run_ray(job["stages"], Path(job["runs_dir"]), job["engine"], results, failures, bar, isolated=True)
+        info = run_ray(job["queue"], Path(job["runs_dir"]), job["engine"], results, failures, bar, isolated=True)
     except UserError as exc:  # one line, said by the parent
         Path(answer_path).write_bytes(pickle.dumps({"error": str(exc)}))
         return 1

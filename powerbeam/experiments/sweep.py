@@ -11,10 +11,11 @@ scheduled as independent tasks. The engine is chosen by :func:`choose_engine`:
 
 Either way finished runs (a summary with the same spec, powerbeam.experiments.runner.finished)
 are skipped before anything starts, so an interrupted or partly failed sweep resumes with the
-same command; runs fitted to a teacher's recording (the supervised bound) go after every other
-run. A run that fails for its own reasons is reported by name with its last line and does not
-stop the others; a run whose Ray node dies is retried on another node. Progress is one bar
-over the sweep on stderr (runs done of total, with the ETA) and the runs in progress.
+same command; a run fitted to a teacher's recording (the supervised bound) starts once its teacher has
+finished and a worker is free, the runs without a teacher going first (:func:`next_ready`). A run that
+fails for its own reasons is reported by name with its last line and does not stop the others; a run
+whose Ray node dies is retried on another node. Progress is one bar over the sweep on stderr (runs done
+of total, with the ETA) and the runs in progress.
 """
 
 from __future__ import annotations
@@ -150,9 +151,29 @@ def last_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[-1] if text else ''}".rstrip(": ")
 
 
-def stages(pending: list[RunSpec]) -> list[list[RunSpec]]:
-    """Runs without a teacher first, then the runs fitted to a teacher's recording."""
-    return [s for s in ([p for p in pending if p.teacher is None], [p for p in pending if p.teacher is not None]) if s]
+def queue_order(pending: list[RunSpec]) -> list[RunSpec]:
+    """The order runs are started in: those without a teacher first, then the runs fitted to a teacher's
+    recording, each group in the experiment's order."""
+    return [p for p in pending if p.teacher is None] + [p for p in pending if p.teacher is not None]
+
+
+def next_ready(queue: list[RunSpec], results: dict, failures: list[Failure], running: set[str]) -> RunSpec | None:
+    """Take the first run of ``queue`` that can start now (no teacher, or its teacher finished) and return it;
+    None if none can. A queued run whose teacher cannot finish any more (it failed, or is neither finished,
+    queued nor running) fails with that reason and leaves the queue, so a sweep never waits for it."""
+    waiting = {spec.name for spec in queue} | running
+    for spec in list(queue):
+        teacher = spec.teacher
+        if teacher is None or teacher in results:
+            queue.remove(spec)
+            return spec
+        if teacher not in waiting:
+            queue.remove(spec)
+            failures.append(Failure(spec.name, f"its teacher run {teacher} did not finish"))
+    if not running:  # nothing runs and nothing can start: the rest wait on each other
+        failures.extend(Failure(spec.name, f"its teacher run {spec.teacher} did not finish") for spec in queue)
+        queue.clear()
+    return None
 
 
 def run_all(
@@ -182,36 +203,25 @@ def run_all(
                     "resumed": True}
         elif engine.kind is EngineKind.LOCAL:
             info = {"engine": EngineKind.LOCAL, "address": None, "nodes": None, "resources": {"CPU": engine.threads}}
-            for stage in stages(pending):
-                _run_local(stage, runs_dir, engine, results, failures, bar)
+            _run_local(queue_order(pending), runs_dir, engine, results, failures, bar)
         elif engine.address is None:
             from powerbeam.experiments.ray_engine import run_embedded
 
-            info = run_embedded(stages(pending), runs_dir, engine, results, failures, bar, say)
+            info = run_embedded(queue_order(pending), runs_dir, engine, results, failures, bar, say)
         else:
             from powerbeam.experiments.ray_engine import run_ray
 
-            info = run_ray(stages(pending), runs_dir, engine, results, failures, bar)
+            info = run_ray(queue_order(pending), runs_dir, engine, results, failures, bar)
     finally:
         bar.close()
     ordered = {spec.name: results[spec.name] for spec in specs if spec.name in results}
     return SweepResult(ordered, failures, info)
 
 
-def runnable(stage: list[RunSpec], results: dict, failures: list[Failure]) -> list[RunSpec]:
-    """The stage's runs whose teacher (if any) finished; the others fail with that reason."""
-    out = []
-    for spec in stage:
-        if spec.teacher is not None and spec.teacher not in results:
-            failures.append(Failure(spec.name, f"its teacher run {spec.teacher} did not finish"))
-        else:
-            out.append(spec)
-    return out
-
-
-def _run_local(stage: list[RunSpec], runs_dir: Path, engine: Engine, results: dict, failures: list[Failure],
+def _run_local(queue: list[RunSpec], runs_dir: Path, engine: Engine, results: dict, failures: list[Failure],
                bar: SweepBar) -> None:
-    for spec in runnable(stage, results, failures):
+    queue = list(queue)
+    while (spec := next_ready(queue, results, failures, set())) is not None:
         t0 = time.perf_counter()
         try:
             results[spec.name] = run_spec(spec, runs_dir, device=engine.device, threads=None,
