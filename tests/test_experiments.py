@@ -221,3 +221,38 @@ def test_zernike_probes_change_only_the_channel_networks(tmp_path: Path) -> None
     assert folder == tmp_path / "fast-zernike-probes" / "fig10"
     result = invoke("fig10", "--preset", "tiny", "--probes", "modes", "--out", str(tmp_path), "--no-progress")
     assert result.exit_code == 2 and "'modes' is not one of 'channels', 'zernike'" in result.output
+
+
+def test_control_speed_measures_how_far_the_control_moves_in_training(tmp_path) -> None:
+    """scripts/control_speed.py (figure 11's training diagnostic): a control ramping at 0.01 per exchange in
+    training moves 0.01 lag per lag, whatever it does after; the AI's over SPGD's is the ratio of slopes."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    from plant.scenarios import make_rig
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "control_speed.py"
+    spec = importlib.util.spec_from_file_location("control_speed", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    desc = make_rig("tracking").describe()
+
+    def trace(slope: float) -> Trace:
+        n = 600
+        control = np.outer(np.arange(n) * slope, np.ones(2))
+        control[400:] = 0.0  # the second phase does not count
+        phase = (np.arange(n) >= 400).astype(np.uint8)
+        return Trace(time_s=np.arange(n) * 1e-3, metric=np.full(n, 0.5), control=control, phase=phase,
+                     phase_names=["iterate", "hold"], image=np.zeros((4, 4), np.float32), description=desc)
+
+    speed = module.control_speed(trace(0.01), skip=100)
+    assert speed["lag_2"] == pytest.approx(0.02) and speed["lag_200"] == pytest.approx(2.0)
+    assert speed["mean_metric"] == pytest.approx(0.5)
+    for name, slope in (("ai-p1", 0.005), ("spgd-p1", 0.02)):
+        (tmp_path / name).mkdir()
+        trace(slope).save(tmp_path / name / "trace.npz")
+    out = subprocess.run([sys.executable, str(script), str(tmp_path), "--skip", "100", "--json"],
+                         capture_output=True, text=True, check=True)
+    ratios = json.loads(out.stdout)["ai_over_spgd"]["p1"]
+    assert ratios == pytest.approx({"lag_2": 0.25, "lag_20": 0.25, "lag_200": 0.25})
