@@ -106,7 +106,10 @@ class TrackingRig(EmulatedRig):
         zero: their products would be float32 denormals, which are ~10x slower to multiply and
         carry no signal (the image is exact to 1e-19 of its peak).
         """
-        x_t, y_t = self.trajectory.position(t)
+        return self._profiles(control, *self.trajectory.position(t))
+
+    def _profiles(self, control: np.ndarray, x_t: float, y_t: float) -> np.ndarray:
+        """:meth:`spot_profiles` for the spot's position (x_t, y_t) at t."""
         g = self._axes - np.array(((x_t,), (y_t,)))
         g += control[:2, None]
         np.square(g, out=g)
@@ -118,14 +121,14 @@ class TrackingRig(EmulatedRig):
 
     def measure(self, control: np.ndarray, t: float) -> tuple[float, np.ndarray]:
         """Spot image (I) and metric (M) by grid quadrature; both separable, so O(N) + one outer product."""
-        g = self.spot_profiles(control, t)
+        x_t, y_t = self.trajectory.position(t)
+        g = self._profiles(control, x_t, y_t)
         gx, gy = g[0], g[1]
         metric = float(self._metric_norm * (gx @ self._metric_window) * (gy @ self._metric_window))
         # Only the rows and columns the spot reaches are multiplied; the rest of the frame is zero. Where it
         # reaches is known from its centre (a window a pixel wider than the profiles' support: the extra
         # pixels hold zeros, whose products are the zeros around them), which costs no pass over the profiles.
         image = np.zeros((gy.size, gx.size), dtype=np.float32)
-        x_t, y_t = self.trajectory.position(t)
         c0, c1 = self._support(x_t - control[0])
         r0, r1 = self._support(y_t - control[1])
         if c0 < c1 and r0 < r1:

@@ -71,11 +71,11 @@ def format_breakdown(r: dict) -> list[str]:
                 parts = "  ".join(f"{k} {v:.1f}" for k, v in hot[f"{side}_us"].items())
                 lines.append(f"    {side + ' hot':10s} {parts}  (sum {sum(hot[f'{side}_us'].values()):.1f}; the same "
                              f"calls in one process, no transport)")
-    raw_p50 = r["cases"]["raw"]["rtt_p50_us"]
-    hot = r["cases"]["loop_spgd"].get("hot")
+    hot, goal = r["cases"]["loop_spgd"].get("hot"), r["goals"]["p50"]
     if hot:
-        lines.append(f"  the p50 goal (1.3x) leaves {0.3 * raw_p50:.0f} us (0.3 x raw p50) for the plant's decode, "
-                     f"compute and encode, which take {sum(hot['plant_us'].values()):.0f} us hot in one process")
+        lines.append(f"  the p50 goal ({goal:g}x) leaves {(goal - 1) * r['cases']['raw']['rtt_p50_us']:.0f} us "
+                     f"({goal - 1:g} x raw p50) for the plant's decode, compute and encode, which take "
+                     f"{sum(hot['plant_us'].values()):.0f} us hot in one process")
     return lines
 
 

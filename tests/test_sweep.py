@@ -14,6 +14,7 @@ import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import NamedTuple
 
 import pytest
 
@@ -43,19 +44,29 @@ def test_engine_choice(monkeypatch) -> None:
         choose_engine(0, 1)
 
 
+class _Run(NamedTuple):
+    """What the schedule reads of a run spec: its name and its teacher."""
+
+    name: str
+    teacher: str | None = None
+
+
 def test_scheduled_wall_is_the_drivers_schedule() -> None:
+    def wall(runs: list[tuple[str, float, str | None]], slots: int) -> float:
+        return scheduled_wall([_Run(n, t) for n, _, t in runs], {n: d for n, d, _ in runs}, slots)
+
     # By hand, in queue order to the first free slot: three slots 7 | 5+2 | 4+3 -> 7; two slots 7+3 | 5+4+2
     # -> 11; one slot: the sum.
     independent = [(f"r{i}", d, None) for i, d in enumerate([7.0, 5.0, 4.0, 3.0, 2.0])]
-    assert scheduled_wall(independent, 3) == 7.0
-    assert scheduled_wall(independent, 2) == 11.0
-    assert scheduled_wall(independent, 1) == 21.0
-    assert scheduled_wall(independent, 10) == 7.0
+    assert wall(independent, 3) == 7.0
+    assert wall(independent, 2) == 11.0
+    assert wall(independent, 1) == 21.0
+    assert wall(independent, 10) == 7.0
     # A bound run starts when its own teacher has finished and a slot is free, not after every teacher-less
     # run: two slots, A (10) | B (1) then B's bound (3) -> 10 (waiting for every teacher-less run: 13).
-    assert scheduled_wall([("A", 10.0, None), ("B", 1.0, None), ("bound-B", 3.0, "B")], 2) == 10.0
+    assert wall([("A", 10.0, None), ("B", 1.0, None), ("bound-B", 3.0, "B")], 2) == 10.0
     # ... and waits for it when it is the last to finish: A's bound after A -> 10 + 3.
-    assert scheduled_wall([("A", 10.0, None), ("B", 1.0, None), ("bound-A", 3.0, "A")], 2) == 13.0
+    assert wall([("A", 10.0, None), ("B", 1.0, None), ("bound-A", 3.0, "A")], 2) == 13.0
 
 
 def test_next_ready_starts_a_bound_as_soon_as_its_teacher_has_finished() -> None:
@@ -118,8 +129,7 @@ def test_estimate_for_nodes(tmp_path: Path) -> None:
     assert estimate["nodes"] == 3 and estimate["runs_per_node"] == 2
     assert estimate["total_s"] == pytest.approx(sum(per_run.values()))
     specs = runs("fig6", "tiny", 1)
-    assert estimate["wall_s"] == pytest.approx(
-        scheduled_wall([(s.name, per_run[s.name], s.teacher) for s in queue_order(specs)], 6))
+    assert estimate["wall_s"] == pytest.approx(scheduled_wall(queue_order(specs), per_run, 6))
     assert max(per_run.values()) <= estimate["wall_s"] < estimate["total_s"]
     bad = CliRunner().invoke(experiment_command, ["fig11", "--preset", "tiny", "--estimate", "--nodes", "0",
                                                   "--out", str(tmp_path)])

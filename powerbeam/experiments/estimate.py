@@ -20,7 +20,7 @@ from controller.registry import controller_info
 from powerbeam.experiments.definitions import runs
 from powerbeam.experiments.runner import machine, plant_settings, resolve_settings
 from powerbeam.experiments.spec import RunSpec
-from powerbeam.experiments.sweep import queue_order
+from powerbeam.experiments.sweep import next_ready, queue_order
 from protocol.files import write_json
 
 WARMUP = 8
@@ -62,28 +62,25 @@ def _time_mode(spec: RunSpec, device: str, training: bool) -> tuple[float, float
     return setup, (marks[-1] - marks[WARMUP - 1]) / MEASURED
 
 
-def scheduled_wall(queue: list[tuple[str, float, str | None]], slots: int) -> float:
-    """Wall time of the sweep driver's schedule for (name, duration, teacher) runs in its queue order on ``slots``
-    equal workers (powerbeam.experiments.sweep.next_ready): each free slot takes the first queued run that can
-    start, a run fitted to a teacher once its teacher has finished (a teacher outside the queue has already)."""
+def scheduled_wall(queue: list[RunSpec], durations: dict[str, float], slots: int) -> float:
+    """Wall time of the sweep driver's schedule of ``queue`` (in its order, :func:`~powerbeam.experiments.sweep.
+    queue_order`) with these run ``durations`` on ``slots`` equal workers: each free slot takes the run the driver
+    would (:func:`~powerbeam.experiments.sweep.next_ready`), a run fitted to a teacher once that has finished."""
     slots = max(slots, 1)
     pending = list(queue)
-    names = {name for name, _, _ in pending}
-    finished: set[str] = set()
+    finished: dict[str, float] = {}
     running: list[tuple[float, str]] = []  # (end, name), a heap
     now = 0.0
     while pending or running:
         while len(running) < slots:
-            ready = next((run for run in pending if run[2] is None or run[2] not in names or run[2] in finished),
-                         None)
-            if ready is None:
+            spec = next_ready(pending, finished, [], {name for _, name in running})
+            if spec is None:
                 break
-            pending.remove(ready)
-            heapq.heappush(running, (now + ready[1], ready[0]))
-        if not running:  # the rest wait on runs that never end
+            heapq.heappush(running, (now + durations[spec.name], spec.name))
+        if not running:  # nothing could start (the driver fails such runs)
             break
         now, name = heapq.heappop(running)
-        finished.add(name)
+        finished[name] = now
     return now
 
 
@@ -127,7 +124,7 @@ def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=Non
                               + (spec.exchanges - iterating) * c["apply_s_per_exchange"])
     total = sum(per_run.values())
     slots = nodes * per_node
-    wall = scheduled_wall([(s.name, per_run[s.name], s.teacher) for s in queue_order(specs)], slots)
+    wall = scheduled_wall(queue_order(specs), per_run, slots)
     return {
         "experiment": name, "preset": preset, "device": device, "conditioning": conditioning,
         "seeds": sorted({s.seed for s in specs}), "bound_fits_excluded": sum(s.teacher is not None for s in specs),
