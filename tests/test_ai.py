@@ -101,6 +101,34 @@ def test_one_update_is_the_vector_jacobian_product_of_eq_ts() -> None:
     assert torch.linalg.vector_norm(expected) > 0
 
 
+def test_metric_following_step_is_the_constant_step_at_the_windows_mean_metric() -> None:
+    """a_learning_rate: the update equals a constant-step update of learning_rate + a (1 - mean J of the window).
+
+    The two-step algorithm (ts) passes each step's J_t; the metrics differ per step, so a
+    rate from the first or the last J alone fails this, and so does J_t not passed (J = 0).
+    """
+    desc = bench_description(3, (16, 16))
+    base, slope, metrics = 0.02, 0.3, (0.2, 0.5, 0.9, 0.6)
+    rate = base + slope * (1 - np.mean(metrics))  # 0.175; from the last J alone 0.14, the first 0.26
+    image = np.random.default_rng(1).random((16, 16)).astype(np.float32)
+    changes = []
+    for settings in (dict(learning_rate=rate), dict(learning_rate=base, a_learning_rate=slope)):
+        ctl = AIController(AIConfig(**SMALL_NET, optimizer="sgd", momentum=0.0, smoothness_gain=0.0, l2_gain=0.0,
+                                    zero_init_output=False, a_sigma=0.1, b_sigma=0.01, seed=5, **settings))
+        ctl.reset(desc)
+        before = [p.detach().clone() for p in ctl.learner.network.parameters()]
+        ctl.start()
+        for j in metrics:  # APPLY answered with J_t, the probe with J_t + 0.01
+            ctl.step(frame(j, image))
+            ctl.step(frame(j + 0.01, image))
+        assert ctl.updates == 1
+        changes.append(torch.cat([(p.detach() - b).flatten()
+                                  for p, b in zip(ctl.learner.network.parameters(), before, strict=True)]))
+    assert ctl.status()["learning_rate"] == pytest.approx(rate)
+    assert torch.linalg.vector_norm(changes[0]) > 0
+    torch.testing.assert_close(changes[1], changes[0], rtol=1e-5, atol=1e-9)
+
+
 def test_expected_update_follows_the_true_gradient_of_a_smooth_metric() -> None:
     """With J = exp(-|u - u*|^2), the mean weight change over many perturbations is along dJ(U(alpha))/dalpha."""
     desc = bench_description(3, (16, 16))

@@ -54,7 +54,7 @@ class TwoStep:
             d_metric = frame.metric - self.metric
             gamma = ctl.gain(self.metric)
             p = ctl.perturbations
-            ctl.learner.record(p.du, ctl.update_weight(gamma, d_metric, p.sigma, self.metric))
+            ctl.learner.record(p.du, ctl.update_weight(gamma, d_metric, p.sigma, self.metric), self.metric)
             return self._advance()
         self.metric = frame.metric
         if ctl.config.feedback == "applied":
@@ -103,7 +103,7 @@ class OneStep:
         if ctl.step_training and not self._first:
             gamma = ctl.gain(frame.metric)
             weight = ctl.update_weight(gamma, frame.metric - self.metric, ctl.perturbations.sigma, self.metric)
-            ctl.learner.record(self.w - self.x_previous, weight)
+            ctl.learner.record(self.w - self.x_previous, weight, frame.metric)
         ctl.end_step()
         self._first = False
         self.metric = frame.metric
@@ -144,7 +144,7 @@ class CombinedSPGD:
             if ctl.step_training:
                 d_metric = frame.metric - self.metric
                 weight = ctl.update_weight(ctl.gain(self.metric), d_metric, spgd.sigma, self.metric)
-                ctl.learner.record(spgd.du, weight)
+                ctl.learner.record(spgd.du, weight, self.metric)
             return self._advance(w_next)
         self.metric = frame.metric
         if ctl.config.feedback == "applied":

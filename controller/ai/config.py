@@ -112,6 +112,10 @@ class AIConfig(BaseModel):
 
     # --- perturbations and gains (sections 2.1, 2.3) ---
     learning_rate: float = Field(1e-3, ge=0, description="optimizer step on the gradient of the objective")
+    a_learning_rate: float = Field(
+        0.0, ge=0, description="the step follows the metric: learning_rate + a_learning_rate (1 - J), J the mean of "
+        "the update's window (gamma_t's schedule of eq. (ts) put on the step, where Adam's normalization would "
+        "cancel it on the gradient; 0: a constant step)")
     a_sigma: float = Field(0.1, ge=0, description="perturbation amplitude sigma = a_sigma (1 - J)^mu + b_sigma")
     b_sigma: float = Field(0.01, ge=0)
     mu: float = Field(1.0, ge=0)

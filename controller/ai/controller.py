@@ -101,7 +101,7 @@ class AIController(Controller):
             torch.set_num_threads(c.threads)
         self.space = ControlSpace(description, c.space, c.channel_scale, c.zernike_order, c.tilt_scaling, c.offset)
         spec = topology_for(c, description, self.space)
-        key = (spec, c.device, c.window, c.update_every, c.optimizer, c.learning_rate, c.momentum,
+        key = (spec, c.device, c.window, c.update_every, c.optimizer, c.learning_rate, c.a_learning_rate, c.momentum,
                c.smoothness_gain, c.l2_gain, c.image_norm, c.credit, c.init, c.zero_init_output, c.output_init_gain)
         if self.learner is None or self.learner.spec != spec:
             from controller.settings import ControllerConfigError
@@ -187,6 +187,7 @@ class AIController(Controller):
             output_init_gain=c.output_init_gain,
             credit=c.credit,
             network=network,
+            a_learning_rate=c.a_learning_rate,
         )
         if self._loaded is not None:
             saved_spec, state = self._loaded
@@ -290,6 +291,8 @@ class AIController(Controller):
             "sigma": float(self.perturbation_amplitude),
             "learning_rate": float(self.config.learning_rate),
         }
+        if self.config.a_learning_rate > 0 and self.learner is not None:
+            out["learning_rate"] = float(self.learner.last_learning_rate)
         if self.learner is not None:
             out["parameters"] = float(parameter_count(self.learner.network))
             if self.learner.update.last_objective is not None:

@@ -45,6 +45,7 @@ class Learner:
         credit: str = "next",
         network: ControlNetwork | None = None,
         dtype: torch.dtype = torch.float32,
+        a_learning_rate: float = 0.0,
     ) -> None:
         self.device = torch.device(device)
         self.dtype = dtype
@@ -62,6 +63,12 @@ class Learner:
             smoothness_gain,
             previous_output=slice(1, 1 + spec.num_outputs),
         )
+        self.learning_rate = learning_rate
+        self.a_learning_rate = a_learning_rate
+        self.last_learning_rate = learning_rate
+        """The optimizer's step of the last update (learning_rate + a_learning_rate (1 - J) of its window)."""
+        self._metrics = np.zeros(window)
+        self._metric_slot = 0
         self.image_norm = image_norm
         self.image = torch.zeros(1, 1, *spec.image_shape, device=self.device, dtype=dtype)
         self.extra = torch.zeros(1, spec.num_extra_inputs, device=self.device, dtype=dtype)
@@ -122,8 +129,11 @@ class Learner:
             self._has_applied = True
         return self.inference.step(self.image, self.extra)[0].to("cpu", torch.float64).numpy()
 
-    def record(self, perturbation: np.ndarray, weight: float) -> bool:
+    def record(self, perturbation: np.ndarray, weight: float, metric: float = 0.0) -> bool:
         """Buffer a step with its du and (gamma / a_sigma) dJ; update alpha when due. True if updated.
+
+        ``metric`` is the step's J_t; with ``a_learning_rate`` > 0 the update's step is
+        learning_rate + a_learning_rate (1 - mean J of the window) (controller.ai.config).
 
         ``credit="next"`` (eqs. (ts), (os) as written) buffers the loaded inputs, the output
         U(I_t, u_t, J_t) that computes the next control: call before :meth:`infer` of the same
@@ -140,8 +150,15 @@ class Learner:
         self._perturbation_host.copy_(torch.from_numpy(perturbation))
         self._perturbation.copy_(self._perturbation_host)
         self.window.push(image, extra, self._perturbation, weight, state)
+        self._metrics[self._metric_slot] = metric
+        self._metric_slot = (self._metric_slot + 1) % self._metrics.shape[0]
         self._since_update += 1
         if self.window.full and self._since_update >= self.update_every:
+            if self.a_learning_rate > 0:
+                rate = max(0.0, self.learning_rate + self.a_learning_rate * (1.0 - float(self._metrics.mean())))
+                for group in self.update.optimizer.param_groups:
+                    group["lr"] = rate
+                self.last_learning_rate = rate
             measure = self.diagnostics is not None and self.updates % self.measure_every == 0
             measured = self.update(self.window, measure)
             if measured is not None:
@@ -155,3 +172,4 @@ class Learner:
         """Forget buffered steps (training resumed after a pause: their GRU states are stale)."""
         self.window.clear()
         self._since_update = 0
+        self._metric_slot = 0
