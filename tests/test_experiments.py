@@ -223,6 +223,27 @@ def test_zernike_probes_change_only_the_channel_networks(tmp_path: Path) -> None
     assert result.exit_code == 2 and "'modes' is not one of 'channels', 'zernike'" in result.output
 
 
+def test_ai_settings_change_only_the_ai_runs(tmp_path: Path) -> None:
+    """``--ai KEY=VALUE``: every AI run (the pure AI, the combined mode, the bound) takes the setting, the
+    references do not; a setting that is no AIConfig field, out of its range or the experiment's own is one line."""
+    base, tuned = runs("fig11", "tiny", 1), runs("fig11", "tiny", 1, ai_settings={"learning_rate": 4e-4})
+    assert [s.name for s in base] == [s.name for s in tuned]
+    changed = {b.name for a, b in zip(base, tuned, strict=True) if a.settings != b.settings}
+    assert changed == {s.name for s in base if s.controller in ("ai", "ai-spgd")}
+    assert any(n.startswith("ai-spgd-") for n in changed) and any(n.startswith("bound-") for n in changed)
+    assert all(s.settings["learning_rate"] == 4e-4 for s in tuned if s.name in changed)
+    folder = experiment_directory(tmp_path, "fig11", "fast", ai_settings={"learning_rate": 4e-4, "a_learning_rate": 0})
+    assert folder == tmp_path / "fast-ai-a_learning_rate=0-learning_rate=0.0004" / "fig11"
+    for item, message in (("lerning_rate=1e-4", "unknown AI setting 'lerning_rate'"),
+                          ("learning_rate=-1", "AI setting learning_rate=-1: Input should be greater than or equal"),
+                          ("seed=3", "AI setting 'seed' is set by the experiment itself"),
+                          ("learning_rate", "is not of the form key=value")):
+        result = invoke("fig11", "--preset", "tiny", "--ai", item, "--out", str(tmp_path), "--no-progress")
+        assert result.exit_code == 1 and message in result.output, result.output
+        assert "Traceback" not in result.output
+    assert not any(tmp_path.iterdir())  # nothing started
+
+
 def test_control_speed_measures_how_far_the_control_moves_in_training(tmp_path) -> None:
     """scripts/control_speed.py (figure 11's training diagnostic): a control ramping at 0.01 per exchange in
     training moves 0.01 lag per lag, whatever it does after; the AI's over SPGD's is the ratio of slopes."""

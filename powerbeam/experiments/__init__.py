@@ -16,8 +16,9 @@ seconds), ``fast`` (beam preset ``fast``, this 2-core CPU in minutes), ``paper``
 focus held (``focus-*``), SPGD from the focus (``spgd-*``) and the supervised bound (``bound-*``, a
 run with a ``teacher``: the AI network fitted to that SPGD run's recording, then inference only),
 and figure 11 the combined SPGD + AI (``ai-spgd-*``); ``paper-literal`` is the run list of the
-section 2.2 network as the earlier experiments had it. Results and the comparison with the paper:
-docs/results.md.
+section 2.2 network as the earlier experiments had it. ``--ai KEY=VALUE`` (``runs(..., ai_settings=)``)
+sets a field of controller.ai.config.AIConfig on every AI run (the pure AI, the combined mode, the bound),
+into ``<out>/<preset>-ai-KEY=VALUE/...``. Results and the comparison with the paper: docs/results.md.
 
 Output (``<out>/<preset>-paper-literal/...`` for that conditioning):
 ``<out>/<preset>/<experiment>/summary.json`` (numbers, the paper's statements, per-run means per

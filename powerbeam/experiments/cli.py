@@ -11,7 +11,7 @@ from pathlib import Path
 
 import click
 
-from powerbeam.experiments.definitions import CONDITIONINGS, EXPERIMENTS, PRESETS, PROBES
+from powerbeam.experiments.definitions import CONDITIONINGS, EXPERIMENTS, PRESETS, PROBES, check_ai_settings
 from powerbeam.experiments.spec import ExperimentError
 
 NAMES = (*EXPERIMENTS, "all")
@@ -89,6 +89,9 @@ def format_numbers(summary: dict) -> str:
 @click.option("--probes", type=click.Choice(list(PROBES)), default="channels", show_default=True,
               help="beyond the paper: zernike probes the AI on the channels (figures 10, 11) in the 14 Zernike modes, "
               "its network 10Q / 6Q wide (<out>/<preset>-zernike-probes/...)")
+@click.option("--ai", "ai_items", multiple=True, metavar="KEY=VALUE",
+              help="beyond the paper: an AI setting (controller.ai.config.AIConfig; repeatable) for every AI run, "
+              "e.g. learning_rate=4e-4 (<out>/<preset>-ai-KEY=VALUE/...)")
 @click.option("--out", "out", type=click.Path(file_okay=False), default="experiment_results", show_default=True,
               help="results directory (<out>/<preset>/<experiment>/; <out>/<preset>-paper-literal/... for that "
               "conditioning)")
@@ -105,8 +108,8 @@ def format_numbers(summary: dict) -> str:
               help="with --estimate: the sweep's wall time on this many nodes like this one")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="progress bars on stderr")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
-def experiment_command(name, preset, device, seed, seeds, conditioning, train_factor, probes, out, workers,
-                       ray_address, only_estimate, nodes, progress, as_json):
+def experiment_command(name, preset, device, seed, seeds, conditioning, train_factor, probes, ai_items, out,
+                       workers, ray_address, only_estimate, nodes, progress, as_json):
     """Run the paper's experiment NAME (fig6, fig8, fig9, fig10, fig11 or all) and write recordings, figures and
     summary.json under --out. Finished runs are kept: rerunning resumes where an interrupted run stopped."""
     try:
@@ -117,6 +120,9 @@ def experiment_command(name, preset, device, seed, seeds, conditioning, train_fa
         if nodes != 1 and not only_estimate:
             raise ExperimentError("--nodes goes with --estimate (a sweep runs on the nodes of its Ray cluster: "
                                   "--ray-address)")
+        from plant.scenarios import parse_overrides
+
+        ai_settings = check_ai_settings(parse_overrides(ai_items))
         names = list(EXPERIMENTS) if name == "all" else [name]
         say = (lambda m: click.echo(m, err=True)) if progress else None
         for one in names:
@@ -126,9 +132,10 @@ def experiment_command(name, preset, device, seed, seeds, conditioning, train_fa
 
                 check_device(device)
                 result = estimate(one, preset, seed, device, say=say, seeds=seeds, conditioning=conditioning,
-                                  train_factor=train_factor, nodes=nodes, per_node=workers, probes=probes)
-                write_estimate(experiment_directory(Path(out), one, preset, conditioning, train_factor, probes),
-                               result)
+                                  train_factor=train_factor, nodes=nodes, per_node=workers, probes=probes,
+                                  ai_settings=ai_settings)
+                write_estimate(experiment_directory(Path(out), one, preset, conditioning, train_factor, probes,
+                                                    ai_settings), result)
                 click.echo(json.dumps(result, indent=2) if as_json else
                            f"{one} ({preset}): {result['runs']} runs, {result['exchanges']} exchanges, estimated "
                            f"{result['total_s']:.0f} s = {result['total_h']:.2f} h = {result['total_days']:.2f} days "
@@ -139,7 +146,8 @@ def experiment_command(name, preset, device, seed, seeds, conditioning, train_fa
             from powerbeam.experiments.experiment import run_experiment
 
             summary = run_experiment(one, preset=preset, seed=seed, seeds=seeds, conditioning=conditioning,
-                                     train_factor=train_factor, probes=probes, out=Path(out), device=device,
+                                     train_factor=train_factor, probes=probes, ai_settings=ai_settings,
+                                     out=Path(out), device=device,
                                      workers=workers, ray_address=ray_address, progress=progress, say=say)
             click.echo(json.dumps(summary, indent=2) if as_json else format_numbers(summary))
     except _user_errors() as exc:

@@ -13,6 +13,7 @@ Settings the paper leaves open are named here (docs/results.md lists them with t
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
@@ -288,15 +289,52 @@ def experiment(name: str) -> Experiment:
     return EXPERIMENTS[name]
 
 
+AI_CONTROLLERS = ("ai", "ai-onestep", "ai-spgd")
+"""The controllers ``ai_settings`` (``powerbeam experiment --ai KEY=VALUE``) apply to."""
+AI_SETTINGS_OWNED = ("seed", "algorithm", "train_exchanges", "conditioning")
+"""AI settings an experiment sets itself (the run's seed and length, ``--conditioning``): not overridable."""
+
+
+def check_ai_settings(settings: dict | None) -> dict:
+    """``settings`` as AI settings an experiment's AI runs can take: each a field of
+    controller.ai.config.AIConfig with a value of its type and range; ExperimentError (one line) otherwise."""
+    from typing import Annotated
+
+    from pydantic import TypeAdapter, ValidationError
+
+    from controller.ai.config import AIConfig
+
+    fields = AIConfig.model_fields
+    for key, value in (settings or {}).items():
+        if key in AI_SETTINGS_OWNED:
+            raise ExperimentError(f"AI setting {key!r} is set by the experiment itself (--seed, the run's length, "
+                                  f"--conditioning), not by --ai")
+        if key not in fields:
+            raise ExperimentError(f"unknown AI setting {key!r} (the fields of controller.ai.config.AIConfig)")
+        try:
+            TypeAdapter(Annotated[fields[key].annotation, fields[key]]).validate_python(value)
+        except ValidationError as exc:
+            raise ExperimentError(f"AI setting {key}={value!r}: {exc.errors()[0]['msg']}") from None
+    return dict(settings or {})
+
+
+def ai_settings_folder(settings: dict | None) -> str:
+    """The results folder's suffix for ``settings``: ``-ai-KEY=VALUE...`` (keys sorted), or ``""``."""
+    if not settings:
+        return ""
+    return "-ai-" + "-".join(f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in sorted(settings.items()))
+
+
 def runs(name: str, preset: str, seed: int, seeds: int = 1, conditioning: str = "image",
-         train_factor: float = 1.0, probes: str = "channels") -> list[RunSpec]:
+         train_factor: float = 1.0, probes: str = "channels", ai_settings: dict | None = None) -> list[RunSpec]:
     """The runs of experiment ``name`` on ``preset`` for seeds ``seed .. seed + seeds - 1``.
 
     ``train_factor`` (beyond the paper) lengthens the training window (AI training, SPGD iterating) by
     that factor and every run by the same number of steps, so the inference window keeps its length:
     node perturbation needs roughly K times the samples of true gradient descent. ``probes = "zernike"``
     (beyond the paper) gives every AI network on the channels :data:`MODAL_PROBES` (the supervised bound's
-    network too, so it stays the AI's network).
+    network too, so it stays the AI's network). ``ai_settings`` (:func:`check_ai_settings`) go over the settings
+    of every run of an AI controller (:data:`AI_CONTROLLERS`: the pure AI, the combined mode and the bound).
     """
     if preset not in PRESETS:
         raise ExperimentError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
@@ -310,12 +348,16 @@ def runs(name: str, preset: str, seed: int, seeds: int = 1, conditioning: str = 
         raise ExperimentError(f"train factor must be >= 1, got {train_factor}")
     if probes not in PROBES:
         raise ExperimentError(f"unknown probes {probes!r}; choose one of {', '.join(PROBES)}")
+    ai_settings = check_ai_settings(ai_settings)
     definition = experiment(name)
     count = seeds if definition.multi_seed else 1
     specs = [spec for s in range(seed, seed + count) for spec in definition.build(preset, s, conditioning)]
     if probes == "zernike":
         specs = [replace(spec, settings={**spec.settings, **MODAL_PROBES})
                  if spec.controller == "ai" and spec.settings.get("space") == "channels" else spec for spec in specs]
+    if ai_settings:
+        specs = [replace(spec, settings={**spec.settings, **ai_settings}) if spec.controller in AI_CONTROLLERS
+                 else spec for spec in specs]
     if train_factor == 1.0:
         return specs
     train = max(spec.train_steps or 0 for spec in specs)

@@ -15,7 +15,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from powerbeam.experiments.analysis import ANALYSES
-from powerbeam.experiments.definitions import experiment, runs
+from powerbeam.experiments.definitions import ai_settings_folder, experiment, runs
 from powerbeam.experiments.figures import FIGURES
 from powerbeam.experiments.runner import machine
 from powerbeam.experiments.spec import ExperimentError
@@ -40,15 +40,16 @@ def check_device(device: str, local: bool = True) -> None:
 
 
 def experiment_directory(out: Path, name: str, preset: str, conditioning: str = "image",
-                         train_factor: float = 1.0, probes: str = "channels") -> Path:
+                         train_factor: float = 1.0, probes: str = "channels", ai_settings: dict | None = None) -> Path:
     """``<out>/<preset>/<experiment>``; ``<preset>-paper-literal`` for that conditioning, ``<preset>-train<F>x``
-    for a longer training, ``<preset>-zernike-probes`` for modal probes on the channels."""
+    for a longer training, ``<preset>-zernike-probes`` for modal probes on the channels, ``<preset>-ai-KEY=VALUE``
+    for AI settings (definitions.ai_settings_folder)."""
     folder = preset if conditioning == "image" else f"{preset}-{conditioning}"
     if train_factor != 1.0:
         folder += f"-train{train_factor:g}x"
     if probes != "channels":
         folder += f"-{probes}-probes"
-    return Path(out) / folder / name
+    return Path(out) / (folder + ai_settings_folder(ai_settings)) / name
 
 
 def run_experiment(
@@ -60,6 +61,7 @@ def run_experiment(
     conditioning: str = "image",
     train_factor: float = 1.0,
     probes: str = "channels",
+    ai_settings: dict | None = None,
     out: Path = Path("experiment_results"),
     device: str = "cpu",
     workers: int | None = None,
@@ -78,8 +80,8 @@ def run_experiment(
     engine = choose_engine(workers, definition.default_workers, ray_address, device)
     # On a cluster the GPUs are the nodes' (each run asks Ray for one), not necessarily this machine's.
     check_device(device, local=engine.address is None)
-    specs = runs(name, preset, seed, seeds, conditioning, train_factor, probes)
-    directory = experiment_directory(out, name, preset, conditioning, train_factor, probes)
+    specs = runs(name, preset, seed, seeds, conditioning, train_factor, probes, ai_settings)
+    directory = experiment_directory(out, name, preset, conditioning, train_factor, probes, ai_settings)
     directory.mkdir(parents=True, exist_ok=True)
     where = ("in process" if engine.kind is EngineKind.LOCAL else f"Ray cluster {engine.address}" if engine.address
              else f"local Ray, {engine.workers} workers")
@@ -102,6 +104,7 @@ def run_experiment(
         "conditioning": conditioning,
         "train_factor": train_factor,
         "probes": probes,
+        "ai_settings": dict(ai_settings or {}),
         "device": device,
         "workers": engine.workers,
         "engine": sweep.engine["engine"],
