@@ -197,6 +197,10 @@ def hot_exchange(controller: str = "spgd", exchanges: int = 3000, warmup: int = 
             "exchanges": exchanges, "frames": frames}
 
 
+LOOP_CASES = {"loop_null": "none", "loop_spgd": "spgd"}
+"""The lockstep loop cases of :func:`bench_latency` and the controller each runs."""
+
+
 def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_rate_hz: float = 500.0,
                   rig: str = "bench", progress: Callable[[str], None] | None = None,
                   keep_samples: bool = False, rounds: int = 3, wait: WaitConfig | None = None) -> dict:
@@ -212,14 +216,14 @@ def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_ra
     cases: dict[str, dict] = {}
     samples: dict[str, list[float]] = {}
     part = duration_s / rounds
-    parts: dict[str, list[tuple[dict, list[float]]]] = {"raw": [], "loop_null": [], "loop_spgd": []}
-    extra: dict[str, list[dict]] = {"loop_null": [], "loop_spgd": []}
+    parts: dict[str, list[tuple[dict, list[float]]]] = {"raw": [], **{name: [] for name in LOOP_CASES}}
+    extra: dict[str, list[dict]] = {name: [] for name in LOOP_CASES}
     with tempfile.TemporaryDirectory(prefix="powerbeam-bench-") as tmpdir:
         tmp = Path(tmpdir)
         for r in range(rounds):
             say(f"round {r + 1}/{rounds}: raw ping-pong ({sizes[0]} B -> {sizes[1]} B), {part:g} s")
             parts["raw"].append(_raw_case(tmp / f"r{r}", part, sizes, rig, wait))
-            for name, controller in (("loop_null", "none"), ("loop_spgd", "spgd")):
+            for name, controller in LOOP_CASES.items():
                 say(f"round {r + 1}/{rounds}: {name}: lockstep tracking loop, controller {controller}, {part:g} s")
                 summary, rtt, plant = _loop_case(tmp / f"r{r}", name, controller, part, rig, budget_us, wait=wait)
                 parts[name].append((summary, rtt))
@@ -236,7 +240,7 @@ def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_ra
                 values = [row[key] for row in rows if row.get(key) is not None]
                 cases[name][key] = float(np.median(values)) if values else None
             cases[name]["breakdown"] = breakdown(rows, cases[name]["rtt_mean_us"])
-            cases[name]["hot"] = hot_exchange("none" if name == "loop_null" else "spgd")
+            cases[name]["hot"] = hot_exchange(LOOP_CASES[name])
         (tmp / "freerun").mkdir()
         say(f"freerun: plant at {freerun_rate_hz:g} Hz, SPGD, {duration_s:g} s")
         summary, samples["freerun"], plant = _loop_case(tmp / "freerun", "freerun", "spgd", duration_s, rig, budget_us,

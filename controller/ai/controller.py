@@ -289,10 +289,10 @@ class AIController(Controller):
             "updates": float(self.updates),
             "exchanges": float(self.exchanges),
             "sigma": float(self.perturbation_amplitude),
-            "learning_rate": float(self.config.learning_rate),
+            # The optimizer's step of the last update (the configured one until a_learning_rate changes it).
+            "learning_rate": float(self.config.learning_rate if self.learner is None
+                                   else self.learner.last_learning_rate),
         }
-        if self.config.a_learning_rate > 0 and self.learner is not None:
-            out["learning_rate"] = float(self.learner.last_learning_rate)
         if self.learner is not None:
             out["parameters"] = float(parameter_count(self.learner.network))
             if self.learner.update.last_objective is not None:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import click
 
-from powerbeam.experiments.definitions import CONDITIONINGS, EXPERIMENTS, PRESETS, PROBES, check_ai_settings
+from powerbeam.experiments.definitions import CONDITIONINGS, EXPERIMENTS, PRESETS, PROBES
 from powerbeam.experiments.spec import ExperimentError
 
 NAMES = (*EXPERIMENTS, "all")
@@ -122,7 +122,7 @@ def experiment_command(name, preset, device, seed, seeds, conditioning, train_fa
                                   "--ray-address)")
         from plant.scenarios import parse_overrides
 
-        ai_settings = check_ai_settings(parse_overrides(ai_items))
+        ai_settings = parse_overrides(ai_items)  # checked by definitions.runs before any run starts
         names = list(EXPERIMENTS) if name == "all" else [name]
         say = (lambda m: click.echo(m, err=True)) if progress else None
         for one in names:

@@ -289,8 +289,6 @@ def experiment(name: str) -> Experiment:
     return EXPERIMENTS[name]
 
 
-AI_CONTROLLERS = ("ai", "ai-onestep", "ai-spgd")
-"""The controllers ``ai_settings`` (``powerbeam experiment --ai KEY=VALUE``) apply to."""
 AI_SETTINGS_OWNED = ("seed", "algorithm", "train_exchanges", "conditioning")
 """AI settings an experiment sets itself (the run's seed and length, ``--conditioning``): not overridable."""
 
@@ -334,7 +332,8 @@ def runs(name: str, preset: str, seed: int, seeds: int = 1, conditioning: str = 
     node perturbation needs roughly K times the samples of true gradient descent. ``probes = "zernike"``
     (beyond the paper) gives every AI network on the channels :data:`MODAL_PROBES` (the supervised bound's
     network too, so it stays the AI's network). ``ai_settings`` (:func:`check_ai_settings`) go over the settings
-    of every run of an AI controller (:data:`AI_CONTROLLERS`: the pure AI, the combined mode and the bound).
+    of every run of a learning controller (controller.registry's ``learns``: the pure AI, the combined mode and the
+    bound).
     """
     if preset not in PRESETS:
         raise ExperimentError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
@@ -356,7 +355,9 @@ def runs(name: str, preset: str, seed: int, seeds: int = 1, conditioning: str = 
         specs = [replace(spec, settings={**spec.settings, **MODAL_PROBES})
                  if spec.controller == "ai" and spec.settings.get("space") == "channels" else spec for spec in specs]
     if ai_settings:
-        specs = [replace(spec, settings={**spec.settings, **ai_settings}) if spec.controller in AI_CONTROLLERS
+        from controller.registry import controller_info
+
+        specs = [replace(spec, settings={**spec.settings, **ai_settings}) if controller_info(spec.controller).learns
                  else spec for spec in specs]
     if train_factor == 1.0:
         return specs
