@@ -6,7 +6,9 @@ and library, timed in the same run. The ratio propagation / floor measures the c
 of everything else (transfer-function, screen and absorber products, sub-pixel ramps).
 Frames/s time full ``BeamRig.measure`` calls at consecutive time steps (screen motion,
 transmitter field, propagation, PVA image and metric), from the median frame time.
-Floor and propagation are best-of-``repeats`` (the least disturbed by other load). J is left un-normalized
+Floor and propagation are best-of-``repeats`` (the least disturbed by other load); ``passes``
+adds the time of each pass inside a propagation (:func:`pass_breakdown`), which says where the
+rest goes. J is left un-normalized
 (no J_vac optimization) since only time matters here. ``powerbeam bench plant`` and
 scripts/bench_plant.py call :func:`bench_plant`.
 """
@@ -38,7 +40,72 @@ def _best_interleaved(fns: list, repeats: int, sync) -> list[float]:
     return best
 
 
-def bench_case(preset: str, backend: str, repeats: int = 5, frames: int = 20, **overrides: Any) -> dict:
+PASSES = (("forward", "forward FFT"), ("inverse", "inverse FFT"), ("multiply", "transfer function or absorber"),
+          ("absorb_screen", "absorber and screen"), ("multiply_outer", "shifted transfer function"))
+"""The passes of a propagation :func:`pass_breakdown` times: (method, what it does)."""
+
+
+def pass_breakdown(prop, field, screens, shifts, rounds: int, sync) -> dict[str, dict[str, float]]:
+    """Time each pass inside ``rounds`` propagations: {method: {"calls": per propagation, "us": median
+    microseconds per propagation}}, plus "python" (the propagation less its timed passes: the shift
+    factors, the op loop and the timing's own ~2 us per call).
+
+    The workspace's transforms and the backend's products are wrapped for the duration (instance
+    attributes, removed after), each call timed with a device sync; a pass called inside another
+    (a backend's two-pass fallback calling ``multiply``) counts as the outer one only.
+    """
+    be = prop.backend
+    ws = prop.workspace(None if field.ndim == 2 else field.shape[0])
+    sums: dict[str, float] = {}
+    calls: dict[str, int] = {}
+    depth = [0]
+
+    def timed(obj, name: str):
+        fn = getattr(obj, name)
+
+        def wrapper(*args, **kwargs):
+            if depth[0]:
+                return fn(*args, **kwargs)
+            depth[0] += 1
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                sync()
+                sums[name] = sums.get(name, 0.0) + time.perf_counter() - t0
+                calls[name] = calls.get(name, 0) + 1
+                depth[0] -= 1
+
+        setattr(obj, name, wrapper)
+
+    owners = [(ws, n) if n in ("forward", "inverse") else (be, n) for n, _ in PASSES]
+    per_round: dict[str, list[float]] = {n: [] for n, _ in PASSES}
+    per_round["python"] = []
+    for obj, name in owners:
+        timed(obj, name)
+    try:
+        for _ in range(rounds + 1):  # the first round warms up
+            sums.clear()
+            calls.clear()
+            be.copy_into(ws.space, field)
+            t0 = time.perf_counter()
+            prop.propagate(ws.space, screens, shifts)
+            sync()
+            total = time.perf_counter() - t0
+            for name, _ in PASSES:
+                per_round[name].append(sums.get(name, 0.0))
+            per_round["python"].append(total - sum(sums.values()))
+        counts = dict(calls)
+    finally:
+        for obj, name in owners:
+            del obj.__dict__[name]
+    out = {name: {"calls": counts.get(name, 0), "us": float(np.median(v[1:])) * 1e6} for name, v in per_round.items()}
+    out["python"]["calls"] = 0
+    return out
+
+
+def bench_case(preset: str, backend: str, repeats: int = 5, frames: int = 20, passes: bool = False,
+               **overrides: Any) -> dict:
     """Time one preset on one backend: set-up, FFT floor, propagation, frames/s."""
     kw: dict[str, Any] = {"backend": backend, "duration_s": 0.5}
     kw.update(overrides)
@@ -82,6 +149,8 @@ def bench_case(preset: str, backend: str, repeats: int = 5, frames: int = 20, **
     floor_copy_s, prop_copy_s, copy_s = _best_interleaved([bounded_floor, propagate, copy_only], repeats, sync)
     floor_s, prop_s = floor_copy_s - copy_s, prop_copy_s - copy_s
 
+    breakdown = pass_breakdown(prop, u0, screens, shifts, max(repeats, 5), sync) if passes else None
+
     dt = rig.config.time_step_s
     for _ in range(3):
         rig.measure(u, 0.0)
@@ -108,6 +177,7 @@ def bench_case(preset: str, backend: str, repeats: int = 5, frames: int = 20, **
         "measure_best_s": float(min(per_frame)),
         "frames_per_s": 1.0 / frame_s,
         "frames_per_s_mean": frames / float(sum(per_frame)),
+        "passes": breakdown,
     }
 
 
@@ -116,12 +186,14 @@ def bench_plant(
     backends: Sequence[str] = ("fftw", "torch"),
     repeats: int = 5,
     frames: int = 20,
+    passes: bool = False,
     **overrides: Any,
 ) -> dict:
-    """Benchmark every preset x backend; returns {"cases": [...], "numpy": version, ...}."""
+    """Benchmark every preset x backend; returns {"cases": [...], "numpy": version, ...}; ``passes`` adds
+    each case's :func:`pass_breakdown`."""
     import torch
 
-    cases = [bench_case(p, b, repeats, frames, **overrides) for p in presets for b in backends]
+    cases = [bench_case(p, b, repeats, frames, passes, **overrides) for p in presets for b in backends]
     return {
         "cases": cases,
         "numpy": np.__version__,
@@ -140,4 +212,12 @@ def format_report(result: dict) -> str:
             f"{c['fft_pairs']:5d} {c['fft_floor_s'] * 1e3:9.2f} {c['propagation_s'] * 1e3:8.2f} "
             f"{c['ratio_to_floor']:6.2f} {c['frames_per_s']:8.1f}"
         )
+    for c in result["cases"]:
+        if not c.get("passes"):
+            continue
+        lines.append(f"passes of one propagation, {c['preset']} / {c['backend']} (median us per propagation):")
+        for name, what in (*PASSES, ("python", "the rest (shift factors, Python)")):
+            p = c["passes"][name]
+            per = f"{p['us'] / p['calls']:8.1f} per call" if p["calls"] else ""
+            lines.append(f"  {what:38} {p['calls']:3d} x {p['us']:9.1f} us {per}")
     return "\n".join(lines)

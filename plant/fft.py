@@ -5,8 +5,10 @@ The split-step propagator (plant/propagation.py) spends almost all of its time i
 
 - ``fftw``: numpy arrays and pyfftw plans built once per shape on aligned buffers,
   with FFTW wisdom cached on disk (``$POWERBEAM_CACHE`` or ``~/.cache/powerbeam``)
-  so the expensive ``FFTW_MEASURE`` planning happens once per machine and size.
-- ``torch``: torch tensors and ``torch.fft`` on ``cpu`` or ``cuda``.
+  so the expensive ``FFTW_MEASURE`` planning happens once per machine and size;
+  the absorber-and-screen and shifted-kernel products each in one pass by the numba
+  kernels of plant/kernels.py, with numpy's bits.
+- ``torch``: torch tensors and ``torch.fft`` on ``cpu`` or ``cuda``; products by torch.
 
 A :class:`FFTWorkspace` owns two buffers of one shape, ``space`` and ``spectrum``;
 ``forward()`` transforms space -> spectrum and ``inverse()`` spectrum -> space,
@@ -60,6 +62,7 @@ class FFTBackend(abc.ABC):
 
     def __init__(self) -> None:
         self._workspaces: dict[tuple[int, ...], FFTWorkspace] = {}
+        self._scratch: dict[tuple[int, ...], Any] = {}
 
     def workspace(self, shape: tuple[int, ...]) -> FFTWorkspace:
         """The (cached) workspace of this shape; plans are built on first request only."""
@@ -85,14 +88,26 @@ class FFTBackend(abc.ABC):
     def multiply(self, a: Any, b: Any, out: Any) -> Any:
         """out <- a * b element-wise (broadcasting), in place when ``out`` is ``a``."""
 
-    def multiply2(self, a: Any, b: Any, c: Any) -> Any:
-        """a <- a * b * c element-wise, in place (one pass where the backend can)."""
-        self.multiply(a, b, out=a)
-        return self.multiply(a, c, out=a)
+    def absorb_screen(self, u: Any, window: Any, screen: Any) -> Any:
+        """u <- (u * window) * screen in place: the absorber and a phase screen (plant/propagation.py).
 
-    def outer(self, col: np.ndarray, row: np.ndarray, out: Any) -> Any:
-        """out <- col[:, None] * row[None, :] for 1-D numpy vectors (complex64)."""
-        return self.multiply(self.asarray(col[:, None]), self.asarray(row[None, :]), out=out)
+        Two passes here; the fftw backend fuses them into one with the same bits (plant/kernels.py).
+        """
+        self.multiply(u, window, out=u)
+        return self.multiply(u, screen, out=u)
+
+    def multiply_outer(self, u: Any, col: Any, row: Any) -> Any:
+        """u <- u * (col[:, None] * row[None, :]) in place, the outer product rounded to complex64 first.
+
+        ``col`` and ``row`` are complex64 vectors of the backend. Here the outer product is written
+        to a scratch buffer and multiplied in; the fftw backend does both in one pass, same bits.
+        """
+        shape = tuple(u.shape[-2:])
+        buf = self._scratch.get(shape)
+        if buf is None:
+            buf = self._scratch[shape] = self.empty(shape)
+        self.multiply(col[:, None], row[None, :], out=buf)
+        return self.multiply(u, buf, out=u)
 
     @abc.abstractmethod
     def copy_into(self, dst: Any, src: Any) -> None:
@@ -200,6 +215,9 @@ class FFTWBackend(FFTBackend):
         self.planner = planner
         self._pool = None
         load_wisdom()
+        from plant import kernels  # numba (~0.4 s to import): only for plants that propagate
+
+        self._kernels = kernels
 
     def _make_workspace(self, shape: tuple[int, ...]) -> FFTWorkspace:
         return _FFTWWorkspace(shape, self.threads, self.planner)
@@ -246,30 +264,24 @@ class FFTWBackend(FFTBackend):
         self._rows_in_parallel(rows, part)
         return a
 
-    def multiply2(self, a, b, c):
-        if not self._split(a):
-            np.multiply(a, b, out=a)
-            return np.multiply(a, c, out=a)
-        rows = a.shape[-2]
+    def absorb_screen(self, u, window, screen):
+        # One pass instead of two, numpy's own roundings (plant/kernels.py); row blocks on the pool
+        # for large grids, the kernel releasing the GIL. Other dtypes or layouts (a caller's own
+        # screens) take numpy's two passes.
+        if not self._kernels.fits(u, window, screen):
+            return super().absorb_screen(u, window, screen)
+        if not self._split(u):
+            self._kernels.absorb_screen(u, window, screen)
+        else:
+            self._rows_in_parallel(u.shape[-2], lambda r0, r1: self._kernels.absorb_screen(u, window, screen, (r0, r1)))
+        return u
 
-        def part(r0: int, r1: int) -> None:
-            sl = (..., slice(r0, r1), slice(None))
-            x = a[sl]
-            np.multiply(x, b[sl], out=x)
-            np.multiply(x, c[sl], out=x)
-
-        self._rows_in_parallel(rows, part)
-        return a
-
-    def outer(self, col, row, out):
-        if not self._split(out):
-            return np.multiply(col[:, None], row[None, :], out=out)
-
-        def part(r0: int, r1: int) -> None:
-            np.multiply(col[r0:r1, None], row[None, :], out=out[r0:r1])
-
-        self._rows_in_parallel(out.shape[0], part)
-        return out
+    def multiply_outer(self, u, col, row):
+        if not self._split(u):
+            self._kernels.multiply_outer(u, col, row)
+        else:
+            self._rows_in_parallel(u.shape[-2], lambda r0, r1: self._kernels.multiply_outer(u, col, row, (r0, r1)))
+        return u
 
     def copy_into(self, dst, src) -> None:
         np.copyto(dst, src, casting="same_kind")

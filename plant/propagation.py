@@ -286,25 +286,36 @@ class SplitStepPropagator:
 
     # --- propagation -------------------------------------------------------------------------
 
-    def _ramped_kernel(self, kid: int, dy: float, dx: float, shape: tuple[int, ...]):
-        """Transfer function times the Fourier shift by (dy, dx) pixels, in a reusable buffer."""
+    def _shifted_multiply(self, spec, kid: int, dy: float, dx: float) -> None:
+        """spec <- spec times the transfer function and the Fourier shift by (dy, dx) pixels.
+
+        A paraxial kernel is separable, so the shifted one is the outer product of two vectors,
+        multiplied in without being written out (``multiply_outer``); the full angular spectrum's
+        is formed in a reusable buffer.
+        """
         be = self.backend
-        buf = self._ramp_buf.get(shape[-2:])
-        if buf is None:
-            buf = be.empty(shape[-2:])
-            self._ramp_buf[shape[-2:]] = buf
+        axes = self._kernel_axes[kid]
         if self._device_ramps is not None:
-            return self._device_ramps.kernel(kid, dy, dx, buf)
+            if axes is not None:
+                be.multiply_outer(spec, *self._device_ramps.factors(kid, dy, dx))
+            else:
+                be.multiply(spec, self._device_ramps.full(kid, dy, dx, self._ramp_buffer(spec)), out=spec)
+            return
         ry = np.exp(-2j * math.pi * self._k_index * dy / self.n)
         rx = np.exp(-2j * math.pi * self._k_index * dx / self.n)
-        axes = self._kernel_axes[kid]
         if axes is not None:
-            col = (axes * ry).astype(np.complex64)
-            row = (axes * rx).astype(np.complex64)
-            be.outer(col, row, out=buf)
-        else:
-            be.multiply(self._kernels[kid], be.asarray(ry.astype(np.complex64)[:, None]), out=buf)
-            be.multiply(buf, be.asarray(rx.astype(np.complex64)[None, :]), out=buf)
+            be.multiply_outer(spec, (axes * ry).astype(np.complex64), (axes * rx).astype(np.complex64))
+            return
+        buf = self._ramp_buffer(spec)
+        be.multiply(self._kernels[kid], be.asarray(ry.astype(np.complex64)[:, None]), out=buf)
+        be.multiply(buf, be.asarray(rx.astype(np.complex64)[None, :]), out=buf)
+        be.multiply(spec, buf, out=spec)
+
+    def _ramp_buffer(self, spec):
+        shape = tuple(spec.shape[-2:])
+        buf = self._ramp_buf.get(shape)
+        if buf is None:
+            buf = self._ramp_buf[shape] = self.backend.empty(shape)
         return buf
 
     def propagate(
@@ -328,19 +339,20 @@ class SplitStepPropagator:
             kind = op.kind
             if kind == "prop" or kind == "shift":
                 kid = op.index if kind == "prop" else self._zero_kernel_id
-                kernel = self._kernels[kid]
+                dy = dx = 0.0
                 if op.frame is not None:
                     target = (0.0, 0.0) if op.frame < 0 else frames[op.frame]
                     dy, dx = current[0] - target[0], current[1] - target[1]
                     current = target
-                    if dy != 0.0 or dx != 0.0:
-                        kernel = self._ramped_kernel(kid, dy, dx, u.shape)
                 ws.forward()
-                be.multiply(spec, kernel, out=spec)
+                if dy != 0.0 or dx != 0.0:
+                    self._shifted_multiply(spec, kid, dy, dx)
+                else:
+                    be.multiply(spec, self._kernels[kid], out=spec)
                 ws.inverse()
             elif kind == "absorb_screen":
                 if screens is not None:
-                    be.multiply2(u, self._absorb, screens[op.index])
+                    be.absorb_screen(u, self._absorb, screens[op.index])
                 else:
                     be.multiply(u, self._absorb, out=u)
             elif kind == "absorb":
@@ -380,8 +392,8 @@ class SplitStepPropagator:
 
 
 class _DeviceRamps:
-    """The ramped transfer functions of :meth:`SplitStepPropagator._ramped_kernel` computed on a torch device:
-    the frequency index and each paraxial kernel's axis factors live there (complex128, as the numpy path
+    """The shifted paraxial transfer functions of :meth:`SplitStepPropagator._shifted_multiply` on a torch
+    device: the frequency index and each kernel's axis factors live there (complex128, as the numpy path
     computes them), so a sub-pixel shift costs two small device vectors instead of two uploads."""
 
     def __init__(self, prop: SplitStepPropagator) -> None:
@@ -395,13 +407,19 @@ class _DeviceRamps:
                      for a in prop._kernel_axes]
         self.kernels = prop._kernels
 
-    def kernel(self, kid: int, dy: float, dx: float, out):
+    def factors(self, kid: int, dy: float, dx: float):
+        """(col, row), complex64 on the device: the paraxial kernel ``kid`` shifted by (dy, dx) pixels
+        is col[:, None] * row[None, :]."""
         torch = self._torch
         ry = torch.exp((-2j * math.pi * dy / self.n) * self.k)
         rx = torch.exp((-2j * math.pi * dx / self.n) * self.k)
         axes = self.axes[kid]
-        if axes is not None:
-            col, row = (axes * ry).to(torch.complex64), (axes * rx).to(torch.complex64)
-            return torch.mul(col[:, None], row[None, :], out=out)
-        torch.mul(self.kernels[kid], ry.to(torch.complex64)[:, None], out=out)
-        return torch.mul(out, rx.to(torch.complex64)[None, :], out=out)
+        return (axes * ry).to(torch.complex64), (axes * rx).to(torch.complex64)
+
+    def full(self, kid: int, dy: float, dx: float, out):
+        """The full angular-spectrum kernel ``kid`` shifted by (dy, dx) pixels, written to ``out``."""
+        torch = self._torch
+        ry = torch.exp((-2j * math.pi * dy / self.n) * self.k).to(torch.complex64)
+        rx = torch.exp((-2j * math.pi * dx / self.n) * self.k).to(torch.complex64)
+        torch.mul(self.kernels[kid], ry[:, None], out=out)
+        return torch.mul(out, rx[None, :], out=out)

@@ -119,12 +119,14 @@ def format_latency(r: dict, breakdown: bool = False) -> str:
               help="rounds of the interleaved floor/propagation timing (best of)")
 @click.option("--frames", type=click.IntRange(min=1), default=20, show_default=True,
               help="full measure() calls timed for frames/s")
+@click.option("--passes", is_flag=True, help="also time each pass inside a propagation (FFTs, products)")
 @click.option("--json", "as_json", is_flag=True)
-def plant_bench_command(presets, backends, repeats, frames, as_json):
+def plant_bench_command(presets, backends, repeats, frames, passes, as_json):
     """One propagation per preset and backend against the bare FFTs it needs (same run), and frames/s."""
     from plant.bench import bench_plant, format_report
 
-    r = bench_plant(tuple(presets) or ("fast", "paper"), tuple(backends) or ("fftw", "torch"), repeats, frames)
+    r = bench_plant(tuple(presets) or ("fast", "paper"), tuple(backends) or ("fftw", "torch"), repeats, frames,
+                    passes)
     click.echo(json.dumps(r, indent=2) if as_json else format_report(r))
 
 

@@ -108,6 +108,18 @@ def test_bench_plant() -> None:
             assert math.isfinite(c[key]) and c[key] > 0, (key, c[key])
 
 
+def test_bench_plant_passes_count_the_propagations_steps() -> None:
+    r = bench("plant", "--preset", "fast", "--backend", "fftw", "--repeats", "1", "--frames", "1", "--passes")
+    (c,) = r["cases"]
+    p = {name: v["calls"] for name, v in c["passes"].items()}
+    # The fast preset: 6 vacuum steps through 5 screens; the wind moves every screen alike, so only the
+    # first and the last step change frame (a shifted transfer function), the other 4 and the absorber
+    # after the last step are plain products.
+    assert (p["forward"], p["inverse"], p["absorb_screen"], p["multiply_outer"], p["multiply"]) == (6, 6, 5, 2, 5)
+    assert c["fft_pairs"] == 6
+    assert all(v["us"] > 0 for name, v in c["passes"].items() if name != "python")
+
+
 def test_bench_controller() -> None:
     r = bench("controller", "--duration", "0.1", "--repeats", "20")
     assert r["spgd"]["k"] == 57 and r["spgd"]["step_us"] > 0

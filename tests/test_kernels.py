@@ -1,0 +1,125 @@
+"""The fused propagation passes (plant/kernels.py) against numpy's own two-pass products, bit for bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from plant import kernels
+from plant.fft import FFTBackend, get_backend
+from plant.propagation import SplitStepPropagator
+
+N = 64
+
+
+def bits(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a).view(np.uint32)
+
+
+def field(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    u = (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)).astype(np.complex64)
+    flat = u.reshape(-1)
+    # Signed zeros in either part, and parts small enough that their products underflow.
+    flat[:8] = np.array([0, -0.0, 1j * -0.0, -0.0 - 0j, complex(-0.0, -0.0), complex(0.0, -0.0), 1e-30, -1e-30j])
+    flat[8:40] *= np.float32(1e-20)
+    return u
+
+
+def window(rng: np.random.Generator) -> np.ndarray:
+    """Ones in the middle, zeros in the corners, a taper between: what the absorber holds."""
+    x = np.linspace(-1, 1, N)
+    r = np.hypot(x[:, None], x[None, :])
+    w = np.exp(-((r / 0.94) ** 16)).astype(np.float32)
+    w[w < 1e-6] = 0
+    w[0, :4] = [0.0, -0.0, 1.0, 0.5]
+    return w
+
+
+def numpy_absorb_screen(u, w, s):
+    out = u.copy()
+    np.multiply(out, w, out=out)
+    np.multiply(out, s, out=out)
+    return out
+
+
+@pytest.mark.parametrize("batch", [None, 3])
+def test_absorb_screen_is_numpys_two_products_bit_for_bit(batch):
+    rng = np.random.default_rng(11)
+    shape = (N, N) if batch is None else (batch, N, N)
+    u, w = field(rng, shape), window(rng)
+    big = np.exp(1j * rng.uniform(-np.pi, np.pi, (N + 7, N + 13))).astype(np.complex64)
+    screen = big[5 : 5 + N, 9 : 9 + N]  # a moving screen's window: rows not contiguous with each other
+    screen[0, :3] = [0, -0.0, complex(0.0, -0.0)]
+    expected = numpy_absorb_screen(u, w, screen)
+    got = u.copy()
+    kernels.absorb_screen(got, w, screen)
+    assert np.array_equal(bits(got), bits(expected))
+
+
+def test_absorb_screen_on_a_row_block_leaves_the_other_rows():
+    rng = np.random.default_rng(12)
+    u, w = field(rng, (2, N, N)), window(rng)
+    screen = np.exp(1j * rng.uniform(-np.pi, np.pi, (N, N))).astype(np.complex64)
+    expected = u.copy()
+    expected[:, 10:30] = numpy_absorb_screen(u, w, screen)[:, 10:30]
+    got = u.copy()
+    kernels.absorb_screen(got, w, screen, rows=(10, 30))
+    assert np.array_equal(bits(got), bits(expected))
+    with pytest.raises(ValueError, match="rows"):
+        kernels.absorb_screen(got, w, screen, rows=(10, N + 1))
+
+
+def test_multiply_outer_is_numpys_outer_product_then_product_bit_for_bit():
+    rng = np.random.default_rng(13)
+    u = field(rng, (2, N, N))
+    col = np.exp(-2j * np.pi * rng.uniform(0, 1, N)).astype(np.complex64) * np.float32(0.9)
+    row = (rng.standard_normal(N) + 1j * rng.standard_normal(N)).astype(np.complex64)
+    col[:2] = [0, -0.0]
+    buf = np.empty((N, N), np.complex64)
+    np.multiply(col[:, None], row[None, :], out=buf)
+    expected = u * buf
+    got = u.copy()
+    kernels.multiply_outer(got, col, row)
+    assert np.array_equal(bits(got), bits(expected))
+
+
+def test_arrays_the_kernels_cannot_take_are_refused_or_left_to_numpy():
+    rng = np.random.default_rng(14)
+    u, w = field(rng, (N, N)), window(rng)
+    s128 = np.exp(1j * rng.uniform(-np.pi, np.pi, (N, N)))
+    assert not kernels.fits(u, w, s128)
+    with pytest.raises(TypeError, match="complex64"):
+        kernels.absorb_screen(u, w, s128)
+    with pytest.raises(TypeError, match="contiguous"):
+        kernels.multiply_outer(u[:, ::2].copy().T, u[0], u[0])
+    # The backend hands what the kernel cannot take to numpy's two products instead.
+    be = get_backend("fftw", threads=1)
+    expected = numpy_absorb_screen(u, w, s128)
+    got = u.copy()
+    be.absorb_screen(got, w, s128)
+    assert np.array_equal(bits(got), bits(expected))
+
+
+@pytest.mark.parametrize("batch", [None, 2])
+def test_a_fused_propagation_is_the_two_pass_one_bit_for_bit(batch):
+    """Through screens at sub-pixel offsets, so every fused pass runs; the batch of 2 on 256 x 256
+    is large enough for the fftw backend to split the passes over its two threads."""
+    n = 256
+    rng = np.random.default_rng(15)
+    screens = [np.exp(1j * rng.uniform(-np.pi, np.pi, (n, n))).astype(np.complex64) for _ in range(3)]
+    shifts = [(0.3, -0.2), (0.45, 0.1), (-0.35, 0.25)]
+    shape = (n, n) if batch is None else (batch, n, n)
+    u0 = field(rng, shape) * np.float32(1e-3)
+
+    def run(two_pass: bool) -> np.ndarray:
+        prop = SplitStepPropagator(n, 2e-3, 1.064e-6, 3000.0, [500.0, 1500.0, 2500.0], backend="fftw",
+                                   threads=2, planner="FFTW_ESTIMATE")
+        be = prop.backend
+        if two_pass:
+            be.absorb_screen = FFTBackend.absorb_screen.__get__(be)
+            be.multiply_outer = FFTBackend.multiply_outer.__get__(be)
+        return prop.propagate(u0.copy(), screens, shifts).copy()
+
+    fused, two_pass = run(False), run(True)
+    assert np.abs(fused).max() > 0
+    assert np.array_equal(bits(fused), bits(two_pass))
