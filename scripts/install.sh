@@ -17,4 +17,4 @@ fi
 "$PY" -m pip install --quiet -e ".${extras}"
 # pyenv puts console scripts behind shims that exist only after a rehash.
 if command -v pyenv >/dev/null 2>&1; then pyenv rehash; fi
-"$PY" -c "import torch, zenoh, mcap, pyfftw; print('powerbeam installed: torch', torch.__version__)"
+"$PY" -c "import torch, zenoh, mcap, pyfftw, numba; print('powerbeam installed: torch', torch.__version__)"
