@@ -18,9 +18,10 @@ phase screens exp(i phi_j) between steps.
   exp(i phi(x - c_j)) U = T_c [exp(i phi) T_-c U], with T the exact Fourier shift of the
   field. The shifts commute with the vacuum steps, so they cost only a phase ramp
   folded into the transfer function of the step into screen j's frame (separable, so
-  forming it is one write pass). The field stays in the frame of the last screen
-  between screens; the last step returns it to the lab frame. The absorber is applied
-  in the current frame, i.e. displaced by less than a pixel, which is immaterial.
+  the fftw backend multiplies it in as an outer product of two vectors, never written
+  out). The field stays in the frame of the last screen between screens; the last step
+  returns it to the lab frame. The absorber is applied in the current frame, i.e.
+  displaced by less than a pixel, which is immaterial.
 
 Batched fields (shape (B, N, N)) share the screens and transfer functions.
 """
@@ -214,7 +215,7 @@ class SplitStepPropagator:
         ops: list[_Op] = []
         kernel_ids: dict[float, int] = {}
         self._kernels = []  # backend arrays, 1/N^2 folded in
-        self._kernel_axes = []  # per-axis factors (numpy complex128), for ramped kernels
+        self._kernel_axes = []  # per-axis factors (numpy complex128), for shifted kernels
         self.step_distances: list[float] = []
         for j in range(len(planes) - 1):
             gap = planes[j + 1] - planes[j]
