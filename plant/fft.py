@@ -217,6 +217,7 @@ class FFTWBackend(FFTBackend):
         load_wisdom()
         from plant import kernels  # numba (~0.4 s to import): only for plants that propagate
 
+        kernels.warm_up()
         self._kernels = kernels
 
     def _make_workspace(self, shape: tuple[int, ...]) -> FFTWorkspace:

@@ -19,7 +19,9 @@ torch backend keeps its own ops (plant/fft.py).
 The kernels take float32 views of the complex64 arrays (real and imaginary parts
 interleaved): fields C-contiguous as (B, N, 2N), screens (N, 2N) with contiguous rows
 (a window of a larger moving screen). They release the GIL, so a backend may run row
-blocks on several threads.
+blocks on several threads. numba compiles them once per machine (about 2 s, cached in
+``__pycache__``); :func:`warm_up` loads them at the backend's construction (about 0.3 s),
+not at the first turbulent frame.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import numba
 import numpy as np
 from numba.extending import intrinsic
 
-__all__ = ["absorb_screen", "fits", "multiply_outer"]
+__all__ = ["absorb_screen", "fits", "multiply_outer", "warm_up"]
 
 
 @intrinsic
@@ -119,3 +121,15 @@ def multiply_outer(u: np.ndarray, col: np.ndarray, row: np.ndarray, rows: tuple[
     col = _plane(col, (m,))
     row = _plane(row, (u.shape[-1],))
     _multiply_outer(_fields(u), col, row, *_rows(u, rows))
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel for the array layouts a propagation passes, so the
+    first turbulent frame does not pay for it: a backend calls this at construction (plant set-up)."""
+    u = np.zeros((2, 4), np.complex64)
+    window = np.ones((2, 4), np.float32)
+    wide = np.ones((2, 6), np.complex64)
+    for screen in (wide[:, :4], wide[:, 2:]):  # a moving screen's window (strided rows) ...
+        absorb_screen(u, window, screen)
+    absorb_screen(u, window, np.ones((2, 4), np.complex64))  # ... and a contiguous screen
+    multiply_outer(u, np.ones(2, np.complex64), np.ones(4, np.complex64))

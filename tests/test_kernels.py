@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -123,3 +127,26 @@ def test_a_fused_propagation_is_the_two_pass_one_bit_for_bit(batch):
     fused, two_pass = run(False), run(True)
     assert np.abs(fused).max() > 0
     assert np.array_equal(bits(fused), bits(two_pass))
+
+
+def test_the_fftw_backend_compiles_every_kernel_a_propagation_uses_before_the_first_frame():
+    """Compiling at the first turbulent frame would stall an exchange by seconds on a fresh machine; the backend
+    warms the kernels up at construction, for the layouts a beam rig passes (a fresh process, so nothing of
+    this test session's compilations counts)."""
+    code = (
+        "import numpy as np\n"
+        "from plant import kernels\n"
+        "from plant.beam import make_beam_rig\n"
+        "rig = make_beam_rig('fast', duration_s=0.05)\n"
+        "rig.setup(normalize=False)\n"
+        "before = (len(kernels._absorb_screen.signatures), len(kernels._multiply_outer.signatures))\n"
+        "for i in range(3):\n"
+        "    rig.measure(np.zeros(57), 1e-3 * (i + 1))\n"
+        "    rig.measure_batch(np.zeros((3, 57)), 1e-3 * (i + 1))\n"
+        "after = (len(kernels._absorb_screen.signatures), len(kernels._multiply_outer.signatures))\n"
+        "print(json.dumps([before, after]))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", "import json\n" + code], capture_output=True, text=True,
+                         timeout=240, check=True)
+    before, after = json.loads(out.stdout)
+    assert before == after and min(before) >= 1, (before, after)
