@@ -47,25 +47,30 @@ PASSES = (("forward", "forward FFT"), ("inverse", "inverse FFT"), ("multiply", "
 
 def pass_breakdown(prop, field, screens, shifts, rounds: int, sync) -> dict[str, dict[str, float]]:
     """Time each pass inside ``rounds`` propagations: {method: {"calls": per propagation, "us": median
-    microseconds per propagation}}, plus "python" (the propagation less its timed passes: the shift
-    factors, the op loop and the timing's own ~2 us per call).
+    microseconds per propagation, "alone_us": median microseconds of one call repeated in a tight loop on
+    the same arrays}}, plus "python" (the propagation less its timed passes: the shift factors, the op
+    loop and the timing's own ~2 us per call).
 
     The workspace's transforms and the backend's products are wrapped for the duration (instance
     attributes, removed after), each call timed with a device sync; a pass called inside another
-    (a backend's two-pass fallback calling ``multiply``) counts as the outer one only.
+    (a backend's two-pass fallback calling ``multiply``) counts as the outer one only. "alone_us"
+    against "us" / "calls" says how much of a pass is the cache it finds inside a propagation.
     """
     be = prop.backend
     ws = prop.workspace(None if field.ndim == 2 else field.shape[0])
     sums: dict[str, float] = {}
     calls: dict[str, int] = {}
+    last: dict[str, tuple] = {}
+    originals: dict[str, Any] = {}
     depth = [0]
 
     def timed(obj, name: str):
-        fn = getattr(obj, name)
+        fn = originals[name] = getattr(obj, name)
 
         def wrapper(*args, **kwargs):
             if depth[0]:
                 return fn(*args, **kwargs)
+            last[name] = (args, kwargs)
             depth[0] += 1
             t0 = time.perf_counter()
             try:
@@ -99,7 +104,17 @@ def pass_breakdown(prop, field, screens, shifts, rounds: int, sync) -> dict[str,
     finally:
         for obj, name in owners:
             del obj.__dict__[name]
-    out = {name: {"calls": counts.get(name, 0), "us": float(np.median(v[1:])) * 1e6} for name, v in per_round.items()}
+    alone: dict[str, float] = {}
+    for name, (args, kwargs) in last.items():  # the last call's arrays, over and over: caches hot
+        times = []
+        for _ in range(25):
+            t0 = time.perf_counter()
+            originals[name](*args, **kwargs)
+            sync()
+            times.append(time.perf_counter() - t0)
+        alone[name] = float(np.median(times[5:])) * 1e6
+    out = {name: {"calls": counts.get(name, 0), "us": float(np.median(v[1:])) * 1e6, "alone_us": alone.get(name)}
+           for name, v in per_round.items()}
     out["python"]["calls"] = 0
     return out
 
@@ -215,9 +230,10 @@ def format_report(result: dict) -> str:
     for c in result["cases"]:
         if not c.get("passes"):
             continue
-        lines.append(f"passes of one propagation, {c['preset']} / {c['backend']} (median us per propagation):")
+        lines.append(f"passes of one propagation, {c['preset']} / {c['backend']} (median us per propagation; "
+                     "per call inside it, and alone on hot caches):")
         for name, what in (*PASSES, ("python", "the rest (shift factors, Python)")):
             p = c["passes"][name]
-            per = f"{p['us'] / p['calls']:8.1f} per call" if p["calls"] else ""
+            per = f"{p['us'] / p['calls']:8.1f} per call, {p['alone_us']:8.1f} alone" if p["calls"] else ""
             lines.append(f"  {what:38} {p['calls']:3d} x {p['us']:9.1f} us {per}")
     return "\n".join(lines)
