@@ -113,10 +113,8 @@ def pass_breakdown(prop, field, screens, shifts, rounds: int, sync) -> dict[str,
             sync()
             times.append(time.perf_counter() - t0)
         alone[name] = float(np.median(times[5:])) * 1e6
-    out = {name: {"calls": counts.get(name, 0), "us": float(np.median(v[1:])) * 1e6, "alone_us": alone.get(name)}
-           for name, v in per_round.items()}
-    out["python"]["calls"] = 0
-    return out
+    return {name: {"calls": counts.get(name, 0), "us": float(np.median(v[1:])) * 1e6, "alone_us": alone.get(name)}
+            for name, v in per_round.items()}
 
 
 def bench_case(preset: str, backend: str, repeats: int = 5, frames: int = 20, passes: bool = False,

@@ -102,12 +102,17 @@ class FFTBackend(abc.ABC):
         ``col`` and ``row`` are complex64 vectors of the backend. Here the outer product is written
         to a scratch buffer and multiplied in; the fftw backend does both in one pass, same bits.
         """
-        shape = tuple(u.shape[-2:])
+        buf = self.scratch(u.shape[-2:])
+        self.multiply(col[:, None], row[None, :], out=buf)
+        return self.multiply(u, buf, out=u)
+
+    def scratch(self, shape: tuple[int, ...]) -> Any:
+        """A complex64 buffer of ``shape`` kept for transient use within one call (its contents are undefined)."""
+        shape = tuple(int(s) for s in shape)
         buf = self._scratch.get(shape)
         if buf is None:
             buf = self._scratch[shape] = self.empty(shape)
-        self.multiply(col[:, None], row[None, :], out=buf)
-        return self.multiply(u, buf, out=u)
+        return buf
 
     @abc.abstractmethod
     def copy_into(self, dst: Any, src: Any) -> None:
@@ -265,24 +270,24 @@ class FFTWBackend(FFTBackend):
         self._rows_in_parallel(rows, part)
         return a
 
-    def absorb_screen(self, u, window, screen):
-        # One pass instead of two, numpy's own roundings (plant/kernels.py); row blocks on the pool
-        # for large grids, the kernel releasing the GIL. Other dtypes or layouts (a caller's own
-        # screens) take numpy's two passes.
-        if not self._kernels.fits(u, window, screen):
-            return super().absorb_screen(u, window, screen)
+    def _fused(self, u, kernel, *args) -> Any:
+        """kernel(u, *args, rows) over all of u, in row blocks on the pool for large grids (the kernels of
+        plant/kernels.py release the GIL)."""
         if not self._split(u):
-            self._kernels.absorb_screen(u, window, screen)
+            kernel(u, *args)
         else:
-            self._rows_in_parallel(u.shape[-2], lambda r0, r1: self._kernels.absorb_screen(u, window, screen, (r0, r1)))
+            self._rows_in_parallel(u.shape[-2], lambda r0, r1: kernel(u, *args, (r0, r1)))
         return u
 
+    def absorb_screen(self, u, window, screen):
+        # One pass instead of two, numpy's own roundings (plant/kernels.py). Other dtypes or layouts
+        # (a caller's own screens) take numpy's two passes.
+        if not self._kernels.fits(u, window, screen):
+            return super().absorb_screen(u, window, screen)
+        return self._fused(u, self._kernels.absorb_screen, window, screen)
+
     def multiply_outer(self, u, col, row):
-        if not self._split(u):
-            self._kernels.multiply_outer(u, col, row)
-        else:
-            self._rows_in_parallel(u.shape[-2], lambda r0, r1: self._kernels.multiply_outer(u, col, row, (r0, r1)))
-        return u
+        return self._fused(u, self._kernels.multiply_outer, col, row)
 
     def copy_into(self, dst, src) -> None:
         np.copyto(dst, src, casting="same_kind")

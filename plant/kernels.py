@@ -92,14 +92,21 @@ def _rows(u: np.ndarray, rows: tuple[int, int] | None) -> tuple[int, int]:
     return r0, r1
 
 
+def _absorb_arrays(u: np.ndarray, window: np.ndarray, screen: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The float32 views :func:`_absorb_screen` takes; TypeError for arrays it cannot take as they are."""
+    n = u.shape[-2:]
+    if window.dtype != np.float32 or window.shape != n or not window.flags.c_contiguous:
+        raise TypeError(f"expected a C-contiguous float32 {n} window, got {window.dtype} {window.shape}")
+    return _fields(u), window, _plane(screen, n)
+
+
 def fits(u: np.ndarray, window: np.ndarray, screen: np.ndarray) -> bool:
     """Whether :func:`absorb_screen` takes these arrays (dtypes, shapes and layouts) as they are."""
-    n = u.shape[-2:]
-    return (
-        u.dtype == np.complex64 and u.ndim in (2, 3) and u.flags.c_contiguous
-        and window.dtype == np.float32 and window.shape == n and window.flags.c_contiguous
-        and screen.dtype == np.complex64 and screen.shape == n and screen.strides[-1] == screen.itemsize
-    )
+    try:
+        _absorb_arrays(u, window, screen)
+    except TypeError:
+        return False
+    return True
 
 
 def absorb_screen(u: np.ndarray, window: np.ndarray, screen: np.ndarray, rows: tuple[int, int] | None = None) -> None:
@@ -108,10 +115,7 @@ def absorb_screen(u: np.ndarray, window: np.ndarray, screen: np.ndarray, rows: t
     u complex64 (N, N) or (B, N, N); window float32 (N, N); screen complex64 (N, N) with contiguous
     rows; ``rows`` (r0, r1) restricts the pass to those rows of every field (for threads).
     """
-    n = u.shape[-2:]
-    if window.dtype != np.float32 or window.shape != n or not window.flags.c_contiguous:
-        raise TypeError(f"expected a C-contiguous float32 {n} window, got {window.dtype} {window.shape}")
-    _absorb_screen(_fields(u), window, _plane(screen, n), *_rows(u, rows))
+    _absorb_screen(*_absorb_arrays(u, window, screen), *_rows(u, rows))
 
 
 def multiply_outer(u: np.ndarray, col: np.ndarray, row: np.ndarray, rows: tuple[int, int] | None = None) -> None:

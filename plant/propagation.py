@@ -256,7 +256,6 @@ class SplitStepPropagator:
             dtype = np.float32 if isinstance(be.empty((1,), "float32"), np.ndarray) else np.complex64
             self._absorb = be.asarray(self.absorber.window(self.n, self.delta).astype(dtype))
         self._k_index = np.fft.fftfreq(self.n) * self.n  # integer FFT frequency index
-        self._ramp_buf: dict[tuple[int, ...], Any] = {}
         # On a torch device the shift ramps are made there, so no per-exchange vectors cross to it.
         self._device_ramps = _DeviceRamps(self) if isinstance(be, TorchBackend) else None
 
@@ -292,7 +291,7 @@ class SplitStepPropagator:
 
         A paraxial kernel is separable, so the shifted one is the outer product of two vectors,
         multiplied in without being written out (``multiply_outer``); the full angular spectrum's
-        is formed in a reusable buffer.
+        is formed in the backend's scratch buffer.
         """
         be = self.backend
         axes = self._kernel_axes[kid]
@@ -300,24 +299,17 @@ class SplitStepPropagator:
             if axes is not None:
                 be.multiply_outer(spec, *self._device_ramps.factors(kid, dy, dx))
             else:
-                be.multiply(spec, self._device_ramps.full(kid, dy, dx, self._ramp_buffer(spec)), out=spec)
+                be.multiply(spec, self._device_ramps.full(kid, dy, dx, be.scratch(spec.shape[-2:])), out=spec)
             return
         ry = np.exp(-2j * math.pi * self._k_index * dy / self.n)
         rx = np.exp(-2j * math.pi * self._k_index * dx / self.n)
         if axes is not None:
             be.multiply_outer(spec, (axes * ry).astype(np.complex64), (axes * rx).astype(np.complex64))
             return
-        buf = self._ramp_buffer(spec)
+        buf = be.scratch(spec.shape[-2:])
         be.multiply(self._kernels[kid], be.asarray(ry.astype(np.complex64)[:, None]), out=buf)
         be.multiply(buf, be.asarray(rx.astype(np.complex64)[None, :]), out=buf)
         be.multiply(spec, buf, out=spec)
-
-    def _ramp_buffer(self, spec):
-        shape = tuple(spec.shape[-2:])
-        buf = self._ramp_buf.get(shape)
-        if buf is None:
-            buf = self._ramp_buf[shape] = self.backend.empty(shape)
-        return buf
 
     def propagate(
         self, field, screens: Sequence[Any] | None = None, shifts: Sequence[tuple[float, float]] | None = None

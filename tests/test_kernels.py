@@ -29,7 +29,7 @@ def field(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
     return u
 
 
-def window(rng: np.random.Generator) -> np.ndarray:
+def window() -> np.ndarray:
     """Ones in the middle, zeros in the corners, a taper between: what the absorber holds."""
     x = np.linspace(-1, 1, N)
     r = np.hypot(x[:, None], x[None, :])
@@ -50,7 +50,7 @@ def numpy_absorb_screen(u, w, s):
 def test_absorb_screen_is_numpys_two_products_bit_for_bit(batch):
     rng = np.random.default_rng(11)
     shape = (N, N) if batch is None else (batch, N, N)
-    u, w = field(rng, shape), window(rng)
+    u, w = field(rng, shape), window()
     big = np.exp(1j * rng.uniform(-np.pi, np.pi, (N + 7, N + 13))).astype(np.complex64)
     screen = big[5 : 5 + N, 9 : 9 + N]  # a moving screen's window: rows not contiguous with each other
     screen[0, :3] = [0, -0.0, complex(0.0, -0.0)]
@@ -62,7 +62,7 @@ def test_absorb_screen_is_numpys_two_products_bit_for_bit(batch):
 
 def test_absorb_screen_on_a_row_block_leaves_the_other_rows():
     rng = np.random.default_rng(12)
-    u, w = field(rng, (2, N, N)), window(rng)
+    u, w = field(rng, (2, N, N)), window()
     screen = np.exp(1j * rng.uniform(-np.pi, np.pi, (N, N))).astype(np.complex64)
     expected = u.copy()
     expected[:, 10:30] = numpy_absorb_screen(u, w, screen)[:, 10:30]
@@ -89,7 +89,7 @@ def test_multiply_outer_is_numpys_outer_product_then_product_bit_for_bit():
 
 def test_arrays_the_kernels_cannot_take_are_refused_or_left_to_numpy():
     rng = np.random.default_rng(14)
-    u, w = field(rng, (N, N)), window(rng)
+    u, w = field(rng, (N, N)), window()
     s128 = np.exp(1j * rng.uniform(-np.pi, np.pi, (N, N)))
     assert not kernels.fits(u, w, s128)
     with pytest.raises(TypeError, match="complex64"):
