@@ -115,10 +115,11 @@ def test_watchdog_safe_state_and_recovery(tmp_path, free_ports) -> None:
     plant = service("plant", tmp_path, "plant", "--listen", f"tcp/127.0.0.1:{plant_port}", "--mode", "freerun",
                     "--frame-rate", "200", "--watchdog-ms", "50")
     tap = Tap("sim", connect=[plant_port])
-    stamps: list[tuple[float, int]] = []
+    stamps: list[tuple[float, int, int]] = []  # arrival time, flags, command_seq
 
     def on_frame(sample: zenoh.Sample) -> None:
-        stamps.append((time.monotonic(), decode_frame(sample.payload.to_bytes()).flags))
+        frame = decode_frame(sample.payload.to_bytes())
+        stamps.append((time.monotonic(), frame.flags, frame.command_seq))
 
     extra = tap.session.declare_subscriber(keys.frame("sim"), on_frame)
     args = ["controller", "--connect", f"tcp/127.0.0.1:{plant_port}", "--exchanges", "0", "--quiet"]
@@ -126,7 +127,7 @@ def test_watchdog_safe_state_and_recovery(tmp_path, free_ports) -> None:
     ctrl2 = None
     try:
         deadline = time.monotonic() + 30
-        while not any(not f & FrameFlag.SAFE_STATE for _, f in stamps[-5:]):
+        while not any(not f & FrameFlag.SAFE_STATE for _, f, _ in stamps[-5:]):
             assert time.monotonic() < deadline, "loop never left the waiting safe state"
             time.sleep(0.05)
         time.sleep(1.0)
@@ -134,17 +135,29 @@ def test_watchdog_safe_state_and_recovery(tmp_path, free_ports) -> None:
         ctrl.process.send_signal(signal.SIGKILL)
         ctrl.process.wait()
         time.sleep(1.0)
-        safe_after = [t for t, f in stamps if t > t_kill and f & FrameFlag.SAFE_STATE]
-        assert safe_after, "plant never entered the safe state"
-        reaction = safe_after[0] - t_kill
+        frames = list(stamps)
+        after = [frame for frame in frames if frame[0] > t_kill]
+        assert after and after[-1][1] & FrameFlag.SAFE_STATE, "plant never entered the safe state"
+        # On a loaded host a command the controller sent before its kill can reach the plant after a
+        # trip (its receive thread starved past the 50 ms watchdog): the plant rightly runs it. So the
+        # reaction counts to the last entry into the safe state, and every exit from it on the way
+        # must carry a command newer than any frame before it: the plant never leaves safe on its own.
+        last_run = max((i for i, (_, f, _) in enumerate(after) if not f & FrameFlag.SAFE_STATE), default=-1)
+        reaction = after[last_run + 1][0] - t_kill
         assert reaction < 0.050 + 0.2  # watchdog 50 ms + frame period + scheduling slack
-        assert all(f & FrameFlag.SAFE_STATE for t, f in stamps if t > safe_after[0])  # stays safe
+        newest = max((s for t, _, s in frames if t <= t_kill), default=-1)
+        was_safe = False
+        for _, f, s in after:
+            if was_safe and not f & FrameFlag.SAFE_STATE:
+                assert s > newest, "the plant left the safe state without a new command"
+            was_safe = bool(f & FrameFlag.SAFE_STATE)
+            newest = max(newest, s)
         status = _status("sim", plant_port, "plant")
         assert status["state"] == "safe" and status["counters"]["watchdog_trips"] >= 1
         ctrl2 = service("controller2", tmp_path, *args, "--listen", f"tcp/127.0.0.1:{ctrl2_port}")
         t_restart = time.monotonic()
         deadline = t_restart + 30
-        while not [t for t, f in stamps if t > t_restart and not f & FrameFlag.SAFE_STATE]:
+        while not [t for t, f, _ in stamps if t > t_restart and not f & FrameFlag.SAFE_STATE]:
             assert time.monotonic() < deadline, "loop did not resume after the controller restarted"
             time.sleep(0.05)
         (tmp_path / "reaction.json").write_text(json.dumps({"watchdog_reaction_s": reaction}))
