@@ -117,20 +117,27 @@ def test_replay_is_byte_identical(recorded_run, tmp_path, free_ports) -> None:
 
 
 @pytest.mark.hil
-def test_replay_with_timing(recorded_run, free_ports) -> None:
-    """--speed 4 replays the 600-iteration run in about a quarter of its recorded duration: more than 0.9 of a
-    quarter (pacing applied) and less than half (not played at speed 1), timed inside the replayer."""
+def test_replay_with_timing(recorded_run, tmp_path, free_ports) -> None:
+    """--speed 4 replays a recording in about a quarter of its span: more than 0.9 of a quarter (pacing applied)
+    and less than half (not played at speed 1 or 2), timed inside the replayer."""
     path, _ = recorded_run
     scan = RecordingScan(path)
-    # The 34-byte commands, not the 256 KiB frames: publishing them costs milliseconds, so the pacing (or its
-    # absence) is what the elapsed time shows, even on a loaded machine.
-    times = [m.log_time for m in scan.messages(["*/command"])]
-    recorded_s = (times[-1] - times[0]) / 1e9
-    out = subprocess.run(POWERBEAM + ["replay", str(path), "--speed", "4", "--topic", "*/command", "--listen",
+    # 40 of the run's 34-byte commands re-stamped 100 ms apart: a 3.9 s span, against which publishing them
+    # (milliseconds) and a loaded machine's scheduling delays are small (the run itself spans under a second,
+    # where they were not: CI once measured more than half of it).
+    paced = tmp_path / "paced.mcap"
+    writer = RecordingWriter(paced, metadata=scan.metadata)
+    commands = list(scan.messages(["*/command"]))[:40]
+    t0 = commands[0].log_time
+    for i, msg in enumerate(commands):
+        writer.submit(msg.topic, msg.data, t0 + i * 100_000_000)
+    writer.close()
+    recorded_s = 3.9
+    out = subprocess.run(POWERBEAM + ["replay", str(paced), "--speed", "4", "--topic", "*/command", "--listen",
                                       f"tcp/127.0.0.1:{free_ports(1)[0]}", "--json"], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
-    assert result["published"] == {"powerbeam/sim/command": 600}
+    assert result["published"] == {"powerbeam/sim/command": 40}
     assert result["recorded_s"] == pytest.approx(recorded_s, rel=1e-9)
     assert recorded_s / 4 * 0.9 <= result["elapsed_s"] < recorded_s / 2, (result["elapsed_s"], recorded_s)
 
