@@ -16,6 +16,13 @@ checks them against numpy's own products, zeros, signed zeros and infinities inc
 torch computes complex products with a rounding after every product and sum, so the
 torch backend keeps its own ops (plant/fft.py).
 
+Each kernel asks the CPU for the rows it will read a few rows ahead (software prefetch):
+a propagation's working set (field, spectrum, screens, transfer functions: ~5 MB on the
+fast grid, ~70 MB on the paper grid) does not stay in this machine kind's caches between
+passes (measured: a pass over arrays last touched before 8 MB of other data runs at
+memory speed), and rows of a moving screen's window are short streams the hardware
+prefetcher is slow to pick up. Prefetching changes no value, only when lines arrive.
+
 The kernels take float32 views of the complex64 arrays (real and imaginary parts
 interleaved): fields C-contiguous as (B, N, 2N), screens (N, 2N) with contiguous rows
 (a window of a larger moving screen). They release the GIL, so a backend may run row
@@ -28,9 +35,15 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba import types
 from numba.extending import intrinsic
 
 __all__ = ["absorb_screen", "fits", "multiply_outer", "warm_up"]
+
+AHEAD_ROWS = 2
+"""How many rows ahead of the one it computes a kernel prefetches (fast and paper grids alike: 4 and
+16 rows measured no better than 2 on the fast grid)."""
 
 
 @intrinsic
@@ -44,6 +57,32 @@ def _fma(typingctx, a, b, c):
     return sig, codegen
 
 
+@intrinsic
+def _prefetch(typingctx, address):
+    """Ask the CPU to fetch the cache line at ``address`` (an integer) for reading, into every cache level
+    (LLVM's llvm.prefetch, x86's prefetcht0); a hint only: it never faults and changes no value."""
+    sig = types.void(types.intp)
+
+    def codegen(context, builder, signature, args):
+        i8p = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+        fn = builder.module.declare_intrinsic("llvm.prefetch", [i8p], fnty)
+        # read (0), keep in all levels (locality 3), data cache (1)
+        builder.call(fn, [builder.inttoptr(args[0], i8p), i32(0), i32(3), i32(1)])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@numba.njit(nogil=True, cache=True, boundscheck=False)
+def _prefetch_row(a, i):
+    """Prefetch row ``i`` of the 2-D array ``a`` (contiguous rows), line by line."""
+    base = a.ctypes.data + i * a.strides[0]
+    for offset in range(0, a.shape[1] * a.itemsize, 64):
+        _prefetch(base + offset)
+
+
 @numba.njit(nogil=True, cache=True, boundscheck=False)
 def _cmul(xr, xi, yr, yi):
     return _fma(xr, yr, -(xi * yi)), _fma(xr, yi, xi * yr)
@@ -54,21 +93,29 @@ def _absorb_screen(u, w, s, r0, r1):
     zero = np.float32(0.0)
     n = w.shape[1]
     for b in range(u.shape[0]):
+        ub = u[b]
         for i in range(r0, r1):
+            if i + AHEAD_ROWS < r1:
+                _prefetch_row(ub, i + AHEAD_ROWS)
+                _prefetch_row(w, i + AHEAD_ROWS)
+                _prefetch_row(s, i + AHEAD_ROWS)
             for j in range(n):
-                xr, xi = _cmul(u[b, i, 2 * j], u[b, i, 2 * j + 1], w[i, j], zero)
-                u[b, i, 2 * j], u[b, i, 2 * j + 1] = _cmul(xr, xi, s[i, 2 * j], s[i, 2 * j + 1])
+                xr, xi = _cmul(ub[i, 2 * j], ub[i, 2 * j + 1], w[i, j], zero)
+                ub[i, 2 * j], ub[i, 2 * j + 1] = _cmul(xr, xi, s[i, 2 * j], s[i, 2 * j + 1])
 
 
 @numba.njit(nogil=True, cache=True, boundscheck=False)
 def _multiply_outer(u, col, row, r0, r1):
     n = row.shape[0] // 2
     for b in range(u.shape[0]):
+        ub = u[b]
         for i in range(r0, r1):
+            if i + AHEAD_ROWS < r1:
+                _prefetch_row(ub, i + AHEAD_ROWS)
             cr, ci = col[2 * i], col[2 * i + 1]
             for j in range(n):
                 kr, ki = _cmul(cr, ci, row[2 * j], row[2 * j + 1])
-                u[b, i, 2 * j], u[b, i, 2 * j + 1] = _cmul(u[b, i, 2 * j], u[b, i, 2 * j + 1], kr, ki)
+                ub[i, 2 * j], ub[i, 2 * j + 1] = _cmul(ub[i, 2 * j], ub[i, 2 * j + 1], kr, ki)
 
 
 def _fields(a: np.ndarray) -> np.ndarray:
