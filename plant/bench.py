@@ -117,6 +117,17 @@ def pass_breakdown(prop, field, screens, shifts, rounds: int, sync) -> dict[str,
             for name, v in per_round.items()}
 
 
+def hot_cache_ratio(passes: dict[str, dict[str, float]]) -> float:
+    """What a propagation would cost against its FFTs if every pass ran as fast as alone on hot caches:
+    (FFTs + element-wise passes, each ``calls x alone_us``, + the rest as measured) / (the FFTs, ``calls x
+    alone_us``), from :func:`pass_breakdown`'s result. Near the measured ratio, the passes themselves are the
+    cost; far below it, where their arrays are when they run (cache residency) is."""
+    ffts = sum(passes[name]["calls"] * passes[name]["alone_us"] for name in ("forward", "inverse"))
+    products = sum(p["calls"] * p["alone_us"] for name, p in passes.items()
+                   if name not in ("forward", "inverse", "python") and p["calls"])
+    return (ffts + products + passes["python"]["us"]) / ffts
+
+
 def bench_case(preset: str, backend: str, repeats: int = 5, frames: int = 20, passes: bool = False,
                **overrides: Any) -> dict:
     """Time one preset on one backend: set-up, FFT floor, propagation, frames/s."""
@@ -191,6 +202,7 @@ def bench_case(preset: str, backend: str, repeats: int = 5, frames: int = 20, pa
         "frames_per_s": 1.0 / frame_s,
         "frames_per_s_mean": frames / float(sum(per_frame)),
         "passes": breakdown,
+        "hot_cache_ratio": hot_cache_ratio(breakdown) if breakdown else None,
     }
 
 
@@ -234,4 +246,6 @@ def format_report(result: dict) -> str:
             p = c["passes"][name]
             per = f"{p['us'] / p['calls']:8.1f} per call, {p['alone_us']:8.1f} alone" if p["calls"] else ""
             lines.append(f"  {what:38} {p['calls']:3d} x {p['us']:9.1f} us {per}")
+        lines.append(f"  every pass as fast as alone: {c['hot_cache_ratio']:.2f} x the FFTs alone "
+                     f"(measured: {c['ratio_to_floor']:.2f} x the floor)")
     return "\n".join(lines)

@@ -118,6 +118,21 @@ def test_bench_plant_passes_count_the_propagations_steps() -> None:
     assert (p["forward"], p["inverse"], p["absorb_screen"], p["multiply_outer"], p["multiply"]) == (6, 6, 5, 2, 5)
     assert c["fft_pairs"] == 6
     assert all(v["us"] > 0 and v["alone_us"] > 0 for name, v in c["passes"].items() if name != "python")
+    assert 1 < c["hot_cache_ratio"] < 10
+
+
+def test_hot_cache_ratio_adds_every_pass_at_its_alone_time() -> None:
+    """By hand: FFTs 6 x 100 + 6 x 100 = 1,200 us; products 5 x 20 + 5 x 30 + 2 x 25 = 300 us; the rest 60 us
+    (as measured inside): (1,200 + 300 + 60) / 1,200 = 1.3. The inside times ("us") do not enter, nor does a
+    pass that was not called."""
+    from plant.bench import hot_cache_ratio
+
+    def p(calls: int, alone: float | None) -> dict:
+        return {"calls": calls, "us": 1e6, "alone_us": alone}
+
+    passes = {"forward": p(6, 100.0), "inverse": p(6, 100.0), "multiply": p(5, 20.0), "absorb_screen": p(5, 30.0),
+              "multiply_outer": p(2, 25.0), "unused": p(0, None), "python": {"calls": 0, "us": 60.0, "alone_us": None}}
+    assert hot_cache_ratio(passes) == pytest.approx(1.3, rel=1e-12)
 
 
 def test_bench_controller() -> None:
