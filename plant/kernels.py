@@ -75,11 +75,32 @@ def _prefetch(typingctx, address):
     return sig, codegen
 
 
+@intrinsic
+def _float32_pointer(typingctx, address):
+    """The integer ``address`` as a float32 pointer, for ``numba.carray`` to view as an array."""
+    ptr = types.CPointer(types.float32)
+    sig = ptr(types.intp)
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], context.get_value_type(ptr))
+
+    return sig, codegen
+
+
 @numba.njit(nogil=True, cache=True, boundscheck=False)
-def _prefetch_row(a, i):
-    """Prefetch row ``i`` of the 2-D array ``a`` (contiguous rows), line by line."""
-    base = a.ctypes.data + i * a.strides[0]
-    for offset in range(0, a.shape[1] * a.itemsize, 64):
+def _flat(a):
+    """A 2-D float32 array with contiguous rows (in order) as a flat C-contiguous view from its first element
+    to its last, gaps between rows included, and its row stride in elements."""
+    stride = a.strides[0] // a.itemsize
+    size = (a.shape[0] - 1) * stride + a.shape[1] if a.shape[0] > 0 else 0
+    return numba.carray(_float32_pointer(a.ctypes.data), (size,)), stride
+
+
+@numba.njit(nogil=True, cache=True, boundscheck=False)
+def _prefetch_span(a, start, count):
+    """Prefetch ``count`` elements of the 1-D array ``a`` from index ``start``, line by line."""
+    base = a.ctypes.data + np.intp(start) * a.itemsize
+    for offset in range(0, np.intp(count) * a.itemsize, 64):
         _prefetch(base + offset)
 
 
@@ -88,34 +109,55 @@ def _cmul(xr, xi, yr, yi):
     return _fma(xr, yr, -(xi * yi)), _fma(xr, yi, xi * yr)
 
 
+# The kernels index flat (1-D, C-contiguous) float32 views with unsigned indices: a moving screen's window
+# as a 2-D array has runtime strides, and numba checks signed indices for wrap-around, both of which LLVM
+# compiles into slower loops (measured inside fast-grid propagations, 6 alternations: 125-179 us per
+# absorber-and-screen pass with 2-D indexing, 104-124 us flat). Unsigned arithmetic throughout: numba
+# promotes a mix of signed and unsigned integers to float64.
+
+
 @numba.njit(nogil=True, cache=True, boundscheck=False)
-def _absorb_screen(u, w, s, r0, r1):
+def _absorb_screen(fields, window, screen, r0, r1):
+    """fields (B, m, 2n), window (m, n), screen (m, 2n) with contiguous rows, float32; rows [r0, r1) of every
+    field. Indexed flat: u, w and s below."""
+    batch, m, n = fields.shape[0], fields.shape[1], window.shape[1]
+    u, w = fields.reshape(-1), window.reshape(-1)
+    s, srow = _flat(screen)
     zero = np.float32(0.0)
-    n = w.shape[1]
-    for b in range(u.shape[0]):
-        ub = u[b]
-        for i in range(r0, r1):
-            if i + AHEAD_ROWS < r1:
-                _prefetch_row(ub, i + AHEAD_ROWS)
-                _prefetch_row(w, i + AHEAD_ROWS)
-                _prefetch_row(s, i + AHEAD_ROWS)
-            for j in range(n):
-                xr, xi = _cmul(ub[i, 2 * j], ub[i, 2 * j + 1], w[i, j], zero)
-                ub[i, 2 * j], ub[i, 2 * j + 1] = _cmul(xr, xi, s[i, 2 * j], s[i, 2 * j + 1])
+    one, two, ahead = numba.uint64(1), numba.uint64(2), numba.uint64(AHEAD_ROWS)
+    nn, stride, last = numba.uint64(n), numba.uint64(srow), numba.uint64(r1)
+    for b in range(numba.uint64(batch)):
+        field = b * numba.uint64(m)
+        for i in range(numba.uint64(r0), last):
+            ui, wi, si = (field + i) * two * nn, i * nn, i * stride
+            if i + ahead < last:
+                _prefetch_span(u, ui + ahead * two * nn, two * nn)
+                _prefetch_span(w, wi + ahead * nn, nn)
+                _prefetch_span(s, si + ahead * stride, two * nn)
+            for j in range(nn):
+                k = two * j
+                xr, xi = _cmul(u[ui + k], u[ui + k + one], w[wi + j], zero)
+                u[ui + k], u[ui + k + one] = _cmul(xr, xi, s[si + k], s[si + k + one])
 
 
 @numba.njit(nogil=True, cache=True, boundscheck=False)
-def _multiply_outer(u, col, row, r0, r1):
-    n = row.shape[0] // 2
-    for b in range(u.shape[0]):
-        ub = u[b]
-        for i in range(r0, r1):
-            if i + AHEAD_ROWS < r1:
-                _prefetch_row(ub, i + AHEAD_ROWS)
-            cr, ci = col[2 * i], col[2 * i + 1]
-            for j in range(n):
-                kr, ki = _cmul(cr, ci, row[2 * j], row[2 * j + 1])
-                ub[i, 2 * j], ub[i, 2 * j + 1] = _cmul(ub[i, 2 * j], ub[i, 2 * j + 1], kr, ki)
+def _multiply_outer(fields, col, row, r0, r1):
+    """fields (B, m, 2n), col (2m,) and row (2n,), float32; rows [r0, r1) of every field. Indexed flat: u."""
+    batch, m, n = fields.shape[0], fields.shape[1], row.shape[0] // 2
+    u = fields.reshape(-1)
+    one, two, ahead = numba.uint64(1), numba.uint64(2), numba.uint64(AHEAD_ROWS)
+    nn, last = numba.uint64(n), numba.uint64(r1)
+    for b in range(numba.uint64(batch)):
+        field = b * numba.uint64(m)
+        for i in range(numba.uint64(r0), last):
+            ui = (field + i) * two * nn
+            if i + ahead < last:
+                _prefetch_span(u, ui + ahead * two * nn, two * nn)
+            cr, ci = col[two * i], col[two * i + one]
+            for j in range(nn):
+                k = two * j
+                kr, ki = _cmul(cr, ci, row[k], row[k + one])
+                u[ui + k], u[ui + k + one] = _cmul(u[ui + k], u[ui + k + one], kr, ki)
 
 
 def _fields(a: np.ndarray) -> np.ndarray:
@@ -139,12 +181,15 @@ def _rows(u: np.ndarray, rows: tuple[int, int] | None) -> tuple[int, int]:
     return r0, r1
 
 
-def _absorb_arrays(u: np.ndarray, window: np.ndarray, screen: np.ndarray) -> tuple[np.ndarray, ...]:
+def _absorb_arrays(u: np.ndarray, window: np.ndarray, screen: np.ndarray) -> tuple:
     """The float32 views :func:`_absorb_screen` takes; TypeError for arrays it cannot take as they are."""
     n = u.shape[-2:]
     if window.dtype != np.float32 or window.shape != n or not window.flags.c_contiguous:
         raise TypeError(f"expected a C-contiguous float32 {n} window, got {window.dtype} {window.shape}")
-    return _fields(u), window, _plane(screen, n)
+    screen = _plane(screen, n)
+    if n[0] > 1 and screen.strides[0] < screen.shape[1] * screen.itemsize:
+        raise TypeError(f"expected a screen whose rows are in order, got row strides {screen.strides}")
+    return _fields(u), window, screen
 
 
 def fits(u: np.ndarray, window: np.ndarray, screen: np.ndarray) -> bool:
@@ -168,10 +213,8 @@ def absorb_screen(u: np.ndarray, window: np.ndarray, screen: np.ndarray, rows: t
 def multiply_outer(u: np.ndarray, col: np.ndarray, row: np.ndarray, rows: tuple[int, int] | None = None) -> None:
     """u <- u * (col[:, None] * row[None, :]) in place, the outer product rounded to complex64 first,
     as numpy computes it into a buffer and multiplies it in; col and row complex64 (N,)."""
-    m = u.shape[-2]
-    col = _plane(col, (m,))
-    row = _plane(row, (u.shape[-1],))
-    _multiply_outer(_fields(u), col, row, *_rows(u, rows))
+    m, n = u.shape[-2:]
+    _multiply_outer(_fields(u), _plane(col, (m,)), _plane(row, (n,)), *_rows(u, rows))
 
 
 def warm_up() -> None:

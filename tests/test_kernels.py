@@ -96,12 +96,19 @@ def test_arrays_the_kernels_cannot_take_are_refused_or_left_to_numpy():
         kernels.absorb_screen(u, w, s128)
     with pytest.raises(TypeError, match="contiguous"):
         kernels.multiply_outer(u[:, ::2].copy().T, u[0], u[0])
+    backwards = np.exp(1j * rng.uniform(-np.pi, np.pi, (N, N))).astype(np.complex64)[::-1]  # rows in reverse
+    assert not kernels.fits(u, w, backwards)
+    with pytest.raises(TypeError, match="rows are in order"):
+        kernels.absorb_screen(u, w, backwards)
     # The backend hands what the kernel cannot take to numpy's two products instead.
     be = get_backend("fftw", threads=1)
     expected = numpy_absorb_screen(u, w, s128)
     got = u.copy()
     be.absorb_screen(got, w, s128)
     assert np.array_equal(bits(got), bits(expected))
+    got = u.copy()
+    be.absorb_screen(got, w, backwards)
+    assert np.array_equal(bits(got), bits(numpy_absorb_screen(u, w, backwards)))
 
 
 @pytest.mark.parametrize("batch", [None, 2])
