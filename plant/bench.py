@@ -45,11 +45,15 @@ PASSES = (("forward", "forward FFT"), ("inverse", "inverse FFT"), ("multiply", "
 """The passes of a propagation :func:`pass_breakdown` times: (method, what it does)."""
 
 
+COLD_FLUSH_BYTES = 64 << 20
+"""What :func:`pass_breakdown` reads between the calls it times cold: twice this machine kind's L3."""
+
+
 def pass_breakdown(prop, field, screens, shifts, rounds: int, sync) -> dict[str, dict[str, float]]:
     """Time each pass inside ``rounds`` propagations: {method: {"calls": per propagation, "us": median
     microseconds per propagation, "alone_us": median microseconds of one call repeated in a tight loop on
-    the same arrays}}, plus "python" (the propagation less its timed passes: the shift factors, the op
-    loop and the timing's own ~2 us per call).
+    the same arrays, "cold_us": the same call after reading 64 MiB of other data}}, plus "python" (the
+    propagation less its timed passes: the shift factors, the op loop and the timing's own ~2 us per call).
 
     The workspace's transforms and the backend's products are wrapped for the duration (instance
     attributes, removed after), each call timed with a device sync; a pass called inside another
@@ -105,6 +109,8 @@ def pass_breakdown(prop, field, screens, shifts, rounds: int, sync) -> dict[str,
         for obj, name in owners:
             del obj.__dict__[name]
     alone: dict[str, float] = {}
+    cold: dict[str, float] = {}
+    flush = np.ones(COLD_FLUSH_BYTES, np.uint8)
     for name, (args, kwargs) in last.items():  # the last call's arrays, over and over: caches hot
         times = []
         for _ in range(25):
@@ -113,7 +119,16 @@ def pass_breakdown(prop, field, screens, shifts, rounds: int, sync) -> dict[str,
             sync()
             times.append(time.perf_counter() - t0)
         alone[name] = float(np.median(times[5:])) * 1e6
-    return {name: {"calls": counts.get(name, 0), "us": float(np.median(v[1:])) * 1e6, "alone_us": alone.get(name)}
+        times = []
+        for _ in range(7):  # ... and after other data has pushed them out of every cache: memory speed
+            np.add.reduce(flush)
+            t0 = time.perf_counter()
+            originals[name](*args, **kwargs)
+            sync()
+            times.append(time.perf_counter() - t0)
+        cold[name] = float(np.median(times[2:])) * 1e6
+    return {name: {"calls": counts.get(name, 0), "us": float(np.median(v[1:])) * 1e6, "alone_us": alone.get(name),
+                   "cold_us": cold.get(name)}
             for name, v in per_round.items()}
 
 
@@ -241,10 +256,11 @@ def format_report(result: dict) -> str:
         if not c.get("passes"):
             continue
         lines.append(f"passes of one propagation, {c['preset']} / {c['backend']} (median us per propagation; "
-                     "per call inside it, and alone on hot caches):")
+                     "per call inside it, alone on hot caches, alone after 64 MiB of other data):")
         for name, what in (*PASSES, ("python", "the rest (shift factors, Python)")):
             p = c["passes"][name]
-            per = f"{p['us'] / p['calls']:8.1f} per call, {p['alone_us']:8.1f} alone" if p["calls"] else ""
+            per = (f"{p['us'] / p['calls']:8.1f} per call, {p['alone_us']:8.1f} hot, {p['cold_us']:8.1f} cold"
+                   if p["calls"] else "")
             lines.append(f"  {what:38} {p['calls']:3d} x {p['us']:9.1f} us {per}")
         lines.append(f"  every pass as fast as alone: {c['hot_cache_ratio']:.2f} x the FFTs alone "
                      f"(measured: {c['ratio_to_floor']:.2f} x the floor)")

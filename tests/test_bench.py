@@ -117,7 +117,8 @@ def test_bench_plant_passes_count_the_propagations_steps() -> None:
     # after the last step are plain products.
     assert (p["forward"], p["inverse"], p["absorb_screen"], p["multiply_outer"], p["multiply"]) == (6, 6, 5, 2, 5)
     assert c["fft_pairs"] == 6
-    assert all(v["us"] > 0 and v["alone_us"] > 0 for name, v in c["passes"].items() if name != "python")
+    assert all(v["us"] > 0 and v["alone_us"] > 0 and v["cold_us"] > 0
+               for name, v in c["passes"].items() if name != "python")
     assert 1 < c["hot_cache_ratio"] < 10
 
 
