@@ -181,7 +181,7 @@ def _rows(u: np.ndarray, rows: tuple[int, int] | None) -> tuple[int, int]:
     return r0, r1
 
 
-def _absorb_arrays(u: np.ndarray, window: np.ndarray, screen: np.ndarray) -> tuple:
+def _absorb_arrays(u: np.ndarray, window: np.ndarray, screen: np.ndarray) -> tuple[np.ndarray, ...]:
     """The float32 views :func:`_absorb_screen` takes; TypeError for arrays it cannot take as they are."""
     n = u.shape[-2:]
     if window.dtype != np.float32 or window.shape != n or not window.flags.c_contiguous:
