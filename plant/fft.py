@@ -208,9 +208,15 @@ class FFTWBackend(FFTBackend):
     device = "cpu"
 
     SPLIT_MIN_SIZE = 1 << 17
-    """Element-wise products of at least this many elements are split over the threads."""
+    """With ``split_products``, element-wise products of at least this many elements are split over the threads."""
 
-    def __init__(self, threads: int = DEFAULT_THREADS, planner: str = "FFTW_MEASURE") -> None:
+    def __init__(self, threads: int = DEFAULT_THREADS, planner: str = "FFTW_MEASURE",
+                 split_products: bool = False) -> None:
+        """``threads`` FFTW threads; ``split_products`` also runs the element-wise products of large grids in
+        row blocks on ``threads`` threads. Off by default: on the 2-core machine kind pyFFTW's OpenMP worker
+        spins on the other core after each FFT and a split product waits for that core (measured in one
+        process, 12 alternations: a batch of 3 fast-grid fields 15.0 -> 13.4 ms per propagation unsplit, 12
+        of 12 faster; the paper grid 0-5 % faster unsplit); a machine with cores to spare may differ."""
         super().__init__()
         if threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
@@ -218,6 +224,7 @@ class FFTWBackend(FFTBackend):
             raise ValueError(f"unknown FFTW planner flag {planner!r}")
         self.threads = int(threads)
         self.planner = planner
+        self.split_products = bool(split_products)
         self._pool = None
         load_wisdom()
         from plant import kernels  # numba (~0.4 s to import): only for plants that propagate
@@ -253,11 +260,11 @@ class FFTWBackend(FFTBackend):
             f.result()
 
     def _split(self, a) -> bool:
-        return self.threads > 1 and a.size >= self.SPLIT_MIN_SIZE and a.ndim >= 2
+        return self.split_products and self.threads > 1 and a.size >= self.SPLIT_MIN_SIZE and a.ndim >= 2
 
     def multiply(self, a, b, out):
-        # numpy ufuncs run on one core and release the GIL: row blocks on a small persistent
-        # pool use the other core too (the product is element-wise, so results are identical).
+        # numpy ufuncs run on one core and release the GIL: with split_products, row blocks on a small
+        # persistent pool use the other core too (the product is element-wise, so results are identical).
         if out is not a or not self._split(a):
             return np.multiply(a, b, out=out)
         rows = a.shape[-2]

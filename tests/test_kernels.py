@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from plant import kernels
-from plant.fft import FFTBackend, get_backend
+from plant.fft import FFTBackend, FFTWBackend, get_backend
 from plant.propagation import SplitStepPropagator
 
 N = 64
@@ -114,7 +114,7 @@ def test_arrays_the_kernels_cannot_take_are_refused_or_left_to_numpy():
 @pytest.mark.parametrize("batch", [None, 2])
 def test_a_fused_propagation_is_the_two_pass_one_bit_for_bit(batch):
     """Through screens at sub-pixel offsets, so every fused pass runs; the batch of 2 on 256 x 256
-    is large enough for the fftw backend to split the passes over its two threads."""
+    is large enough for the fftw backend, with split_products, to split the passes over its two threads."""
     n = 256
     rng = np.random.default_rng(15)
     screens = [np.exp(1j * rng.uniform(-np.pi, np.pi, (n, n))).astype(np.complex64) for _ in range(3)]
@@ -129,11 +129,25 @@ def test_a_fused_propagation_is_the_two_pass_one_bit_for_bit(batch):
         if two_pass:
             be.absorb_screen = FFTBackend.absorb_screen.__get__(be)
             be.multiply_outer = FFTBackend.multiply_outer.__get__(be)
+        else:
+            be.split_products = batch is not None
+            blocks = be._rows_in_parallel
+            be._rows_in_parallel = lambda rows, part: (splits.append(rows), blocks(rows, part))
         return prop.propagate(u0.copy(), screens, shifts).copy()
 
+    splits: list[int] = []
     fused, two_pass = run(False), run(True)
     assert np.abs(fused).max() > 0
     assert np.array_equal(bits(fused), bits(two_pass))
+    assert bool(splits) == (batch is not None)  # the batch's passes ran in row blocks; a single field's did not
+
+
+def test_the_fftw_backend_splits_products_over_threads_only_when_asked():
+    """Off by default: on 2 cores the split waits for the core pyFFTW's OpenMP worker spins on (docs/benchmarks.md)."""
+    batch = np.zeros((2, 256, 256), np.complex64)
+    assert not get_backend("fftw", threads=2)._split(batch)
+    assert FFTWBackend(threads=2, split_products=True)._split(batch)
+    assert not FFTWBackend(threads=1, split_products=True)._split(batch)
 
 
 def test_the_fftw_backend_compiles_every_kernel_a_propagation_uses_before_the_first_frame():
