@@ -54,16 +54,14 @@ class Tap:
 
     def ready(self, rig: str, node: str = "plant", timeout_s: float = 30.0) -> None:
         """Wait until ``node`` answers a status query: it has then registered the tap's subscriptions."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if any(r.ok is not None for r in self.session.get(keys.status(rig, node), timeout=0.5)):
-                return
-            time.sleep(0.05)
-        raise AssertionError(f"{node} of rig {rig} never answered")
+        wait_answering(self.session, rig, node, timeout_s)
 
     def wait_frames(self, n: int, timeout_s: float = 30.0) -> None:
+        """Wait until ``n`` frames came; AssertionError if they did not within ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
-        while len(self.frames) < n and time.monotonic() < deadline:
+        while len(self.frames) < n:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"{len(self.frames)} of {n} frames within {timeout_s} s")
             time.sleep(0.01)
 
     def close(self) -> None:
@@ -71,6 +69,18 @@ class Tap:
         for s in self._subs:
             s.undeclare()
         self.session.close()
+
+
+def wait_answering(session: zenoh.Session, rig: str, node: str = "plant", timeout_s: float = 30.0) -> None:
+    """Wait until ``node`` answers a status query from ``session``. Its declarations reach a session in order,
+    so ``session`` then knows the node's subscribers too: a put before that can find no subscriber, and Zenoh
+    drops it."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if any(r.ok is not None for r in session.get(keys.status(rig, node), timeout=0.5)):
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{node} of rig {rig} never answered")
 
 
 def wait_listening(child: Child, port: int, timeout_s: float = 30.0) -> None:

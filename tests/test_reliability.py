@@ -22,7 +22,7 @@ from protocol import (
 from protocol.latency import LatencyHistogram
 from protocol.session import COMMAND_QOS, TransportConfig, loopback
 from protocol.status import rig_status
-from tests.helpers import Tap, descendants, service
+from tests.helpers import Tap, descendants, service, wait_answering
 
 
 def test_latency_histogram_matches_exact_percentiles() -> None:
@@ -49,6 +49,7 @@ def test_live_bad_input_never_reaches_the_rig(tmp_path, free_ports) -> None:
     session = TransportConfig(connect=(loopback(plant_port),)).open()
     try:
         tap.ready("bad")
+        wait_answering(session, "bad")  # the commands' own session knows the plant's subscriber: no put dropped
         pub = session.declare_publisher(keys.command("bad"), **COMMAND_QOS)
         rng = np.random.default_rng(1)
         good = Command(seq=1, frame_seq=0, control=np.array([0.25, -0.5]))
@@ -96,6 +97,7 @@ def test_clamped_commands_are_flagged(tmp_path, free_ports) -> None:
     session = TransportConfig(connect=(loopback(plant_port),)).open()
     try:
         tap.ready("clamp")
+        wait_answering(session, "clamp")
         pub = session.declare_publisher(keys.command("clamp"), **COMMAND_QOS)
         pub.put(encode_command(Command(seq=1, frame_seq=0, control=np.array([50.0, -3.0]))))
         tap.wait_frames(1)
