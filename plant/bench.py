@@ -9,8 +9,7 @@ transmitter field, propagation, PVA image and metric), from the median frame tim
 Floor and propagation are best-of-``repeats`` (the least disturbed by other load); ``passes``
 adds the time of each pass inside a propagation (:func:`pass_breakdown`), which says where the
 rest goes. J is left un-normalized
-(no J_vac optimization) since only time matters here. ``powerbeam bench plant`` and
-scripts/bench_plant.py call :func:`bench_plant`.
+(no J_vac optimization) since only time matters here. ``powerbeam bench plant`` calls :func:`bench_plant`.
 """
 
 from __future__ import annotations
@@ -108,25 +107,25 @@ def pass_breakdown(prop, field, screens, shifts, rounds: int, sync) -> dict[str,
     finally:
         for obj, name in owners:
             del obj.__dict__[name]
-    alone: dict[str, float] = {}
-    cold: dict[str, float] = {}
     flush = np.ones(COLD_FLUSH_BYTES, np.uint8)
-    for name, (args, kwargs) in last.items():  # the last call's arrays, over and over: caches hot
+
+    def median_us(name: str, calls: int, skip: int, before=None) -> float:
+        """The last call of ``name`` on its own arrays, ``calls`` times (``before`` each), median in us of
+        all but the first ``skip``."""
+        args, kwargs = last[name]
         times = []
-        for _ in range(25):
+        for _ in range(calls):
+            if before is not None:
+                before()
             t0 = time.perf_counter()
             originals[name](*args, **kwargs)
             sync()
             times.append(time.perf_counter() - t0)
-        alone[name] = float(np.median(times[5:])) * 1e6
-        times = []
-        for _ in range(7):  # ... and after other data has pushed them out of every cache: memory speed
-            np.add.reduce(flush)
-            t0 = time.perf_counter()
-            originals[name](*args, **kwargs)
-            sync()
-            times.append(time.perf_counter() - t0)
-        cold[name] = float(np.median(times[2:])) * 1e6
+        return float(np.median(times[skip:])) * 1e6
+
+    # Over and over: caches hot; then after other data has pushed the arrays out of every cache: memory speed.
+    alone = {name: median_us(name, 25, 5) for name in last}
+    cold = {name: median_us(name, 7, 2, lambda: np.add.reduce(flush)) for name in last}
     return {name: {"calls": counts.get(name, 0), "us": float(np.median(v[1:])) * 1e6, "alone_us": alone.get(name),
                    "cold_us": cold.get(name)}
             for name, v in per_round.items()}

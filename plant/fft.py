@@ -278,23 +278,24 @@ class FFTWBackend(FFTBackend):
         return a
 
     def _fused(self, u, kernel, *args) -> Any:
-        """kernel(u, *args, rows) over all of u, in row blocks on the pool for large grids (the kernels of
-        plant/kernels.py release the GIL)."""
+        """kernel(*args, rows) over all rows of u, in row blocks on the pool with split_products (the kernels
+        of plant/kernels.py release the GIL)."""
         if not self._split(u):
-            kernel(u, *args)
+            kernel(*args)
         else:
-            self._rows_in_parallel(u.shape[-2], lambda r0, r1: kernel(u, *args, (r0, r1)))
+            self._rows_in_parallel(u.shape[-2], lambda r0, r1: kernel(*args, (r0, r1)))
         return u
 
     def absorb_screen(self, u, window, screen):
-        # One pass instead of two, numpy's own roundings (plant/kernels.py). Other dtypes or layouts
-        # (a caller's own screens) take numpy's two passes.
-        if not self._kernels.fits(u, window, screen):
+        # One pass instead of two, numpy's own roundings (plant/kernels.py), the arrays checked once. Other
+        # dtypes or layouts (a caller's own screens) take numpy's two passes.
+        views = self._kernels.absorb_views(u, window, screen)
+        if views is None:
             return super().absorb_screen(u, window, screen)
-        return self._fused(u, self._kernels.absorb_screen, window, screen)
+        return self._fused(u, self._kernels.absorb_screen_views, *views)
 
     def multiply_outer(self, u, col, row):
-        return self._fused(u, self._kernels.multiply_outer, col, row)
+        return self._fused(u, self._kernels.multiply_outer, u, col, row)
 
     def copy_into(self, dst, src) -> None:
         np.copyto(dst, src, casting="same_kind")

@@ -39,7 +39,7 @@ from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
-__all__ = ["absorb_screen", "fits", "multiply_outer", "warm_up"]
+__all__ = ["absorb_screen", "absorb_screen_views", "absorb_views", "multiply_outer", "warm_up"]
 
 AHEAD_ROWS = 2
 """How many rows ahead of the one it computes a kernel prefetches (fast and paper grids alike: 4 and
@@ -192,22 +192,29 @@ def _absorb_arrays(u: np.ndarray, window: np.ndarray, screen: np.ndarray) -> tup
     return _fields(u), window, screen
 
 
-def fits(u: np.ndarray, window: np.ndarray, screen: np.ndarray) -> bool:
-    """Whether :func:`absorb_screen` takes these arrays (dtypes, shapes and layouts) as they are."""
+def absorb_views(u: np.ndarray, window: np.ndarray, screen: np.ndarray) -> tuple[np.ndarray, ...] | None:
+    """The views :func:`absorb_screen_views` takes for these arrays, checked once; None where the kernel cannot
+    take them as they are (dtypes, shapes, layouts: a caller's own screens), for numpy's passes instead."""
     try:
-        _absorb_arrays(u, window, screen)
+        return _absorb_arrays(u, window, screen)
     except TypeError:
-        return False
-    return True
+        return None
+
+
+def absorb_screen_views(fields: np.ndarray, window: np.ndarray, screen: np.ndarray,
+                        rows: tuple[int, int] | None = None) -> None:
+    """:func:`absorb_screen` on the views :func:`absorb_views` returned (the arrays' checks already done)."""
+    _absorb_screen(fields, window, screen, *_rows(fields, rows))
 
 
 def absorb_screen(u: np.ndarray, window: np.ndarray, screen: np.ndarray, rows: tuple[int, int] | None = None) -> None:
     """u <- (u * window) * screen in place, as numpy's two products round it.
 
     u complex64 (N, N) or (B, N, N); window float32 (N, N); screen complex64 (N, N) with contiguous
-    rows; ``rows`` (r0, r1) restricts the pass to those rows of every field (for threads).
+    rows; ``rows`` (r0, r1) restricts the pass to those rows of every field (for threads). TypeError for
+    arrays the kernel cannot take.
     """
-    _absorb_screen(*_absorb_arrays(u, window, screen), *_rows(u, rows))
+    absorb_screen_views(*_absorb_arrays(u, window, screen), rows)
 
 
 def multiply_outer(u: np.ndarray, col: np.ndarray, row: np.ndarray, rows: tuple[int, int] | None = None) -> None:

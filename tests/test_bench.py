@@ -109,6 +109,8 @@ def test_bench_plant() -> None:
 
 
 def test_bench_plant_passes_count_the_propagations_steps() -> None:
+    from plant.bench import hot_cache_ratio
+
     r = bench("plant", "--preset", "fast", "--backend", "fftw", "--repeats", "1", "--frames", "1", "--passes")
     (c,) = r["cases"]
     p = {name: v["calls"] for name, v in c["passes"].items()}
@@ -119,7 +121,7 @@ def test_bench_plant_passes_count_the_propagations_steps() -> None:
     assert c["fft_pairs"] == 6
     assert all(v["us"] > 0 and v["alone_us"] > 0 and v["cold_us"] > 0
                for name, v in c["passes"].items() if name != "python")
-    assert 1 < c["hot_cache_ratio"] < 10
+    assert c["hot_cache_ratio"] == pytest.approx(hot_cache_ratio(c["passes"]))  # the printed passes' own figure
 
 
 def test_hot_cache_ratio_adds_every_pass_at_its_alone_time() -> None:

@@ -91,13 +91,13 @@ def test_arrays_the_kernels_cannot_take_are_refused_or_left_to_numpy():
     rng = np.random.default_rng(14)
     u, w = field(rng, (N, N)), window()
     s128 = np.exp(1j * rng.uniform(-np.pi, np.pi, (N, N)))
-    assert not kernels.fits(u, w, s128)
+    assert kernels.absorb_views(u, w, s128) is None
     with pytest.raises(TypeError, match="complex64"):
         kernels.absorb_screen(u, w, s128)
     with pytest.raises(TypeError, match="contiguous"):
         kernels.multiply_outer(u[:, ::2].copy().T, u[0], u[0])
     backwards = np.exp(1j * rng.uniform(-np.pi, np.pi, (N, N))).astype(np.complex64)[::-1]  # rows in reverse
-    assert not kernels.fits(u, w, backwards)
+    assert kernels.absorb_views(u, w, backwards) is None
     with pytest.raises(TypeError, match="rows are in order"):
         kernels.absorb_screen(u, w, backwards)
     # The backend hands what the kernel cannot take to numpy's two products instead.
