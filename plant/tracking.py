@@ -22,11 +22,10 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from plant import spot
 from plant.rig import EmulatedRig
 from plant.trajectories import CircularTrajectory, GaussianTrajectory, Trajectory
 from protocol.messages import ChannelSpec, ImageSpec, RigDescription, TimingMode
-
-_UNDERFLOW = 1.1e-19
 
 
 class TrackingConfig(BaseModel):
@@ -72,7 +71,9 @@ class TrackingRig(EmulatedRig):
         # Pixel centres: x_i = -half_width + (i + 1/2) pitch, the same along y (rows).
         self.axis = -c.half_width + (np.arange(c.grid) + 0.5) * self.pixel_pitch
         self._axes = np.stack((self.axis, self.axis))
-        self._reach = c.beta1 * math.sqrt(-math.log(_UNDERFLOW))
+        self._reach = c.beta1 * math.sqrt(-math.log(spot.UNDERFLOW))
+        # -(beta1^2), the sign in the divisor: IEEE division is sign-symmetric, so the same bits as negating
+        self._neg_beta1_sq = -(c.beta1**2)
         self._metric_window = np.exp(-self.axis**2 / c.beta2**2)
         self._metric_norm = (1 / np.pi) * (1 / c.beta1**2 + 1 / c.beta2**2) * self.pixel_pitch**2
         self.trajectory: Trajectory = (
@@ -98,54 +99,33 @@ class TrackingRig(EmulatedRig):
     def describe(self) -> RigDescription:
         return self._description
 
+    def _on_configure(self) -> None:
+        spot.warm_up()  # the kernel is loaded (or compiled) now, not at the first frame
+
     def spot_profiles(self, control: np.ndarray, t: float) -> np.ndarray:
-        """The separable factors of the spot of equation (I): row 0 along x, row 1 along y.
+        """The separable factors of the spot of equation (I): row 0 along x, row 1 along y, (2, grid) float64.
 
-        Both rows are computed in one pass of each operation (the loop's per-frame cost is the
-        number of numpy calls, not their size). Values below sqrt(FLT_MIN) ~ 1.1e-19 are set to
-        zero: their products would be float32 denormals, which are ~10x slower to multiply and
-        carry no signal (the image is exact to 1e-19 of its peak).
+        Values below sqrt(FLT_MIN) ~ 1.1e-19 are set to zero (:data:`plant.spot.UNDERFLOW`).
         """
-        return self._profiles(control, *self.trajectory.position(t))
-
-    def _profiles(self, control: np.ndarray, x_t: float, y_t: float) -> np.ndarray:
-        """:meth:`spot_profiles` for the spot's position (x_t, y_t) at t."""
-        g = self._axes - np.array(((x_t,), (y_t,)))
-        g += control[:2, None]
-        np.square(g, out=g)
-        # -(d^2) / beta1^2, with the sign in the divisor: IEEE division is sign-symmetric, so the same bits.
-        np.divide(g, -self.config.beta1**2, out=g)
-        np.exp(g, out=g)
-        np.putmask(g, g < _UNDERFLOW, 0.0)
-        return g
+        x_t, y_t = self.trajectory.position(t)
+        out = np.empty((2, self.config.grid))
+        spot.spot_profiles(self.axis, x_t, y_t, float(control[0]), float(control[1]), self._neg_beta1_sq, out)
+        return out
 
     def measure(self, control: np.ndarray, t: float) -> tuple[float, np.ndarray]:
-        """Spot image (I) and metric (M) by grid quadrature; both separable, so O(N) + one outer product."""
-        x_t, y_t = self.trajectory.position(t)
-        g = self._profiles(control, x_t, y_t)
-        gx, gy = g[0], g[1]
-        metric = float(self._metric_norm * (gx @ self._metric_window) * (gy @ self._metric_window))
-        # Only the rows and columns the spot reaches are multiplied; the rest of the frame is zero. Where it
-        # reaches is known from its centre (a window a pixel wider than the profiles' support: the extra
-        # pixels hold zeros, whose products are the zeros around them), which costs no pass over the profiles.
-        image = np.zeros((gy.size, gx.size), dtype=np.float32)
-        c0, c1 = self._support(x_t - control[0])
-        r0, r1 = self._support(y_t - control[1])
-        if c0 < c1 and r0 < r1:
-            g32 = g.astype(np.float32)
-            np.multiply.outer(g32[1, r0:r1], g32[0, c0:c1], out=image[r0:r1, c0:c1])
-        return metric, image
+        """Spot image (I) and metric (M) by grid quadrature; both separable, so O(N) + one outer product.
 
-    def _support(self, centre: float) -> tuple[int, int]:
-        """Pixel range [i0, i1) holding every nonzero value of a profile centred at ``centre``, with a pixel
-        to spare on each side: values are nonzero where (x - centre)^2 <= -beta1^2 ln(1.1e-19)."""
+        The profiles and every pixel come from one compiled call (:func:`plant.spot.draw_spot`); only the
+        rows and columns the spot reaches are multiplied, the rest of the frame is zero.
+        """
         c = self.config
-        reach = self._reach
-        lo = (centre - reach + c.half_width) / self.pixel_pitch - 0.5
-        hi = (centre + reach + c.half_width) / self.pixel_pitch - 0.5
-        if not (hi >= -1 and lo <= c.grid):  # off the grid (or not finite): nothing to draw
-            return 0, 0
-        return max(math.floor(lo) - 1, 0), min(math.ceil(hi) + 2, c.grid)
+        x_t, y_t = self.trajectory.position(t)
+        g = np.empty((2, c.grid))
+        image = np.empty((c.grid, c.grid), dtype=np.float32)
+        spot.draw_spot(self.axis, x_t, y_t, float(control[0]), float(control[1]), self._neg_beta1_sq,
+                       self._reach, c.half_width, self.pixel_pitch, g, image)
+        metric = float(self._metric_norm * (g[0] @ self._metric_window) * (g[1] @ self._metric_window))
+        return metric, image
 
     def analytic_metric(self, control: np.ndarray, t: float) -> float:
         """Closed form of (M) on the infinite plane, for validation."""

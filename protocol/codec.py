@@ -49,6 +49,7 @@ from protocol.wire import IMAGE_TAG, encode_varint, split_frame
 _PIXEL = np.dtype("<f4")
 _TIMING_TO_WIRE = {TimingMode.LOCKSTEP: pb.TIMING_MODE_LOCKSTEP, TimingMode.FREERUN: pb.TIMING_MODE_FREERUN}
 _TIMING_FROM_WIRE = {v: k for k, v in _TIMING_TO_WIRE.items()}
+_KINDS = {pb.COMMAND_KIND_APPLY: CommandKind.APPLY, pb.COMMAND_KIND_MEASURE: CommandKind.MEASURE}
 
 
 def _parse(message: Message, data: bytes, name: str, size: int | None = None) -> Message:
@@ -71,13 +72,15 @@ def _parse(message: Message, data: bytes, name: str, size: int | None = None) ->
 
 
 def _control_vector(values, name: str, expected: int | None) -> np.ndarray:
-    control = np.fromiter(values, dtype=np.float64, count=len(values))
-    if expected is not None and control.shape[0] != expected:
-        raise ChannelCountMismatch(name, f"control has {control.shape[0]} values, the rig has K = {expected}")
-    if not np.isfinite(control).all():
-        bad = int(np.flatnonzero(~np.isfinite(control))[0])
-        raise NonFiniteValue(name, f"control[{bad}] = {float(control[bad])} is not finite")
-    return control
+    # A list and math.isfinite: for the K = 2 to 57 values of a command, 2-3x fewer us than numpy's
+    # fromiter and isfinite().all(), which cost a few us per call whatever the size.
+    values = list(values)
+    if expected is not None and len(values) != expected:
+        raise ChannelCountMismatch(name, f"control has {len(values)} values, the rig has K = {expected}")
+    if not all(map(math.isfinite, values)):
+        bad = next(i for i, v in enumerate(values) if not math.isfinite(v))
+        raise NonFiniteValue(name, f"control[{bad}] = {values[bad]} is not finite")
+    return np.array(values, dtype=np.float64)
 
 
 # --- Command -----------------------------------------------------------------
@@ -105,7 +108,8 @@ def decode_command(data: bytes, *, channels: int | None = None) -> Command:
     msg = _parse(pb.Command(), data, "Command")
     if msg.seq == 0:
         raise InvalidField("Command", "seq must be >= 1")
-    if msg.kind not in (pb.COMMAND_KIND_APPLY, pb.COMMAND_KIND_MEASURE):
+    kind = _KINDS.get(msg.kind)
+    if kind is None:
         raise InvalidField("Command", f"unknown kind {msg.kind}")
     if msg.flags & ~KNOWN_COMMAND_FLAGS:
         raise InvalidField("Command", f"reserved flag bits set: {msg.flags:#x}")
@@ -114,7 +118,7 @@ def decode_command(data: bytes, *, channels: int | None = None) -> Command:
         seq=msg.seq,
         frame_seq=msg.frame_seq,
         control=control,
-        kind=CommandKind(msg.kind),
+        kind=kind,
         publish_time_ns=msg.publish_time_ns,
         flags=msg.flags,
         version=msg.version,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from plant import spot
 from plant.rig import RigError, RigState
 from plant.scenarios import ScenarioError, make_rig
 from plant.tracking import TrackingConfig, TrackingRig
@@ -59,6 +60,46 @@ def test_image_keeps_every_pixel_of_the_spot_to_its_cut() -> None:
             expected = np.outer(gy, gx)[drawn]
             assert np.all(np.abs(image[drawn] - expected) <= 1e-6 * expected), offset
 
+
+
+def _numpy_spot(rig: TrackingRig, u: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """The spot's profiles and frame computed by numpy ufuncs in the kernel's order of operations: the
+    reference its bits must match (a seeded run reproduces only if they do)."""
+    c = rig.config
+    x_t, y_t = rig.trajectory.position(t)
+    g = np.stack((rig.axis, rig.axis)) - np.array(((x_t,), (y_t,)))
+    g += u[:, None]
+    np.square(g, out=g)
+    np.divide(g, -(c.beta1**2), out=g)
+    np.exp(g, out=g)
+    np.putmask(g, g < spot.UNDERFLOW, 0.0)
+    g32 = g.astype(np.float32)
+    image = np.outer(g32[1], g32[0])  # float32 products, one rounding each
+    return g, image
+
+
+def test_the_spot_kernel_has_numpy_bits_and_writes_every_pixel() -> None:
+    """draw_spot against numpy's ufuncs bit for bit (profiles and frame), for spots in the middle, at the
+    edges, off the grid and at non-finite controls, into a frame buffer that held NaNs before: every pixel
+    outside the spot's window must be written as zero."""
+    for config in (TrackingConfig(), TrackingConfig(grid=64), TrackingConfig(beta1=0.17, trajectory="gauss")):
+        rig = TrackingRig(config)
+        rng = np.random.default_rng(8)
+        controls = [*rng.normal(0, 3, (40, 2)), (5.3, -1.0), (-9.0, 9.0), (30.0, 0.0), (np.nan, 0.0), (0.0, np.inf)]
+        for u in map(np.asarray, controls):
+            t = float(rng.uniform(0, 300))
+            x_t, y_t = rig.trajectory.position(t)
+            g = np.full((2, config.grid), np.nan)
+            image = np.full((config.grid, config.grid), np.nan, dtype=np.float32)
+            spot.draw_spot(rig.axis, x_t, y_t, u[0], u[1], -(config.beta1**2), rig._reach, config.half_width,
+                           rig.pixel_pitch, g, image)
+            ref_g, ref_image = _numpy_spot(rig, u, t)
+            assert g.tobytes() == ref_g.tobytes(), u
+            finite = np.isfinite(ref_image)  # a NaN control makes NaN profiles: its frame is drawn as zeros
+            ref_image[~finite] = 0.0
+            assert image.tobytes() == ref_image.tobytes(), u
+            assert rig.measure(u, t)[1].tobytes() == image.tobytes()
+            assert rig.spot_profiles(u, t).tobytes() == g.tobytes()
 
 def test_circle_makes_one_revolution_per_period() -> None:
     rig = TrackingRig()
