@@ -62,6 +62,11 @@ def _parse(message: Message, data: bytes, name: str, size: int | None = None) ->
         message.ParseFromString(bytes(data) if not isinstance(data, bytes) else data)
     except (DecodeError, ValueError, RuntimeError) as exc:
         raise MalformedMessage(name, f"not a valid {name} message ({size} bytes): {exc}") from None
+    return _versioned(message, name, size)
+
+
+def _versioned(message: Message, name: str, size: int) -> Message:
+    """``message`` if it speaks this build's protocol version, else :class:`VersionMismatch`."""
     if message.version != PROTOCOL_VERSION:
         if message.version == 0:
             raise VersionMismatch(
@@ -191,7 +196,10 @@ def decode_frame(
         buffer, offset = (b"" if img is None else img.data), 0
         nbytes = len(buffer)
     else:
-        msg = _parse(pb.Frame(), parts.head, "Frame", size=len(data))
+        if parts.message is not None:
+            msg = _versioned(parts.message, "Frame", len(data))
+        else:
+            msg = _parse(pb.Frame(), parts.head, "Frame", size=len(data))
         img = msg.image
         buffer, offset, nbytes = data, parts.offset, parts.nbytes
     if msg.seq == 0:

@@ -11,11 +11,23 @@ Only the plain layout is split: one ``image`` field holding one ``data`` field, 
 encoder writes. Anything else (a repeated field that protobuf would merge, a malformed tag or length)
 returns ``None`` and the caller lets protobuf parse the whole payload, so its semantics and its errors
 stay the reference.
+
+The frames of one plant repeat their image field byte for byte up to the pixels (the same shape, pitch
+and encoding every frame), and protobuf writes it last. So the split remembers that run of bytes from the
+last frame it walked (:class:`Layout`), and the next frame is split without walking when its payload ends
+with the same run and its pixels: if the bytes before it parse as a Frame (protobuf says they are whole
+fields, so the run starts a field), the payload is that message with the remembered image field merged
+into it, which is what protobuf makes of the whole payload (a field that comes again is merged, an image
+before it included). If they do not parse, the walk decides, as before.
 """
 
 from __future__ import annotations
 
 from typing import NamedTuple
+
+from google.protobuf.message import DecodeError, Message
+
+from protocol import powerbeam_pb2 as pb
 
 _LEN = 2  # wire type of length-delimited fields (bytes, strings, embedded messages)
 _FIXED = {1: 8, 5: 4}  # wire types of fixed-size fields: their sizes in bytes
@@ -37,6 +49,23 @@ class FrameParts(NamedTuple):
     """Where the pixels start in the payload."""
     nbytes: int
     """How many bytes of pixels."""
+    message: Message | None = None
+    """``head`` already parsed (a ``pb.Frame``, version not checked), when the split had to parse it."""
+
+
+class Layout(NamedTuple):
+    """A plain frame's image field up to its pixels, learned from the last frame whose split was walked."""
+
+    between: bytes
+    """The payload's bytes from the image field's tag to the first pixel."""
+    nbytes: int
+    """How many bytes of pixels follow them, to the payload's end."""
+    image_field: bytes
+    """The head's image field: its tag, length and the Image's fields other than ``data``."""
+
+
+_layout: Layout | None = None
+"""The layout of the last frame split by walking (one object, replaced whole: safe across threads)."""
 
 
 def _varint(data: bytes, pos: int) -> tuple[int, int]:
@@ -99,8 +128,14 @@ def _only_field(data: bytes, start: int, end: int, number: int) -> tuple[int, in
 def split_frame(data: bytes) -> FrameParts | None:
     """The parts of a frame payload in the plain layout, or None (let protobuf parse it whole): always None
     for payloads under :data:`SPLIT_MIN_BYTES`."""
+    global _layout
     if len(data) < SPLIT_MIN_BYTES:
         return None
+    layout = _layout
+    if layout is not None:
+        parts = _split_as(data, layout)
+        if parts is not None:
+            return parts
     try:
         image = _only_field(data, 0, len(data), _IMAGE)
         if image is None:
@@ -113,5 +148,25 @@ def split_frame(data: bytes) -> FrameParts | None:
         return None
     data_tag, offset, end = pixels
     image_head = data[image_start:data_tag] + data[end:image_end]
-    head = b"".join((data[:image_tag], IMAGE_TAG, encode_varint(len(image_head)), image_head, data[image_end:]))
+    image_field = IMAGE_TAG + encode_varint(len(image_head)) + image_head
+    if end == image_end == len(data):  # protobuf's own order: the image last, its pixels last in it
+        _layout = Layout(data[image_tag:offset], end - offset, image_field)
+    head = b"".join((data[:image_tag], image_field, data[image_end:]))
     return FrameParts(head=head, offset=offset, nbytes=end - offset)
+
+
+def _split_as(data: bytes, layout: Layout) -> FrameParts | None:
+    """The parts of ``data`` if it ends with ``layout``'s image field and its pixels after whole fields
+    (protobuf parses them); None to walk it."""
+    offset = len(data) - layout.nbytes
+    start = offset - len(layout.between)
+    if start < 0 or not data.startswith(layout.between, start):
+        return None
+    prefix = data[:start]
+    message = pb.Frame()
+    try:
+        message.ParseFromString(prefix)
+    except (DecodeError, ValueError, RuntimeError):
+        return None
+    message.MergeFromString(layout.image_field)
+    return FrameParts(head=prefix + layout.image_field, offset=offset, nbytes=layout.nbytes, message=message)

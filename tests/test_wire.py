@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from protocol import Frame, ProtocolError, codec, decode_frame, encode_frame
+from protocol import Frame, ProtocolError, codec, decode_frame, encode_frame, wire
 from protocol import powerbeam_pb2 as pb
 from protocol.wire import SPLIT_MIN_BYTES, encode_varint, split_frame
 
@@ -105,6 +105,7 @@ def test_layouts_other_encoders_may_write_read_as_protobuf_reads_them() -> None:
         == seqs["unknown fields in the image"] == seqs["pixels before the image's other fields"]
     assert seqs["image field twice"][-1] == make_frame(seed=4).image.tobytes()
     assert seqs["pixels twice"][-1] == bytes(frame.image.nbytes)
+    wire._layout = None  # the walk leaves both to protobuf (a remembered layout splits the first: below)
     assert split_frame(layouts["image field twice"]) is None and split_frame(layouts["pixels twice"]) is None
 
 
@@ -117,12 +118,61 @@ def test_every_cut_of_a_large_frame_is_rejected_alike() -> None:
         assert isinstance(outcome[0], str) and outcome[0].endswith(("Mismatch", "Message", "Field", "Value")), cut
 
 
+def _learn(data: bytes) -> bytes:
+    """Split ``data`` by walking, so that the split remembers its layout; returns ``data``."""
+    wire._layout = None
+    parts = split_frame(data)
+    assert parts is not None and parts.message is None  # walked
+    return data
+
+
+def test_the_next_frame_of_a_layout_is_split_without_walking() -> None:
+    """A plant's frames repeat their image field: the second is split by the remembered layout, with no walk,
+    into what protobuf reads."""
+    _learn(encode_frame(make_frame()))
+    data = encode_frame(Frame(**{**make_frame(seed=6).__dict__, "seq": 10_000_000, "metric": 0.25}))
+    with mock.patch.object(wire, "_only_field", side_effect=AssertionError("walked")):
+        parts = split_frame(data)
+        assert parts is not None and parts.message is not None
+        assert _same(data)[0] == 10_000_000
+
+
+def test_payloads_that_only_end_like_the_layout_read_as_protobuf_reads_them() -> None:
+    """The remembered image field and pixels end each payload below, but what comes before them is not
+    whole fields (a field swallows them), or the field comes twice; or the layout was learned from an image
+    whose pixels are not its last field. Each must decode as protobuf decodes it."""
+    frame = make_frame()
+    head, image = _pieces(frame)
+    tail = _field(15, 2, image)  # the image field, its pixels last
+    data = _learn(head + tail)
+    assert data == encode_frame(frame)
+    layout = wire._layout
+    swallowed = head + _field(20, 2, b"x" * 3 + layout.image_field)[:-len(layout.image_field)]
+    cases = {
+        # a field 20 whose length covers the remembered image field (not in the payload) and more
+        "swallowed": head + encode_varint((20 << 3) | 2) + encode_varint(len(tail) + 2) + b"ab" + tail,
+        "prefix that ends inside a field": swallowed + tail,
+        "image field twice": head + _field(15, 2, _pieces(make_frame(seed=4))[1]) + tail,
+    }
+    for name, payload in cases.items():
+        _learn(data)
+        assert _same(payload), name
+    assert isinstance(_same(cases["swallowed"])[0], str)  # no image: an error, as protobuf says
+    # learned from an image whose pixels come before its other fields: a payload cut after the pixels is
+    # an image field that runs past the end, which protobuf rejects
+    pixels_first = head + _field(15, 2, image[-(frame.image.nbytes + 4):] + image[:-(frame.image.nbytes + 4)])
+    _learn(pixels_first)
+    cut = pixels_first[:len(pixels_first) - (len(image) - frame.image.nbytes - 4)]
+    assert isinstance(_same(cut)[0], str)
+
+
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(ops=st.lists(st.tuples(st.sampled_from(["flip", "insert", "delete"]), st.integers(0, 600),
                               st.integers(0, 255)), min_size=1, max_size=4))
 def test_mutated_headers_decode_as_protobuf_decodes_them(ops) -> None:
-    """Bytes changed where the tags, lengths and small fields are (the first few hundred bytes)."""
-    data = bytearray(encode_frame(make_frame()))
+    """Bytes changed where the tags, lengths and small fields are (the first few hundred bytes), with the
+    unchanged frame's layout remembered (the split tries it first)."""
+    data = bytearray(_learn(encode_frame(make_frame())))
     for op, pos, value in ops:
         if op == "flip":
             data[pos] ^= value or 1
