@@ -18,3 +18,6 @@ fi
 # pyenv puts console scripts behind shims that exist only after a rehash.
 if command -v pyenv >/dev/null 2>&1; then pyenv rehash; fi
 "$PY" -c "import torch, zenoh, mcap, pyfftw, numba; print('powerbeam installed: torch', torch.__version__)"
+# numba compiles the plant's kernels into __pycache__ on their first use (a few seconds); do it now, once,
+# rather than inside the first plant a user or a test starts.
+"$PY" -c "from plant import kernels, spot; kernels.warm_up(); spot.warm_up()"
