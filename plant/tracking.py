@@ -70,7 +70,6 @@ class TrackingRig(EmulatedRig):
         self.pixel_pitch = 2 * c.half_width / c.grid
         # Pixel centres: x_i = -half_width + (i + 1/2) pitch, the same along y (rows).
         self.axis = -c.half_width + (np.arange(c.grid) + 0.5) * self.pixel_pitch
-        self._axes = np.stack((self.axis, self.axis))
         self._reach = c.beta1 * math.sqrt(-math.log(spot.UNDERFLOW))
         # -(beta1^2), the sign in the divisor: IEEE division is sign-symmetric, so the same bits as negating
         self._neg_beta1_sq = -(c.beta1**2)

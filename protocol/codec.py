@@ -77,8 +77,8 @@ def _versioned(message: Message, name: str, size: int) -> Message:
 
 
 def _control_vector(values, name: str, expected: int | None) -> np.ndarray:
-    # A list and math.isfinite: for the K = 2 to 57 values of a command, 2-3x fewer us than numpy's
-    # fromiter and isfinite().all(), which cost a few us per call whatever the size.
+    # A list and math.isfinite: numpy's fromiter and isfinite().all() cost a few us per call whatever the
+    # size, so for a tracking command (K = 2) this takes 3.0 us instead of 7.4; at the beam's K = 57, 11.5 vs 12.4.
     values = list(values)
     if expected is not None and len(values) != expected:
         raise ChannelCountMismatch(name, f"control has {len(values)} values, the rig has K = {expected}")
