@@ -14,6 +14,7 @@ from controller.stats import RunStats
 from protocol.messages import Command, CommandKind, Frame, FrameFlag, RigDescription
 
 _PROBE = int(FrameFlag.PROBE)  # int arithmetic: IntFlag's operators are Python code, run every exchange
+_SAFE = int(FrameFlag.SAFE_STATE)
 
 
 class ControllerCore:
@@ -28,6 +29,8 @@ class ControllerCore:
         self.last_command: Command | None = None
         self.stats = RunStats()
         self.stale_frames = 0
+        self.safe_frames = 0
+        """Frames that answered the last command but were measured in the plant's safe state (free run)."""
 
     def replace_controller(self, controller: Controller) -> None:
         """Swap in another controller (e.g. a loaded network); the command stream goes on unbroken."""
@@ -56,10 +59,22 @@ class ControllerCore:
         return frame.command_seq == self.command_seq
 
     def on_frame(self, frame: Frame, *, clock=time.time_ns) -> Command | None:
-        """Step the controller on a frame; None (and counted) if the frame does not answer our last command."""
+        """Step the controller on a frame; None (and counted) if the frame does not answer our last command.
+
+        A frame flagged ``SAFE_STATE`` answers it but did not measure it: a free-running plant whose watchdog
+        tripped (no command for its watchdog time) applies its safe command, or holds the last one, and
+        stays there until a new command comes (docs/protocol.md, "Watchdog and safe state"). The controller
+        is not stepped on such a frame (its metric is not J of the controller's control, and an SPGD pair
+        built from it is a false gradient); the last command goes out again under a new number instead,
+        which takes the plant out of its safe state.
+        """
         if not self.answers_last_command(frame):
             self.stale_frames += 1
             return None
+        if frame.flags & _SAFE:
+            self.safe_frames += 1
+            last = self.last_command
+            return self._command(Action(last.control, last.kind), frame.seq, clock)
         probe = bool(frame.flags & _PROBE) or self.last_kind is CommandKind.MEASURE
         self.stats.add_frame(self.controller.phase, frame.metric, probe)
         return self._command(self.controller.step(frame), frame.seq, clock)

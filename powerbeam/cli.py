@@ -268,7 +268,7 @@ def format_summary(s: dict) -> str:
                 f"{_fmt(d['tilt_gain_ratio'], 2)} x {_fmt(diag.get('reference_tilt_gain'), 3)}), image share "
                 f"{_fmt(d['image_share'], 2)}, dead features {_fmt(d['dead_features'], 1)} of {d['features']}"
                 + (f", bias share {_fmt(d['bias_share'], 2)}" if "bias_share" in d else ""))
-    extra = {k: s[k] for k in ("stale_frames", "protocol_errors", "resends") if s.get(k)}
+    extra = {k: s[k] for k in ("stale_frames", "safe_frames", "protocol_errors", "resends") if s.get(k)}
     if extra:
         lines.append("  anomalies    " + ", ".join(f"{k} {v}" for k, v in extra.items()))
     rec = s.get("recording")

@@ -12,12 +12,12 @@ from controller.core import ControllerCore, FrameAccounting
 from controller.registry import build_controller
 from controller.service import newest_payload
 from plant.scenarios import make_rig
-from protocol.messages import Frame
+from protocol.messages import Frame, FrameFlag
 
 
-def _frame(seq: int, command_seq: int, k: int) -> Frame:
-    return Frame(seq=seq, command_seq=command_seq, sim_time_s=0.0, metric=0.5,
-                 image=np.zeros((4, 4), np.float32), control=np.zeros(k), pixel_pitch_m=1e-3)
+def _frame(seq: int, command_seq: int, k: int, metric: float = 0.5, flags: int = 0) -> Frame:
+    return Frame(seq=seq, command_seq=command_seq, sim_time_s=0.0, metric=metric,
+                 image=np.zeros((4, 4), np.float32), control=np.zeros(k), pixel_pitch_m=1e-3, flags=flags)
 
 
 def test_a_frame_that_does_not_answer_the_last_command_is_stale_and_changes_nothing() -> None:
@@ -33,6 +33,38 @@ def test_a_frame_that_does_not_answer_the_last_command_is_stale_and_changes_noth
     assert core.last_command is second
     third = core.on_frame(_frame(4, second.seq, desc.num_channels), clock=lambda: 0)
     assert third.seq == 3 and third.frame_seq == 4 and core.stats.exchanges == 2
+
+
+def test_a_frame_measured_in_the_safe_state_resends_the_command_and_teaches_nothing() -> None:
+    """A free-running plant in its safe state answers the last command with frames of the safe command: the
+    controller must not step on them (an SPGD pair built from one is a false gradient) but send its command
+    again under a new number, which takes the plant out of the safe state. The commands that follow are the
+    ones a run without the safe frames issues."""
+    desc = make_rig("tracking").describe()
+    k, metrics = desc.num_channels, [0.4, 0.45, 0.5, 0.42, 0.61, 0.58, 0.7, 0.66]
+
+    def run(safe_after: int | None) -> tuple[list, ControllerCore]:
+        core = ControllerCore(build_controller("spgd", desc, seed=3), desc)
+        command, sent, frame_seq = core.start(clock=lambda: 0), [], 0
+        for i, metric in enumerate(metrics):
+            if i == safe_after:
+                frame_seq += 1
+                resent = core.on_frame(_frame(frame_seq, command.seq, k, 0.01, int(FrameFlag.SAFE_STATE)),
+                                       clock=lambda: 0)
+                assert resent.seq == command.seq + 1 and resent.frame_seq == frame_seq
+                assert np.array_equal(resent.control, command.control) and resent.kind == command.kind
+                command = resent
+            frame_seq += 1
+            command = core.on_frame(_frame(frame_seq, command.seq, k, metric), clock=lambda: 0)
+            sent.append((command.control.tobytes(), command.kind))
+        return sent, core
+
+    plain, plain_core = run(None)
+    for safe_after in (2, 3):  # after an APPLY and after a probe (MEASURE)
+        with_safe, core = run(safe_after)
+        assert with_safe == plain
+        assert core.safe_frames == 1 and core.stats.exchanges == plain_core.stats.exchanges == len(metrics)
+        assert core.controller.updates == plain_core.controller.updates and core.command_seq == len(metrics) + 2
 
 
 def test_gaps_count_as_missed_unless_skipped_as_stale() -> None:
