@@ -33,7 +33,7 @@ from protocol.files import write_json
 from protocol.latency import StageClock, latency_summary
 from protocol.messages import ControlReply, ControlRequest, RigDescription, TimingMode
 from protocol.node import Node, NodeError, NodeState, RateMeter
-from protocol.session import COMMAND_QOS, CONTROL_REPLY_ENCODING, TransportConfig, WaitConfig
+from protocol.session import COMMAND_QOS, CONTROL_REPLY_ENCODING, TransportConfig, WaitConfig, zenoh_threads
 
 CONTROLLER_STAGES = ("copy", "parse", "step", "encode", "put")
 """A controller exchange: frame bytes out of the sample, decode and frame accounting, the controller's step,
@@ -407,6 +407,7 @@ class ControllerService(Node):
         wall = time.perf_counter() - t_start
         summary = core.stats.summary()
         summary["wall_s"] = wall
+        summary["zenoh_threads"] = zenoh_threads()
         if self.stages.count:
             summary["stages_us"] = self.stages.summary()
         measured = core.stats.exchanges - min(cfg.warmup_exchanges, core.stats.exchanges)

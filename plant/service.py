@@ -26,7 +26,7 @@ from protocol.files import write_json
 from protocol.latency import LatencyHistogram, StageClock
 from protocol.messages import CommandKind, FrameFlag, RigDescription, TimingMode
 from protocol.node import Node, NodeState, RateMeter
-from protocol.session import FRAME_QOS, INFO_ENCODING, TransportConfig, WaitConfig
+from protocol.session import FRAME_QOS, INFO_ENCODING, TransportConfig, WaitConfig, zenoh_threads
 
 PLANT_STAGES = ("copy", "decode", "compute", "encode", "put")
 """A lockstep plant exchange: command bytes out of the sample, decode and checks, the rig (apply + read),
@@ -176,7 +176,8 @@ class PlantService(Node):
     def summary(self) -> dict:
         """Counters, and in free-run the command age at application and the fraction answered in time."""
         counters, _ = self.status_snapshot()
-        out: dict = {"counters": counters, "mode": self.config.mode.value, "frames": self.frames_published}
+        out: dict = {"counters": counters, "mode": self.config.mode.value, "frames": self.frames_published,
+                     "zenoh_threads": zenoh_threads()}
         if self.compute.count:
             out.update({k.replace("compute", "plant_compute"): v for k, v in self.compute.summary("compute").items()})
         if self.stages.count:

@@ -30,7 +30,7 @@ from powerbeam.launcher import Child, free_port, free_ports, powerbeam_argv
 from protocol.codec import encode_command, encode_frame
 from protocol.latency import latency_summary
 from protocol.messages import Command, Frame
-from protocol.session import WaitConfig
+from protocol.session import WaitConfig, ZenohThreads
 
 CASE_KEYS = ("rtt_p50_us", "rtt_p90_us", "rtt_p99_us", "rtt_p999_us", "rtt_max_us", "rtt_mean_us", "jitter_us",
              "exchanges_per_s", "overruns", "exchanges")
@@ -62,23 +62,23 @@ def _wait(children: list[Child], main: Child, timeout_s: float) -> None:
         raise RuntimeError(f"{main.name} failed ({main.poll()}): {main.last_words()}")
 
 
-def wait_args(wait: WaitConfig, side: int) -> list[str]:
-    """Command-line flags of ``wait`` for a child: the responder (pong, plant: side 0) gets the first pinned CPU,
-    the initiator (ping, controller: side 1) the second."""
-    args = ["--spin-us", f"{wait.spin_us:g}"]
+def wait_args(wait: WaitConfig, side: int, threads: ZenohThreads = ZenohThreads.SHARED) -> list[str]:
+    """Command-line flags of ``wait`` and Zenoh's ``threads`` for a child: the responder (pong, plant: side 0)
+    gets the first pinned CPU, the initiator (ping, controller: side 1) the second."""
+    args = ["--spin-us", f"{wait.spin_us:g}", "--zenoh-threads", ZenohThreads(threads).value]
     if wait.cpus:
         args += ["--cpu", str(wait.cpus[side % len(wait.cpus)])]
     return args
 
 
 def _raw_case(tmp: Path, duration_s: float, sizes: tuple[int, int], rig: str,
-              wait: WaitConfig) -> tuple[dict, list[float]]:
+              wait: WaitConfig, threads: ZenohThreads) -> tuple[dict, list[float]]:
     ep = f"tcp/127.0.0.1:{free_port()}"
     out = tmp / "raw.json"
     pong = Child("pong", powerbeam_argv() + ["bench", "pong", "--rig", rig, "--listen", ep, "--bytes", str(sizes[1]),
-                                     *wait_args(wait, 0)], tmp / "pong.log")
+                                     *wait_args(wait, 0, threads)], tmp / "pong.log")
     ping = Child("ping", powerbeam_argv() + ["bench", "ping", "--rig", rig, "--connect", ep, "--bytes", str(sizes[0]),
-                                     "--duration", str(duration_s), "--out", str(out), *wait_args(wait, 1)],
+                                     "--duration", str(duration_s), "--out", str(out), *wait_args(wait, 1, threads)],
                  tmp / "ping.log")
     children = [pong, ping]
     try:
@@ -94,18 +94,19 @@ def _raw_case(tmp: Path, duration_s: float, sizes: tuple[int, int], rig: str,
 
 def _loop_case(tmp: Path, name: str, controller: str, duration_s: float, rig: str, budget_us: float,
                mode: str = "lockstep", frame_rate: float = 1000.0,
-               wait: WaitConfig | None = None) -> tuple[dict, list[float], dict]:
+               wait: WaitConfig | None = None,
+               threads: ZenohThreads = ZenohThreads.SHARED) -> tuple[dict, list[float], dict]:
     wait = wait or WaitConfig()
     plant_ep, ctrl_ep = (f"tcp/127.0.0.1:{port}" for port in free_ports(2))
     summary, samples, plant_summary = tmp / f"{name}.json", tmp / f"{name}_rtt.json", tmp / f"{name}_plant.json"
     plant = Child(f"{name}-plant", powerbeam_argv() + ["plant", "--rig", rig, "--listen", plant_ep, "--mode", mode,
                                                "--frame-rate", str(frame_rate), "--budget-us", str(budget_us),
-                                               "--summary", str(plant_summary), *wait_args(wait, 0)],
+                                               "--summary", str(plant_summary), *wait_args(wait, 0, threads)],
                   tmp / f"{name}_plant.log")
     ctrl = Child(f"{name}-controller", powerbeam_argv() + [
         "controller", "--rig", rig, "--listen", ctrl_ep, "--connect", plant_ep, "--controller", controller,
         "--exchanges", "0", "--duration", str(duration_s), "--warmup", "200", "--budget-us", str(budget_us),
-        "--summary", str(summary), "--samples", str(samples), "--quiet", *wait_args(wait, 1)],
+        "--summary", str(summary), "--samples", str(samples), "--quiet", *wait_args(wait, 1, threads)],
                  tmp / f"{name}_controller.log")
     children = [plant, ctrl]
     try:
@@ -203,11 +204,12 @@ LOOP_CASES = {"loop_null": "none", "loop_spgd": "spgd"}
 
 def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_rate_hz: float = 500.0,
                   rig: str = "bench", progress: Callable[[str], None] | None = None,
-                  keep_samples: bool = False, rounds: int = 3, wait: WaitConfig | None = None) -> dict:
+                  keep_samples: bool = False, rounds: int = 3, wait: WaitConfig | None = None,
+                  threads: ZenohThreads = ZenohThreads.SHARED) -> dict:
     """Run the lockstep cases interleaved in ``rounds`` (``duration_s`` each in all) and the free-run case
     for ``duration_s``; return figures and ratios (loop over raw). Every process of every case waits for its
     samples the same way (``wait``: block, or spin first; the responder pinned to its first CPU, the initiator
-    to its second)."""
+    to its second) and runs the same Zenoh ``threads``."""
     wait = wait or WaitConfig()
     say = progress or (lambda _msg: None)
     if rounds < 1:
@@ -218,15 +220,18 @@ def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_ra
     part = duration_s / rounds
     parts: dict[str, list[tuple[dict, list[float]]]] = {"raw": [], **{name: [] for name in LOOP_CASES}}
     extra: dict[str, list[dict]] = {name: [] for name in LOOP_CASES}
+    reported: set[str | None] = set()  # the Zenoh threads each process says it ran
     with tempfile.TemporaryDirectory(prefix="powerbeam-bench-") as tmpdir:
         tmp = Path(tmpdir)
         for r in range(rounds):
             say(f"round {r + 1}/{rounds}: raw ping-pong ({sizes[0]} B -> {sizes[1]} B), {part:g} s")
-            parts["raw"].append(_raw_case(tmp / f"r{r}", part, sizes, rig, wait))
+            parts["raw"].append(_raw_case(tmp / f"r{r}", part, sizes, rig, wait, threads))
             for name, controller in LOOP_CASES.items():
                 say(f"round {r + 1}/{rounds}: {name}: lockstep tracking loop, controller {controller}, {part:g} s")
-                summary, rtt, plant = _loop_case(tmp / f"r{r}", name, controller, part, rig, budget_us, wait=wait)
+                summary, rtt, plant = _loop_case(tmp / f"r{r}", name, controller, part, rig, budget_us, wait=wait,
+                                                 threads=threads)
                 parts[name].append((summary, rtt))
+                reported.update((summary.get("zenoh_threads"), plant.get("zenoh_threads")))
                 extra[name].append({**summary, **{k: plant.get(k) for k in ("plant_compute_p50_us",
                                                                           "plant_compute_p99_us")},
                                     "plant_stages_us": plant.get("stages_us")})
@@ -244,12 +249,15 @@ def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_ra
         (tmp / "freerun").mkdir()
         say(f"freerun: plant at {freerun_rate_hz:g} Hz, SPGD, {duration_s:g} s")
         summary, samples["freerun"], plant = _loop_case(tmp / "freerun", "freerun", "spgd", duration_s, rig, budget_us,
-                                                        mode="freerun", frame_rate=freerun_rate_hz, wait=wait)
+                                                        mode="freerun", frame_rate=freerun_rate_hz, wait=wait,
+                                                        threads=threads)
         freerun = {k: summary[k] for k in CASE_KEYS}
         freerun.update({k: plant.get(k) for k in ("command_age_p50_us", "command_age_p99_us",
                                                    "command_age_mean_frames", "command_age_max_frames",
                                                    "answered_in_budget_fraction", "frames")})
         freerun["frame_rate_hz"] = freerun_rate_hz
+        reported.update((summary.get("zenoh_threads"), plant.get("zenoh_threads")))
+        reported.update(piece.get("zenoh_threads") for piece, _ in parts["raw"])
     raw = cases["raw"]
 
     def ratios(case: dict) -> dict:
@@ -260,6 +268,7 @@ def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_ra
         "duration_s": duration_s,
         "rounds": rounds,
         "wait": {"spin_us": wait.spin_us, "cpus": list(wait.cpus), "strategy": wait.describe()},
+        "zenoh_threads": ", ".join(sorted(t for t in reported if t)),
         "budget_us": budget_us,
         "payload_bytes": {"command": sizes[0], "frame": sizes[1]},
         "cases": cases,

@@ -7,6 +7,7 @@ import json
 import click
 
 from powerbeam.options import make_transport, make_wait, transport_options, wait_options
+from protocol.session import ZenohThreads
 
 
 def _progress(quiet: bool):
@@ -32,17 +33,22 @@ def bench_group() -> None:
               help="every process (ping, pong, plant, controller) spins on try_recv this long before blocking")
 @click.option("--pin", is_flag=True, help="pin the responder (pong, plant) to CPU 0 and the initiator (ping, "
               "controller) to CPU 1")
+@click.option("--zenoh-threads", type=click.Choice([t.value for t in ZenohThreads]),
+              default=ZenohThreads.SHARED.value, show_default=True,
+              help="Zenoh's threads in every process (ping, pong, plant, controller)")
 @click.option("--breakdown", is_flag=True,
               help="also print where each lockstep exchange's time goes (controller, plant and transport stages)")
 @click.option("--json", "as_json", is_flag=True)
 @click.option("--quiet", is_flag=True, help="no progress messages")
-def latency_command(duration, rounds, budget_us, freerun_rate, plot_path, spin_us, pin, breakdown, as_json, quiet):
+def latency_command(duration, rounds, budget_us, freerun_rate, plot_path, spin_us, pin, zenoh_threads, breakdown,
+                    as_json, quiet):
     """Raw Zenoh ping-pong vs the plant<->controller loop (none, SPGD), plus free-run command age."""
     from powerbeam.bench import bench_latency, plot_latency
 
     wait = make_wait(spin_us, (0, 1) if pin else ())
     result = bench_latency(duration, budget_us, freerun_rate, progress=_progress(quiet),
-                           keep_samples=plot_path is not None, rounds=rounds, wait=wait)
+                           keep_samples=plot_path is not None, rounds=rounds, wait=wait,
+                           threads=ZenohThreads(zenoh_threads))
     if plot_path:
         plot_latency(result, plot_path)
         result.pop("samples_us")
@@ -84,7 +90,8 @@ def format_latency(r: dict, breakdown: bool = False) -> str:
            f"{'exch/s':>7s} {'overruns':>8s}"
     lines = [f"RTT in us, {r['duration_s']:g} s per case in {r['rounds']} interleaved rounds, payloads "
              f"{r['payload_bytes']['command']} B / "
-             f"{r['payload_bytes']['frame']} B; every process waits: {r['wait']['strategy']}", head]
+             f"{r['payload_bytes']['frame']} B; every process waits: {r['wait']['strategy']}, Zenoh threads: "
+             f"{r['zenoh_threads']}", head]
     for name, c in list(r["cases"].items()) + [("freerun", r["freerun"])]:
         lines.append(f"{name:10s} {c['rtt_p50_us']:7.0f} {c['rtt_p90_us']:7.0f} {c['rtt_p99_us']:7.0f} "
                      f"{c['rtt_p999_us']:7.0f} {c['rtt_max_us']:8.0f} {c['rtt_mean_us']:7.0f} {c['jitter_us']:7.0f} "
@@ -200,11 +207,12 @@ def watchdog_bench_command(frame_rate, watchdog_ms, trials, as_json, quiet):
 @transport_options()
 @wait_options
 @click.option("--bytes", "reply_bytes", type=int, required=True)
-def pong_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, spin_us, cpus, reply_bytes):
+def pong_command(rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads, parent_pid, spin_us, cpus, reply_bytes):
     """Raw ping-pong responder (used by bench latency)."""
     from protocol.pingpong import run_pong
 
-    run_pong(rig, make_transport(listen, connect, zenoh_config, zenoh_mode), reply_bytes, make_wait(spin_us, cpus))
+    transport = make_transport(listen, connect, zenoh_config, zenoh_mode, zenoh_threads)
+    run_pong(rig, transport, reply_bytes, make_wait(spin_us, cpus))
 
 
 @bench_group.command("ping", hidden=True)
@@ -213,10 +221,12 @@ def pong_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, spi
 @click.option("--bytes", "ping_bytes", type=int, required=True)
 @click.option("--duration", type=float, required=True)
 @click.option("--out", type=click.Path(dir_okay=False), required=True)
-def ping_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, spin_us, cpus, ping_bytes, duration,
+def ping_command(rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads,
+                 parent_pid, spin_us, cpus, ping_bytes, duration,
                  out):
     """Raw ping-pong initiator (used by bench latency)."""
     from protocol.pingpong import run_ping
 
-    run_ping(rig, make_transport(listen, connect, zenoh_config, zenoh_mode), ping_bytes, duration, out=out,
+    transport = make_transport(listen, connect, zenoh_config, zenoh_mode, zenoh_threads)
+    run_ping(rig, transport, ping_bytes, duration, out=out,
              wait=make_wait(spin_us, cpus))

@@ -38,6 +38,7 @@ from powerbeam.recorder_cli import record_command, recover_command, replay_comma
 from powerbeam.router_cli import router_command
 from powerbeam.security_cli import security_group
 from protocol.errors import UserError
+from protocol.session import ZenohThreads
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -88,7 +89,8 @@ for command in (record_command, replay_command, report_command, recover_command,
 @wait_options
 @config_option("controller (controller.service.ControllerServiceConfig)")
 @click.pass_context
-def controller_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, name, exchanges, seed,
+def controller_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads,
+                       parent_pid, name, exchanges, seed,
                        budget_us, wait_for, wait_timeout, node, settings, summary_path, as_json, quiet, duration,
                        warmup, samples_path, train_exchanges, load_path, save_path, spin_us, cpus, config_path):
     """Run a controller against a live plant until it has done --exchanges."""
@@ -103,7 +105,8 @@ def controller_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, pare
             save_path=save_path, exchanges=exchanges or None, budget_us=budget_us, wait_for=tuple(wait_for),
             wait_timeout_s=wait_timeout, summary_path=summary_path, duration_s=duration,
             warmup_exchanges=warmup, samples_path=samples_path,
-            transport=make_transport(listen, connect, zenoh_config, zenoh_mode), wait=make_wait(spin_us, cpus))
+            transport=make_transport(listen, connect, zenoh_config, zenoh_mode, zenoh_threads),
+            wait=make_wait(spin_us, cpus))
     summary = ControllerService(config).serve(parent_pid)
     if not quiet:
         click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
@@ -114,11 +117,11 @@ def controller_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, pare
 @click.option("--timeout", type=click.FloatRange(min=0.1), default=2.0, show_default=True,
               help="seconds to look for nodes")
 @click.option("--json", "as_json", is_flag=True)
-def status_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, timeout, as_json):
+def status_command(rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads, parent_pid, timeout, as_json):
     """Live nodes of a rig: state, rates and counters."""
     from protocol.status import format_status, rig_status
 
-    entries = rig_status(rig, make_transport(listen, connect, zenoh_config, zenoh_mode), timeout)
+    entries = rig_status(rig, make_transport(listen, connect, zenoh_config, zenoh_mode, zenoh_threads), timeout)
     click.echo(json.dumps(entries, indent=2) if as_json else format_status(rig, entries))
 
 
@@ -152,7 +155,8 @@ def soak_command(duration, out, grid, compression, warmup, keep, as_json):
 @click.option("--node", default="controller", show_default=True, help="the controller node to ask")
 @click.option("--timeout", type=click.FloatRange(min=0.1), default=5.0, show_default=True)
 @click.option("--json", "as_json", is_flag=True)
-def control_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, action, value, node, timeout,
+def control_command(rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads,
+                    parent_pid, action, value, node, timeout,
                     as_json):
     """Runtime requests to a controller: status | train on|off | save PATH | load PATH."""
     from protocol.control import ask
@@ -161,7 +165,7 @@ def control_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, 
         raise click.BadParameter("train needs on or off", param_hint="VALUE")
     if action in ("save", "load") and not value:
         raise click.BadParameter(f"{action} needs a PATH (on the controller's host)", param_hint="VALUE")
-    reply = ask(rig, node, make_transport(listen, connect, zenoh_config, zenoh_mode), action,
+    reply = ask(rig, node, make_transport(listen, connect, zenoh_config, zenoh_mode, zenoh_threads), action,
                 training=value == "on", path=value if action in ("save", "load") else "", timeout_s=timeout)
     if as_json:
         click.echo(json.dumps(reply.__dict__, indent=2))
@@ -177,7 +181,8 @@ RUN_FLAGS = {
     "name": "controller.name", "exchanges": "controller.exchanges", "budget_us": "controller.budget_us",
     "train_exchanges": "controller.train_exchanges", "duration": "controller.duration_s",
     "load_path": "controller.load", "save_path": "controller.save",
-    "seed": "seed", "rig": "rig", "zenoh_config": "zenoh_config", "timeout": "timeout_s",
+    "seed": "seed", "rig": "rig", "zenoh_config": "zenoh_config",
+    "zenoh_threads": "zenoh_threads", "timeout": "timeout_s",
     "out": "recorder.out", "compression": "recorder.compression",
 }
 """``powerbeam run`` flag -> the RunConfig field it sets (given on the command line, it overrides --config)."""
@@ -203,6 +208,8 @@ RUN_FLAGS = {
               help="scenario or controller setting (repeatable), e.g. plant.trajectory=gauss")
 @click.option("--zenoh-config", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Zenoh config file passed to every process")
+@click.option("--zenoh-threads", type=click.Choice([t.value for t in ZenohThreads]), default="shared",
+              show_default=True, help="Zenoh's threads in every process: one shared worker, or Zenoh's defaults")
 @click.option("--timeout", type=click.FloatRange(min=1), default=600.0, show_default=True,
               help="give up after this many seconds")
 @click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None,

@@ -28,7 +28,7 @@ from plant.service import PlantServiceConfig, SafeAction
 from protocol.errors import UserError
 from protocol.files import write_json, write_text
 from protocol.messages import TimingMode
-from protocol.session import TransportConfig
+from protocol.session import TransportConfig, ZenohThreads
 from protocol.settings import validate_settings
 from recorder.service import RecorderServiceConfig
 from recorder.writer import Compression, WriterConfig
@@ -140,6 +140,8 @@ class RunConfig(_Frozen):
     """Seed of the rig (screens, noise) and of the controller (perturbations, weights)."""
     zenoh_config: str | None = None
     """Zenoh JSON5 config file passed to every process (endpoints on loopback are added)."""
+    zenoh_threads: ZenohThreads = ZenohThreads.SHARED
+    """Zenoh's threads in every process (protocol.session.ZenohThreads)."""
     timeout_s: float = Field(600.0, gt=0)
     """Give up (and stop every process) after this many seconds."""
     plant: RunPlant = Field(default_factory=RunPlant)

@@ -20,7 +20,8 @@ from protocol.conformance import format_results, run_conformance
 @click.option("--watchdog-ms", type=click.FloatRange(min=0, min_open=True), default=None,
               help="the plant's watchdog (default: 1000 in lockstep, 5 frame periods in free-run)")
 @click.option("--json", "as_json", is_flag=True, help="print the results as JSON")
-def conformance_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, timeout, quiet_ms, watchdog_ms,
+def conformance_command(rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads,
+                        parent_pid, timeout, quiet_ms, watchdog_ms,
                         as_json):
     """Check a live plant against docs/protocol.md; exit 1 if any check fails.
 
@@ -28,7 +29,8 @@ def conformance_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_p
     and where access control is on, use the controller's identity. It ends by
     sending the safe command.
     """
-    results = run_conformance(rig, make_transport(listen, connect, zenoh_config, zenoh_mode), timeout_s=timeout,
+    transport = make_transport(listen, connect, zenoh_config, zenoh_mode, zenoh_threads)
+    results = run_conformance(rig, transport, timeout_s=timeout,
                               quiet_s=quiet_ms / 1e3, watchdog_s=watchdog_ms / 1e3 if watchdog_ms else None)
     if as_json:
         click.echo(json.dumps([dataclasses.asdict(r) for r in results], indent=2))

@@ -146,7 +146,8 @@ def launch(config: RunConfig, *, workdir: str | None = None, on_start=None) -> d
     record = config.recorder.enabled
 
     def transport(listen: str, *connect: str) -> TransportConfig:
-        return TransportConfig(listen=(listen,), connect=connect, config_file=config.zenoh_config)
+        return TransportConfig(listen=(listen,), connect=connect, config_file=config.zenoh_config,
+                               threads=config.zenoh_threads)
 
     models = {"plant": config.plant_config(transport(plant_ep)),
               "controller": config.controller_config(transport(controller_ep, plant_ep), str(summary_path),

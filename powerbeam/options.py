@@ -9,7 +9,7 @@ from click.core import ParameterSource
 from pydantic import BaseModel
 
 from powerbeam.config import ConfigError, read_config_file
-from protocol.session import TransportConfig, WaitConfig
+from protocol.session import TransportConfig, WaitConfig, ZenohThreads
 from protocol.settings import validate_settings
 
 PRESENTATION = ("config_path", "parent_pid", "quiet", "as_json")
@@ -21,6 +21,10 @@ def transport_options(default_listen: tuple[str, ...] = (), default_connect: tup
 
     def decorate(fn):
         fn = click.option("--parent-pid", type=int, default=None, hidden=True)(fn)
+        fn = click.option("--zenoh-threads", type=click.Choice([t.value for t in ZenohThreads]),
+                          default=ZenohThreads.SHARED.value, show_default=True,
+                          help="Zenoh's threads in this process: one shared worker, or Zenoh's defaults "
+                               "(ZENOH_RUNTIME, when set, wins)")(fn)
         fn = click.option("--zenoh-mode", type=click.Choice(["peer", "client", "router"]), default="peer",
                           show_default=True, help="Zenoh session mode")(fn)
         fn = click.option("--zenoh-config", type=click.Path(exists=True, dir_okay=False), default=None,
@@ -35,8 +39,9 @@ def transport_options(default_listen: tuple[str, ...] = (), default_connect: tup
     return decorate
 
 
-def make_transport(listen, connect, zenoh_config, zenoh_mode) -> TransportConfig:
-    return TransportConfig(mode=zenoh_mode, listen=tuple(listen), connect=tuple(connect), config_file=zenoh_config)
+def make_transport(listen, connect, zenoh_config, zenoh_mode, zenoh_threads=ZenohThreads.SHARED) -> TransportConfig:
+    return TransportConfig(mode=zenoh_mode, listen=tuple(listen), connect=tuple(connect), config_file=zenoh_config,
+                           threads=zenoh_threads)
 
 
 def wait_options(fn):

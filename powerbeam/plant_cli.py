@@ -43,7 +43,8 @@ from protocol.messages import TimingMode
               help="run a hardware driver (a plant.rig.Rig subclass) instead of an emulated scenario; "
                    "--set KEY=VALUE go to its constructor (docs/hardware.md)")
 @click.pass_context
-def plant_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, scenario, preset, seed, mode,
+def plant_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads,
+                  parent_pid, scenario, preset, seed, mode,
                   frame_rate, node, settings, budget_us, summary_path, watchdog_ms, safe_action, spin_us, cpus,
                   config_path, driver):
     """Run an emulated rig (tracking or beam) or a hardware driver as a plant service until stopped (Ctrl-C)."""
@@ -56,6 +57,7 @@ def plant_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, parent_pi
                                        budget_us=budget_us, summary_path=summary_path,
                                        safe_action=SafeAction(safe_action),
                                        watchdog_s=watchdog_ms / 1e3 if watchdog_ms else None,
-                                       transport=make_transport(listen, connect, zenoh_config, zenoh_mode),
+                                       transport=make_transport(listen, connect, zenoh_config, zenoh_mode,
+                                                                zenoh_threads),
                                        wait=make_wait(spin_us, cpus)))
     PlantService(config.build_rig(), config.service).serve(parent_pid)

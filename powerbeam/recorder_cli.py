@@ -35,7 +35,8 @@ from recorder.writer import COMPRESSIONS, Compression, WriterConfig
 @click.option("--quiet", is_flag=True, help="print nothing (use with --summary)")
 @config_option("recorder (recorder.service.RecorderServiceConfig)")
 @click.pass_context
-def record_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, path, compression, chunk_interval,
+def record_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads,
+                   parent_pid, path, compression, chunk_interval,
                    preview_hz, rotate_s, rotate_mb, node, expect, summary_path, as_json, quiet, config_path):
     """Record everything under powerbeam/<rig>/** to MCAP until stopped (Ctrl-C)."""
     if config_path:
@@ -46,7 +47,7 @@ def record_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, parent_p
                               rotate_bytes=int(rotate_mb * 1e6) if rotate_mb else None)
         config = RecorderServiceConfig(
             rig=rig, node=node, path=path, writer=writer, expect=tuple(expect), summary_path=summary_path,
-            transport=make_transport(listen, connect, zenoh_config, zenoh_mode))
+            transport=make_transport(listen, connect, zenoh_config, zenoh_mode, zenoh_threads))
     summary = RecorderService(config).serve(parent_pid)
     if not quiet:
         click.echo(json.dumps(summary, indent=2) if as_json else format_recording(summary))
@@ -99,7 +100,7 @@ def recover_command(broken, output, as_json):
 @click.option("--fail-above", type=float, default=None,
               help="with --controller: exit 1 if any command differs by more than this")
 @click.option("--json", "as_json", is_flag=True)
-def replay_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, file, speed, loop, topics,
+def replay_command(rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads, parent_pid, file, speed, loop, topics,
                    rename_rig, wait_for, controller, seed, settings, fail_above, as_json):
     """Republish a recording onto Zenoh with its timing, or re-evaluate a controller on it (--controller)."""
     from plant.scenarios import parse_overrides
@@ -134,7 +135,8 @@ def replay_command(rig, listen, connect, zenoh_config, zenoh_mode, parent_pid, f
 
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("now", True))
     try:
-        r = republish(file, make_transport(listen, connect, zenoh_config, zenoh_mode), speed=scale, loop=loop,
+        transport = make_transport(listen, connect, zenoh_config, zenoh_mode, zenoh_threads)
+        r = republish(file, transport, speed=scale, loop=loop,
                       topics=list(topics) or None, rig=rename_rig, stop=lambda: stop["now"],
                       wait_for=tuple(wait_for))
     except KeyboardInterrupt:

@@ -20,7 +20,7 @@ from protocol import keys
 from protocol.files import write_json
 from protocol.latency import latency_summary
 from protocol.node import Node
-from protocol.session import COMMAND_QOS, FRAME_QOS, TransportConfig, WaitConfig
+from protocol.session import COMMAND_QOS, FRAME_QOS, TransportConfig, WaitConfig, zenoh_threads
 
 
 def _keys(rig: str) -> tuple[str, str]:
@@ -97,7 +97,7 @@ def run_ping(rig: str, transport: TransportConfig, ping_bytes: int, duration_s: 
     samples = np.asarray(rtts, dtype=np.float64)
     summary = latency_summary(samples)
     summary.update(exchanges=int(samples.size), exchanges_per_s=samples.size / wall if wall > 0 else 0.0,
-                   overruns=None, ping_bytes=ping_bytes)
+                   overruns=None, ping_bytes=ping_bytes, zenoh_threads=zenoh_threads())
     if out:
         write_json(out, {"summary": summary, "rtt_us": (samples / 1e3).tolist()}, indent=None)
     return summary

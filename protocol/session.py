@@ -29,7 +29,50 @@ class ZenohMode(StrEnum):
     ROUTER = "router"
 
 
+class ZenohThreads(StrEnum):
+    """The threads of Zenoh's runtimes in a process (Zenoh reads them once, when the process opens its first
+    session; the environment variable ``ZENOH_RUNTIME``, when set, is Zenoh's own setting and wins)."""
+
+    SHARED = "shared"
+    """One worker thread runs all of Zenoh's runtimes (receive, transmit, accept, application, network): on a
+    few cores a frame's way from the socket to the subscriber's queue changes threads less often. Measured on
+    2 cores: the loop's exchanges 1.09-1.19x Zenoh's defaults (docs/benchmarks.md)."""
+    ZENOH = "zenoh"
+    """Zenoh's defaults: a thread each for accept, application, network and transmit, two for receive."""
+
+
 MODES = tuple(m.value for m in ZenohMode)
+_RUNTIMES = {ZenohThreads.SHARED: "(rx: (worker_threads: 1), tx: (handover: rx), acc: (handover: rx), "
+                                  "app: (handover: rx), net: (handover: rx))"}
+"""``ZENOH_RUNTIME`` (RON, zenoh-runtime's syntax) of each setting; Zenoh's defaults need none."""
+_threads_in_effect: str | None = None
+"""The Zenoh threads of this process, decided by its first session (see :func:`zenoh_threads`)."""
+
+
+def zenoh_threads() -> str | None:
+    """The Zenoh threads this process runs: a :class:`ZenohThreads` value, ``ZENOH_RUNTIME=...`` when the
+    environment set them, or None before the first session."""
+    return _threads_in_effect
+
+
+def _open_first(conf: zenoh.Config, threads: ZenohThreads) -> zenoh.Session:
+    """Open the process's first session with ``threads``; the environment is left as it was, so the
+    processes this one starts choose their own."""
+    global _threads_in_effect
+    given = os.environ.get("ZENOH_RUNTIME")
+    if given is not None:
+        _threads_in_effect = f"ZENOH_RUNTIME={given}"
+        return zenoh.open(conf)
+    runtime = _RUNTIMES.get(threads)
+    # Zenoh reads the variable once, when this first open starts its runtimes (even if the open then fails).
+    _threads_in_effect = threads.value
+    if runtime is None:
+        return zenoh.open(conf)
+    os.environ["ZENOH_RUNTIME"] = runtime
+    try:
+        return zenoh.open(conf)
+    finally:
+        del os.environ["ZENOH_RUNTIME"]
 
 
 class TransportConfigError(UserError, ValueError):
@@ -58,6 +101,8 @@ class TransportConfig(BaseModel):
     commands use BLOCK congestion control, so a dead subscriber would otherwise stall the plant."""
     extra: dict[str, Any] = Field(default_factory=dict)
     """Further ``insert_json5`` settings, path -> JSON value (e.g. TLS or access control)."""
+    threads: ZenohThreads = ZenohThreads.SHARED
+    """Zenoh's threads in this process (:class:`ZenohThreads`): the process's first session decides them."""
 
     def to_zenoh(self) -> zenoh.Config:
         """Build the Zenoh config; raise :class:`TransportConfigError` with a clear message if invalid."""
@@ -98,8 +143,11 @@ class TransportConfig(BaseModel):
         """Open a session; raise :class:`TransportConfigError` if Zenoh refuses (e.g. port in use)."""
         conf = self.to_zenoh()
         try:
-            return zenoh.open(conf)
-        except Exception as exc:
+            return zenoh.open(conf) if _threads_in_effect is not None else _open_first(conf, self.threads)
+        except BaseException as exc:
+            # A ZENOH_RUNTIME that Zenoh cannot parse panics in Rust: pyo3's PanicException is no Exception.
+            if not isinstance(exc, Exception) and type(exc).__name__ != "PanicException":
+                raise
             where = ", ".join(self.listen) or "no listen endpoint"
             raise TransportConfigError(f"cannot open Zenoh session ({where}): {exc}") from None
 

@@ -28,9 +28,11 @@ def test_bench_latency_reports_every_figure(tmp_path) -> None:
     plot = tmp_path / "rtt.png"
     # 0.5 s per case and round: the controller's 200 warm-up exchanges leave a few hundred measured ones even on a
     # slow day (at 0.25 s, ~900 exchanges/s left some rounds none and no stages to break down).
-    r = bench("latency", "--duration", "1.0", "--rounds", "2", "--quiet", "--plot", str(plot))
+    r = bench("latency", "--duration", "1.0", "--rounds", "2", "--quiet", "--plot", str(plot), "--zenoh-threads",
+              "zenoh")
     assert set(r["cases"]) == {"raw", "loop_null", "loop_spgd"} and r["rounds"] == 2
     assert r["wait"] == {"spin_us": 0.0, "cpus": [], "strategy": "block"}  # every process alike, and said
+    assert r["zenoh_threads"] == "zenoh"  # what every ping, plant and controller says it ran
     for name, case in r["cases"].items():
         for key in FIGURES:
             assert isinstance(case[key], (int, float)), (name, key)

@@ -114,6 +114,18 @@ def test_each_service_gets_its_part() -> None:
     assert parse_run_config(rec.run_config) == config  # the recording's metadata is the whole RunConfig
 
 
+@pytest.mark.parametrize("threads", ["zenoh", "shared"])
+def test_zenoh_threads_reach_every_process(tmp_path: Path, threads: str) -> None:
+    from powerbeam.launcher import launch
+
+    config = apply_overrides(RunConfig(), {"zenoh_threads": threads, "controller.exchanges": 20,
+                                           "recorder.enabled": False})
+    launch(config, workdir=str(tmp_path))
+    plant = json.loads((tmp_path / "plant.json").read_text())["service"]["transport"]
+    controller = json.loads((tmp_path / "controller.json").read_text())["transport"]
+    assert plant["threads"] == controller["threads"] == threads
+
+
 def test_spgd_hold_after_holds_the_last_applied_control() -> None:
     def commands(settings: dict) -> list:
         rig = make_rig("tracking", seed=1)
