@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 import time
 from collections.abc import Callable
 from enum import StrEnum
@@ -36,7 +37,8 @@ class ZenohThreads(StrEnum):
     SHARED = "shared"
     """One worker thread runs all of Zenoh's runtimes (receive, transmit, accept, application, network): on a
     few cores a frame's way from the socket to the subscriber's queue changes threads less often. Measured on
-    2 cores: the loop's exchanges 1.09-1.19x Zenoh's defaults (docs/benchmarks.md)."""
+    2 cores: ``powerbeam run`` 1.08-1.14x the exchanges/s of Zenoh's threads (1.34x on a loaded machine), the
+    raw ping-pong faster still (docs/benchmarks.md)."""
     ZENOH = "zenoh"
     """Zenoh's defaults: a thread each for accept, application, network and transmit, two for receive."""
 
@@ -47,11 +49,15 @@ _RUNTIMES = {ZenohThreads.SHARED: "(rx: (worker_threads: 1), tx: (handover: rx),
 """``ZENOH_RUNTIME`` (RON, zenoh-runtime's syntax) of each setting; Zenoh's defaults need none."""
 _threads_in_effect: str | None = None
 """The Zenoh threads of this process, decided by its first session (see :func:`zenoh_threads`)."""
+_first_open = threading.Lock()
+"""Held while the process's first session opens: the environment variable is set for that open only."""
 
 
 def zenoh_threads() -> str | None:
     """The Zenoh threads this process runs: a :class:`ZenohThreads` value, ``ZENOH_RUNTIME=...`` when the
-    environment set them, or None before the first session."""
+    environment set them, or None before the first session. (Every session of the project opens through
+    :meth:`TransportConfig.open`; code that started Zenoh's runtimes before it, e.g. by its own ``zenoh.open``,
+    runs whatever threads it had then.)"""
     return _threads_in_effect
 
 
@@ -59,6 +65,8 @@ def _open_first(conf: zenoh.Config, threads: ZenohThreads) -> zenoh.Session:
     """Open the process's first session with ``threads``; the environment is left as it was, so the
     processes this one starts choose their own."""
     global _threads_in_effect
+    if _threads_in_effect is not None:  # another thread opened the first session meanwhile
+        return zenoh.open(conf)
     given = os.environ.get("ZENOH_RUNTIME")
     if given is not None:
         _threads_in_effect = f"ZENOH_RUNTIME={given}"
@@ -143,7 +151,10 @@ class TransportConfig(BaseModel):
         """Open a session; raise :class:`TransportConfigError` if Zenoh refuses (e.g. port in use)."""
         conf = self.to_zenoh()
         try:
-            return zenoh.open(conf) if _threads_in_effect is not None else _open_first(conf, self.threads)
+            if _threads_in_effect is not None:
+                return zenoh.open(conf)
+            with _first_open:
+                return _open_first(conf, self.threads)
         except BaseException as exc:
             # A ZENOH_RUNTIME that Zenoh cannot parse panics in Rust: pyo3's PanicException is no Exception.
             if not isinstance(exc, Exception) and type(exc).__name__ != "PanicException":
