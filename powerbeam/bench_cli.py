@@ -6,7 +6,7 @@ import json
 
 import click
 
-from powerbeam.options import make_transport, make_wait, transport_options, wait_options
+from powerbeam.options import make_transport, make_wait, transport_options, wait_options, zenoh_threads_option
 from protocol.session import ZenohThreads
 
 
@@ -33,9 +33,7 @@ def bench_group() -> None:
               help="every process (ping, pong, plant, controller) spins on try_recv this long before blocking")
 @click.option("--pin", is_flag=True, help="pin the responder (pong, plant) to CPU 0 and the initiator (ping, "
               "controller) to CPU 1")
-@click.option("--zenoh-threads", type=click.Choice([t.value for t in ZenohThreads]),
-              default=ZenohThreads.SHARED.value, show_default=True,
-              help="Zenoh's threads in every process (ping, pong, plant, controller)")
+@zenoh_threads_option("every process (ping, pong, plant, controller)")
 @click.option("--breakdown", is_flag=True,
               help="also print where each lockstep exchange's time goes (controller, plant and transport stages)")
 @click.option("--json", "as_json", is_flag=True)

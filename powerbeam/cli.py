@@ -32,13 +32,13 @@ from powerbeam.options import (
     train_exchanges_option,
     transport_options,
     wait_options,
+    zenoh_threads_option,
 )
 from powerbeam.plant_cli import plant_command
 from powerbeam.recorder_cli import record_command, recover_command, replay_command, report_command
 from powerbeam.router_cli import router_command
 from powerbeam.security_cli import security_group
 from protocol.errors import UserError
-from protocol.session import ZenohThreads
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -208,8 +208,7 @@ RUN_FLAGS = {
               help="scenario or controller setting (repeatable), e.g. plant.trajectory=gauss")
 @click.option("--zenoh-config", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Zenoh config file passed to every process")
-@click.option("--zenoh-threads", type=click.Choice([t.value for t in ZenohThreads]), default="shared",
-              show_default=True, help="Zenoh's threads in every process: one shared worker, or Zenoh's defaults")
+@zenoh_threads_option("every process")
 @click.option("--timeout", type=click.FloatRange(min=1), default=600.0, show_default=True,
               help="give up after this many seconds")
 @click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None,

@@ -21,10 +21,7 @@ def transport_options(default_listen: tuple[str, ...] = (), default_connect: tup
 
     def decorate(fn):
         fn = click.option("--parent-pid", type=int, default=None, hidden=True)(fn)
-        fn = click.option("--zenoh-threads", type=click.Choice([t.value for t in ZenohThreads]),
-                          default=ZenohThreads.SHARED.value, show_default=True,
-                          help="Zenoh's threads in this process: one shared worker, or Zenoh's defaults "
-                               "(ZENOH_RUNTIME, when set, wins)")(fn)
+        fn = zenoh_threads_option("this process")(fn)
         fn = click.option("--zenoh-mode", type=click.Choice(["peer", "client", "router"]), default="peer",
                           show_default=True, help="Zenoh session mode")(fn)
         fn = click.option("--zenoh-config", type=click.Path(exists=True, dir_okay=False), default=None,
@@ -37,6 +34,14 @@ def transport_options(default_listen: tuple[str, ...] = (), default_connect: tup
         return fn
 
     return decorate
+
+
+def zenoh_threads_option(where: str):
+    """``--zenoh-threads shared|zenoh`` (protocol.session.ZenohThreads) for the processes ``where`` names."""
+    return click.option("--zenoh-threads", type=click.Choice([t.value for t in ZenohThreads]),
+                        default=ZenohThreads.SHARED.value, show_default=True,
+                        help=f"Zenoh's threads in {where}: one shared worker, or Zenoh's defaults "
+                             "(ZENOH_RUNTIME, when set, wins)")
 
 
 def make_transport(listen, connect, zenoh_config, zenoh_mode, zenoh_threads=ZenohThreads.SHARED) -> TransportConfig:
