@@ -62,7 +62,7 @@ def _wait(children: list[Child], main: Child, timeout_s: float) -> None:
         raise RuntimeError(f"{main.name} failed ({main.poll()}): {main.last_words()}")
 
 
-def wait_args(wait: WaitConfig, side: int, threads: ZenohThreads = ZenohThreads.SHARED) -> list[str]:
+def child_args(wait: WaitConfig, side: int, threads: ZenohThreads = ZenohThreads.SHARED) -> list[str]:
     """Command-line flags of ``wait`` and Zenoh's ``threads`` for a child: the responder (pong, plant: side 0)
     gets the first pinned CPU, the initiator (ping, controller: side 1) the second."""
     args = ["--spin-us", f"{wait.spin_us:g}", "--zenoh-threads", ZenohThreads(threads).value]
@@ -76,9 +76,9 @@ def _raw_case(tmp: Path, duration_s: float, sizes: tuple[int, int], rig: str,
     ep = f"tcp/127.0.0.1:{free_port()}"
     out = tmp / "raw.json"
     pong = Child("pong", powerbeam_argv() + ["bench", "pong", "--rig", rig, "--listen", ep, "--bytes", str(sizes[1]),
-                                     *wait_args(wait, 0, threads)], tmp / "pong.log")
+                                     *child_args(wait, 0, threads)], tmp / "pong.log")
     ping = Child("ping", powerbeam_argv() + ["bench", "ping", "--rig", rig, "--connect", ep, "--bytes", str(sizes[0]),
-                                     "--duration", str(duration_s), "--out", str(out), *wait_args(wait, 1, threads)],
+                                     "--duration", str(duration_s), "--out", str(out), *child_args(wait, 1, threads)],
                  tmp / "ping.log")
     children = [pong, ping]
     try:
@@ -101,12 +101,12 @@ def _loop_case(tmp: Path, name: str, controller: str, duration_s: float, rig: st
     summary, samples, plant_summary = tmp / f"{name}.json", tmp / f"{name}_rtt.json", tmp / f"{name}_plant.json"
     plant = Child(f"{name}-plant", powerbeam_argv() + ["plant", "--rig", rig, "--listen", plant_ep, "--mode", mode,
                                                "--frame-rate", str(frame_rate), "--budget-us", str(budget_us),
-                                               "--summary", str(plant_summary), *wait_args(wait, 0, threads)],
+                                               "--summary", str(plant_summary), *child_args(wait, 0, threads)],
                   tmp / f"{name}_plant.log")
     ctrl = Child(f"{name}-controller", powerbeam_argv() + [
         "controller", "--rig", rig, "--listen", ctrl_ep, "--connect", plant_ep, "--controller", controller,
         "--exchanges", "0", "--duration", str(duration_s), "--warmup", "200", "--budget-us", str(budget_us),
-        "--summary", str(summary), "--samples", str(samples), "--quiet", *wait_args(wait, 1, threads)],
+        "--summary", str(summary), "--samples", str(samples), "--quiet", *child_args(wait, 1, threads)],
                  tmp / f"{name}_controller.log")
     children = [plant, ctrl]
     try:

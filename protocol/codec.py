@@ -52,12 +52,11 @@ _TIMING_FROM_WIRE = {v: k for k, v in _TIMING_TO_WIRE.items()}
 _KINDS = {pb.COMMAND_KIND_APPLY: CommandKind.APPLY, pb.COMMAND_KIND_MEASURE: CommandKind.MEASURE}
 
 
-def _parse(message: Message, data: bytes, name: str, size: int | None = None) -> Message:
-    """``message`` parsed from ``data`` with its version checked; ``size`` is the payload's length for the
-    errors when ``data`` is part of it."""
+def _parse(message: Message, data: bytes, name: str) -> Message:
+    """``message`` parsed from ``data`` with its version checked."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise MalformedMessage(name, f"payload must be bytes, got {type(data).__name__}")
-    size = len(data) if size is None else size
+    size = len(data)
     try:
         message.ParseFromString(bytes(data) if not isinstance(data, bytes) else data)
     except (DecodeError, ValueError, RuntimeError) as exc:
@@ -196,10 +195,7 @@ def decode_frame(
         buffer, offset = (b"" if img is None else img.data), 0
         nbytes = len(buffer)
     else:
-        if parts.message is not None:
-            msg = _versioned(parts.message, "Frame", len(data))
-        else:
-            msg = _parse(pb.Frame(), parts.head, "Frame", size=len(data))
+        msg = _versioned(parts.message, "Frame", len(data))
         img = msg.image
         buffer, offset, nbytes = data, parts.offset, parts.nbytes
     if msg.seq == 0:

@@ -3,7 +3,7 @@
 A frame is a 256 KiB protobuf message of which all but a few hundred bytes are one length-delimited field,
 ``Frame.image.data``. Parsing it with protobuf copies those pixels into a new ``bytes`` object; the
 receiver then views that copy. :func:`split_frame` instead walks the wire format (tags and lengths only,
-never the pixels) and returns the message without its pixels, for protobuf to parse, and where the
+never the pixels) and returns the message without its pixels, parsed by protobuf, and where the
 pixels are, for ``np.frombuffer`` to view in the payload itself. The wire format is unchanged: any
 protobuf encoder's frame is read the same way, and a generic decoder still reads every frame.
 
@@ -43,14 +43,13 @@ SPLIT_MIN_BYTES = 64 * 1024
 class FrameParts(NamedTuple):
     """A frame payload split around its pixels."""
 
-    head: bytes
-    """The Frame message with an ``image`` field that lacks its ``data`` field."""
+    message: Message
+    """The Frame message without its pixels, parsed by protobuf (a ``pb.Frame`` whose ``image`` lacks its
+    ``data`` field; version not checked)."""
     offset: int
     """Where the pixels start in the payload."""
     nbytes: int
     """How many bytes of pixels."""
-    message: Message | None = None
-    """``head`` already parsed (a ``pb.Frame``, version not checked), when the split had to parse it."""
 
 
 class Layout(NamedTuple):
@@ -126,8 +125,8 @@ def _only_field(data: bytes, start: int, end: int, number: int) -> tuple[int, in
 
 
 def split_frame(data: bytes) -> FrameParts | None:
-    """The parts of a frame payload in the plain layout, or None (let protobuf parse it whole): always None
-    for payloads under :data:`SPLIT_MIN_BYTES`."""
+    """The parts of a frame payload in the plain layout, or None (let protobuf parse it whole, and say what is
+    wrong): always None for payloads under :data:`SPLIT_MIN_BYTES`, and for a head protobuf cannot parse."""
     global _layout
     if len(data) < SPLIT_MIN_BYTES:
         return None
@@ -151,8 +150,18 @@ def split_frame(data: bytes) -> FrameParts | None:
     image_field = IMAGE_TAG + encode_varint(len(image_head)) + image_head
     if end == image_end == len(data):  # protobuf's own order: the image last, its pixels last in it
         _layout = Layout(data[image_tag:offset], end - offset, image_field)
-    head = b"".join((data[:image_tag], image_field, data[image_end:]))
-    return FrameParts(head=head, offset=offset, nbytes=end - offset)
+    message = _parsed(b"".join((data[:image_tag], image_field, data[image_end:])))
+    return None if message is None else FrameParts(message, offset, end - offset)
+
+
+def _parsed(head: bytes) -> Message | None:
+    """``head`` parsed as a Frame, or None where protobuf refuses it."""
+    message = pb.Frame()
+    try:
+        message.ParseFromString(head)
+    except (DecodeError, ValueError, RuntimeError):
+        return None
+    return message
 
 
 def _split_as(data: bytes, layout: Layout) -> FrameParts | None:
@@ -162,11 +171,8 @@ def _split_as(data: bytes, layout: Layout) -> FrameParts | None:
     start = offset - len(layout.between)
     if start < 0 or not data.startswith(layout.between, start):
         return None
-    prefix = data[:start]
-    message = pb.Frame()
-    try:
-        message.ParseFromString(prefix)
-    except (DecodeError, ValueError, RuntimeError):
+    message = _parsed(data[:start])
+    if message is None:
         return None
     message.MergeFromString(layout.image_field)
-    return FrameParts(head=prefix + layout.image_field, offset=offset, nbytes=layout.nbytes, message=message)
+    return FrameParts(message, offset, layout.nbytes)

@@ -121,8 +121,9 @@ def test_every_cut_of_a_large_frame_is_rejected_alike() -> None:
 def _learn(data: bytes) -> bytes:
     """Split ``data`` by walking, so that the split remembers its layout; returns ``data``."""
     wire._layout = None
-    parts = split_frame(data)
-    assert parts is not None and parts.message is None  # walked
+    with mock.patch.object(wire, "_only_field", wraps=wire._only_field) as walk:
+        parts = split_frame(data)
+    assert parts is not None and walk.called  # walked
     return data
 
 
@@ -133,7 +134,7 @@ def test_the_next_frame_of_a_layout_is_split_without_walking() -> None:
     data = encode_frame(Frame(**{**make_frame(seed=6).__dict__, "seq": 10_000_000, "metric": 0.25}))
     with mock.patch.object(wire, "_only_field", side_effect=AssertionError("walked")):
         parts = split_frame(data)
-        assert parts is not None and parts.message is not None
+        assert parts is not None and parts.message.seq == 10_000_000
         assert _same(data)[0] == 10_000_000
 
 
