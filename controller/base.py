@@ -30,6 +30,9 @@ class Controller(abc.ABC):
     name: str = "controller"
     learns: bool = False
     """True for controllers with trainable weights (they implement set_training, save, load)."""
+    uses_image: bool = True
+    """False for controllers whose steps read no pixels (SPGD, ``none``): the controller service then reads a
+    frame's head, not its payload (docs/protocol.md, section 3.1), and their frames' ``image`` is None."""
 
     def __init__(self) -> None:
         self.description: RigDescription | None = None
@@ -81,6 +84,7 @@ class NullController(Controller):
     """No compensation: a constant command (the rig's safe command unless given), always APPLY."""
 
     name = "none"
+    uses_image = False
 
     def __init__(self, control: np.ndarray | None = None) -> None:
         super().__init__()

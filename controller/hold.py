@@ -25,6 +25,7 @@ class HoldAfter(Controller):
             raise ValueError(f"hold_after must be >= 0, got {exchanges}")
         self.inner = inner
         self.name = inner.name
+        self.uses_image = inner.uses_image
         self.after = exchanges
         self.held: Action | None = None
         self.exchanges = 0

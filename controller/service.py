@@ -24,6 +24,7 @@ from protocol import keys
 from protocol.codec import (
     decode_control_request,
     decode_frame,
+    decode_frame_head,
     decode_rig_description,
     encode_command,
     encode_control_reply,
@@ -40,17 +41,25 @@ CONTROLLER_STAGES = ("copy", "parse", "step", "encode", "put")
 command encode, Zenoh put (the RTT span starts before the put)."""
 
 
-def newest_payload(payload: bytes, frames, wake_token: bytes) -> tuple[bytes, int]:
-    """The newest frame payload queued in ``frames`` after ``payload`` (itself if none), and how many
-    frames were passed over. In free run older frames are stale by definition, so only the newest is
-    copied out of its sample; wake-up tokens are not frames."""
-    newest, skipped = None, 0
+def newest_sample(frames, wake_token: bytes) -> tuple[Any, int]:
+    """The newest frame sample queued in ``frames`` (None if none) and how many frames were queued: in free
+    run older frames are stale by definition, so only the newest is read; wake-up tokens are not frames."""
+    newest, queued = None, 0
     while (sample := frames.try_recv()) is not None:
         data = sample.payload
-        if len(data) != len(wake_token) or data.to_bytes() != wake_token:
-            newest = data
-            skipped += 1
-    return (payload if newest is None else newest.to_bytes()), skipped
+        if sample.attachment is not None or len(data) != len(wake_token) or data.to_bytes() != wake_token:
+            newest = sample
+            queued += 1
+    return newest, queued
+
+
+def frame_bytes(sample, uses_image: bool) -> tuple[bytes | None, bytes]:
+    """(head, payload) to decode a frame sample from: its head (the attachment) when the controller reads no
+    pixels and the plant sent one, else its payload, copied out of Zenoh (docs/protocol.md, section 3.1)."""
+    head = None if uses_image else sample.attachment
+    if head is None:
+        return None, sample.payload.to_bytes()
+    return head.to_bytes(), b""
 
 
 class ControllerServiceConfig(BaseModel):
@@ -111,6 +120,8 @@ class ControllerService(Node):
         self.description: RigDescription | None = None
         self.protocol_errors = 0
         self.resends = 0
+        self.frames_from_head = 0
+        """Frames read from their head (the sample's attachment) instead of their payload."""
         self.frames = FrameAccounting()
         self.loop_breaks = 0
         self.loop_broken = False
@@ -135,6 +146,7 @@ class ControllerService(Node):
             "safe_frames": self.core.safe_frames,
             "protocol_errors": self.protocol_errors,
             "resends": self.resends,
+            "frames_from_head": self.frames_from_head,
             "updates": self.core.controller.updates,
             "frames_missed": self.frames.missed,
             "duplicate_frames": self.frames.duplicates,
@@ -310,6 +322,7 @@ class ControllerService(Node):
             safe_frames=core.safe_frames,
             protocol_errors=self.protocol_errors,
             resends=self.resends,
+            frames_from_head=self.frames_from_head,
             frames_missed=self.frames.missed,
             duplicate_frames=self.frames.duplicates,
             late_frames=self.frames.late,
@@ -345,10 +358,10 @@ class ControllerService(Node):
                 break
             sample = receive()
             t_recv = time.perf_counter_ns()
-            payload = sample.payload.to_bytes()
-            t_copy = time.perf_counter_ns()
             if not self._requests.empty():
-                self._serve_requests()
+                self._serve_requests()  # first: a controller loaded now may read the pixels of this frame
+            head, payload = frame_bytes(sample, core.controller.uses_image)
+            t_copy = time.perf_counter_ns()
             if payload == self.wake_token or not self._plant_present.is_set():
                 if self.stop_event.is_set():
                     break
@@ -368,11 +381,17 @@ class ControllerService(Node):
                     continue
             skipped = 0
             if freerun:
-                payload, skipped = newest_payload(payload, frames, self.wake_token)
-                core.stale_frames += skipped
-            t_copy = time.perf_counter_ns() if skipped else t_copy
+                newer, skipped = newest_sample(frames, self.wake_token)
+                if newer is not None:
+                    head, payload = frame_bytes(newer, core.controller.uses_image)
+                    core.stale_frames += skipped
+                    t_copy = time.perf_counter_ns()
             try:
-                frame = decode_frame(payload, channels=k, image_shape=shape)
+                if head is None:
+                    frame = decode_frame(payload, channels=k, image_shape=shape)
+                else:
+                    frame = decode_frame_head(head, channels=k)
+                    self.frames_from_head += 1
             except ProtocolError as exc:
                 self.protocol_errors += 1
                 self.errors.append(str(exc))

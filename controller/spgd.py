@@ -73,6 +73,7 @@ class SPGD(Controller):
     """
 
     name = "spgd"
+    uses_image = False  # J alone (section 2.1)
 
     def __init__(self, config: SPGDConfig | None = None) -> None:
         super().__init__()

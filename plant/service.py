@@ -1,8 +1,8 @@
 """The plant service: a thin Zenoh shell around a :class:`~plant.rig.Rig`.
 
 It answers the rig description on ``powerbeam/<rig>/info``, receives commands on
-``powerbeam/<rig>/command`` and publishes frames on ``powerbeam/<rig>/frame``
-(docs/protocol.md). It does not know whether the rig is emulated or hardware.
+``powerbeam/<rig>/command`` and publishes frames on ``powerbeam/<rig>/frame``, each
+with its head as the sample's attachment (docs/protocol.md). It does not know whether the rig is emulated or hardware.
 
 Lockstep: one frame per accepted command. Free-run: frames at a fixed rate with
 the latest accepted command (the rig's safe command until the first one).
@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from plant.core import CommandVerdict, PlantCore
 from plant.rig import Rig
 from protocol import keys
-from protocol.codec import decode_command, encode_frame, encode_rig_description
+from protocol.codec import decode_command, encode_frame_parts, encode_rig_description
 from protocol.errors import ProtocolError
 from protocol.files import write_json
 from protocol.latency import LatencyHistogram, StageClock
@@ -202,10 +202,12 @@ class PlantService(Node):
             return None
 
     def _publish(self, frame) -> None:
-        self._put(frame, encode_frame(frame))
+        self._put(frame, *encode_frame_parts(frame))
 
-    def _put(self, frame, payload: bytes) -> None:
-        self._frames.put(payload)
+    def _put(self, frame, payload: bytes, head: bytes) -> None:
+        # The head rides along as the attachment: a controller that reads no pixels (SPGD) takes it instead
+        # of copying the payload out of Zenoh (docs/protocol.md, section 3.1).
+        self._frames.put(payload, attachment=head)
         self.frames_published += 1
         if self.config.mode is TimingMode.FREERUN:
             self._publish_times[frame.seq] = frame.publish_time_ns
@@ -231,10 +233,10 @@ class PlantService(Node):
             frame = core.handle(command)
             if frame is not None:
                 t_compute = clock()
-                payload = encode_frame(frame)
+                payload, head = encode_frame_parts(frame)
                 t_encode = clock()
                 self.compute.add(t_encode - t_recv)
-                self._put(frame, payload)
+                self._put(frame, payload, head)
                 self.stages.add((t_recv, t_copy, t_decode, t_compute, t_encode, clock()))
 
     def _account_age(self, command) -> None:

@@ -18,6 +18,7 @@ wire (a fresh frame-sized buffer each exchange).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import tempfile
 import time
@@ -27,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from powerbeam.launcher import Child, free_port, free_ports, powerbeam_argv
-from protocol.codec import encode_command, encode_frame
+from protocol.codec import encode_command, encode_frame_parts
 from protocol.latency import latency_summary
 from protocol.messages import Command, Frame
 from protocol.session import WaitConfig, ZenohThreads
@@ -36,8 +37,9 @@ CASE_KEYS = ("rtt_p50_us", "rtt_p90_us", "rtt_p99_us", "rtt_p999_us", "rtt_max_u
              "exchanges_per_s", "overruns", "exchanges")
 
 
-def payload_sizes(scenario: str = "tracking", preset: str | None = None) -> tuple[int, int]:
-    """(command bytes, frame bytes) of the scenario's rig, as encoded on the wire."""
+def payload_sizes(scenario: str = "tracking", preset: str | None = None) -> tuple[int, int, int]:
+    """(command bytes, frame bytes, frame head bytes) of the scenario's rig, as encoded on the wire (the head:
+    the frame sample's attachment, docs/protocol.md)."""
     from plant.scenarios import make_rig
 
     desc = make_rig(scenario, preset=preset).describe()
@@ -46,7 +48,10 @@ def payload_sizes(scenario: str = "tracking", preset: str | None = None) -> tupl
                   image=np.zeros((desc.image.height, desc.image.width), np.float32), control=np.zeros(k),
                   pixel_pitch_m=desc.image.pixel_pitch_m, publish_time_ns=time.time_ns())
     command = Command(seq=1, frame_seq=1, control=np.zeros(k), publish_time_ns=time.time_ns())
-    return len(encode_command(command)), len(encode_frame(frame))
+    # a head of a running loop's size: every field set, numbers a few thousand exchanges in
+    head = encode_frame_parts(dataclasses.replace(frame, seq=5000, command_seq=5000, sim_time_s=250.0, flags=4,
+                                                  control=np.full(k, 0.5)))[1]
+    return len(encode_command(command)), len(encode_frame_parts(frame)[0]), len(head)
 
 
 def _wait(children: list[Child], main: Child, timeout_s: float) -> None:
@@ -71,12 +76,12 @@ def child_args(wait: WaitConfig, side: int, threads: ZenohThreads = ZenohThreads
     return args
 
 
-def _raw_case(tmp: Path, duration_s: float, sizes: tuple[int, int], rig: str,
+def _raw_case(tmp: Path, duration_s: float, sizes: tuple[int, int, int], rig: str,
               wait: WaitConfig, threads: ZenohThreads) -> tuple[dict, list[float]]:
     ep = f"tcp/127.0.0.1:{free_port()}"
     out = tmp / "raw.json"
     pong = Child("pong", powerbeam_argv() + ["bench", "pong", "--rig", rig, "--listen", ep, "--bytes", str(sizes[1]),
-                                     *child_args(wait, 0, threads)], tmp / "pong.log")
+                                     "--head-bytes", str(sizes[2]), *child_args(wait, 0, threads)], tmp / "pong.log")
     ping = Child("ping", powerbeam_argv() + ["bench", "ping", "--rig", rig, "--connect", ep, "--bytes", str(sizes[0]),
                                      "--duration", str(duration_s), "--out", str(out), *child_args(wait, 1, threads)],
                  tmp / "ping.log")
@@ -127,7 +132,8 @@ def _pooled(parts: list[tuple[dict, list[float]]]) -> dict:
     exchanges = sum(int(p["exchanges"]) for p, _ in parts)
     wall = sum(p["exchanges"] / p["exchanges_per_s"] for p, _ in parts if p["exchanges_per_s"])
     out.update(exchanges=exchanges, exchanges_per_s=exchanges / wall if wall else 0.0,
-               overruns=None if parts[0][0]["overruns"] is None else sum(int(p["overruns"]) for p, _ in parts))
+               overruns=None if parts[0][0]["overruns"] is None else sum(int(p["overruns"]) for p, _ in parts),
+               frames_from_head=sum(int(p.get("frames_from_head", 0)) for p, _ in parts))
     return out
 
 
@@ -163,7 +169,7 @@ def hot_exchange(controller: str = "spgd", exchanges: int = 3000, warmup: int = 
     from controller.registry import build_controller
     from plant.core import PlantCore
     from plant.scenarios import make_rig
-    from protocol.codec import decode_command, decode_frame
+    from protocol.codec import decode_command, decode_frame, decode_frame_head
 
     clock = time.perf_counter_ns
     with make_rig("tracking") as rig:
@@ -171,6 +177,7 @@ def hot_exchange(controller: str = "spgd", exchanges: int = 3000, warmup: int = 
         desc = plant.description
         k, shape = desc.num_channels, desc.image_shape
         core = ControllerCore(build_controller(controller, desc), desc)
+        pixels = core.controller.uses_image  # as the service: a frame's head, or its payload
         accounting = FrameAccounting()
         sums = np.zeros(6)
         payload = encode_command(core.start())
@@ -180,9 +187,9 @@ def hot_exchange(controller: str = "spgd", exchanges: int = 3000, warmup: int = 
             t1 = clock()
             frame = plant.handle(command)
             t2 = clock()
-            data = encode_frame(frame)
+            data, head = encode_frame_parts(frame)
             t3 = clock()
-            frame = decode_frame(data, channels=k, image_shape=shape)
+            frame = decode_frame(data, channels=k, image_shape=shape) if pixels else decode_frame_head(head, channels=k)
             accounting.observe(frame.seq, frame.publish_time_ns, time.time_ns(), 1 << 62)
             t4 = clock()
             command = core.on_frame(frame)
@@ -270,7 +277,7 @@ def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_ra
         "wait": {"spin_us": wait.spin_us, "cpus": list(wait.cpus), "strategy": wait.describe()},
         "zenoh_threads": ", ".join(sorted(t for t in reported if t)),
         "budget_us": budget_us,
-        "payload_bytes": {"command": sizes[0], "frame": sizes[1]},
+        "payload_bytes": {"command": sizes[0], "frame": sizes[1], "frame_head": sizes[2]},
         "cases": cases,
         "ratios": ratios(cases["loop_spgd"]),
         "ratios_null": ratios(cases["loop_null"]),
@@ -309,9 +316,10 @@ def plot_latency(result: dict, path: str) -> None:
 
 
 def bench_spgd(k: int = 57, image: tuple[int, int] = (256, 256), seconds: float = 1.0) -> dict:
-    """Cost of one SPGD exchange (``step`` on a frame) for K channels, and of the same with frame decoding."""
+    """Cost of one SPGD exchange (``step`` on a frame) for K channels, and of the same with the frame decoded
+    from its payload, and from its head (what the controller service decodes for SPGD, docs/protocol.md)."""
     from controller.spgd import SPGD
-    from protocol.codec import decode_frame
+    from protocol.codec import decode_frame, decode_frame_head
     from protocol.messages import ChannelSpec, ImageSpec, RigDescription, TimingMode
 
     desc = RigDescription(rig="bench", scenario="beam",
@@ -324,7 +332,7 @@ def bench_spgd(k: int = 57, image: tuple[int, int] = (256, 256), seconds: float 
     rng = np.random.default_rng(0)
     frame = Frame(seq=1, command_seq=1, sim_time_s=0.0, metric=0.5, image=rng.random(image, dtype=np.float32),
                   control=np.zeros(k), pixel_pitch_m=1e-3)
-    payload = encode_frame(frame)
+    payload, head = encode_frame_parts(frame)
 
     def rate(fn) -> float:
         n = 0
@@ -337,7 +345,9 @@ def bench_spgd(k: int = 57, image: tuple[int, int] = (256, 256), seconds: float 
 
     step_us = rate(lambda: spgd.step(frame))
     with_decode_us = rate(lambda: spgd.step(decode_frame(payload, channels=k, image_shape=image)))
+    with_head_us = rate(lambda: spgd.step(decode_frame_head(head, channels=k)))
     command = Command(seq=1, frame_seq=1, control=np.zeros(k))
     encode_us = rate(lambda: encode_command(command))
-    return {"k": k, "step_us": step_us, "step_with_frame_decode_us": with_decode_us, "command_encode_us": encode_us,
-            "exchanges_per_s_compute_bound": 1e6 / (with_decode_us + encode_us)}
+    return {"k": k, "step_us": step_us, "step_with_frame_decode_us": with_decode_us,
+            "step_with_head_decode_us": with_head_us, "command_encode_us": encode_us,
+            "exchanges_per_s_compute_bound": 1e6 / (with_head_us + encode_us)}

@@ -179,8 +179,9 @@ def controller_bench_command(duration, device, repeats, as_json):
         click.echo(json.dumps(r, indent=2))
         return
     s = r["spgd"]
-    click.echo(f"SPGD K={s['k']}: step {s['step_us']:.1f} us, with frame decode "
-               f"{s['step_with_frame_decode_us']:.1f} us, command encode {s['command_encode_us']:.1f} us")
+    click.echo(f"SPGD K={s['k']}: step {s['step_us']:.1f} us, with the frame decoded from its payload "
+               f"{s['step_with_frame_decode_us']:.1f} us, from its head {s['step_with_head_decode_us']:.1f} us, "
+               f"command encode {s['command_encode_us']:.1f} us")
     if "ai" in r:
         click.echo(json.dumps(r["ai"], indent=2))
 
@@ -205,12 +206,14 @@ def watchdog_bench_command(frame_rate, watchdog_ms, trials, as_json, quiet):
 @transport_options()
 @wait_options
 @click.option("--bytes", "reply_bytes", type=int, required=True)
-def pong_command(rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads, parent_pid, spin_us, cpus, reply_bytes):
+@click.option("--head-bytes", type=int, default=0, help="attach this many bytes to each reply, as a frame's head")
+def pong_command(rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads, parent_pid, spin_us, cpus, reply_bytes,
+                 head_bytes):
     """Raw ping-pong responder (used by bench latency)."""
     from protocol.pingpong import run_pong
 
     transport = make_transport(listen, connect, zenoh_config, zenoh_mode, zenoh_threads)
-    run_pong(rig, transport, reply_bytes, make_wait(spin_us, cpus))
+    run_pong(rig, transport, reply_bytes, make_wait(spin_us, cpus), head_bytes=head_bytes)
 
 
 @bench_group.command("ping", hidden=True)

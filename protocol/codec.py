@@ -140,6 +140,14 @@ def encode_frame(frame: Frame) -> bytes:
     serializes the small fields, and the length-delimited image field (number 15,
     emitted last as protobuf itself does) is framed around the raw pixel buffer.
     """
+    return encode_frame_parts(frame)[0]
+
+
+def encode_frame_parts(frame: Frame) -> tuple[bytes, bytes]:
+    """A frame's payload (:func:`encode_frame`'s bytes) and its head: the payload's bytes before the image
+    field, itself a ``Frame`` message with every field but ``image`` (docs/protocol.md, section 3.1). The
+    plant service sends the head as the frame sample's attachment, so a receiver that needs no pixels reads
+    it (:func:`decode_frame_head`) instead of copying the payload out of Zenoh."""
     image = np.ascontiguousarray(frame.image, dtype=_PIXEL)
     if image.ndim != 2:
         raise ValueError(f"frame image must be 2-D, got shape {image.shape}")
@@ -153,7 +161,8 @@ def encode_frame(frame: Frame) -> bytes:
         flags=frame.flags,
         control=np.asarray(frame.control, dtype=np.float64).tolist(),
     ).SerializeToString()
-    return b"".join((head, _image_prefix(image.shape, frame.pixel_pitch_m), memoryview(image).cast("B")))
+    payload = b"".join((head, _image_prefix(image.shape, frame.pixel_pitch_m), memoryview(image).cast("B")))
+    return payload, head
 
 
 _IMAGE_PREFIXES: dict[tuple[int, int, float], bytes] = {}
@@ -212,11 +221,7 @@ def decode_frame(
         raise ImageShapeMismatch(
             "Frame", f"image {img.height}x{img.width} needs {img.width * img.height * 4} bytes, got {nbytes}"
         )
-    if not math.isfinite(msg.metric):
-        raise NonFiniteValue("Frame", f"metric {msg.metric!r} is not finite")
-    if msg.flags & ~KNOWN_FRAME_FLAGS:
-        raise InvalidField("Frame", f"unknown flag bits set: {msg.flags:#x}")
-    control = _control_vector(msg.control, "Frame", channels)
+    control = _frame_control(msg, "Frame", channels)
     image = np.frombuffer(buffer, dtype=_PIXEL, count=nbytes // _PIXEL.itemsize, offset=offset)
     return Frame(
         seq=msg.seq,
@@ -226,6 +231,44 @@ def decode_frame(
         image=image.reshape(img.height, img.width),
         control=control,
         pixel_pitch_m=img.pixel_pitch_m,
+        publish_time_ns=msg.publish_time_ns,
+        flags=msg.flags,
+        version=msg.version,
+    )
+
+
+def _frame_control(msg: Message, name: str, channels: int | None) -> np.ndarray:
+    """The checks a frame and a frame's head share after their sequence number: a finite metric, known
+    flags, K finite control values; the control vector."""
+    if not math.isfinite(msg.metric):
+        raise NonFiniteValue(name, f"metric {msg.metric!r} is not finite")
+    if msg.flags & ~KNOWN_FRAME_FLAGS:
+        raise InvalidField(name, f"unknown flag bits set: {msg.flags:#x}")
+    return _control_vector(msg.control, name, channels)
+
+
+def decode_frame_head(data: bytes, *, channels: int | None = None) -> Frame:
+    """Parse and validate a frame's head (:func:`encode_frame_parts`; a frame sample's attachment): the
+    frame without its pixels, for receivers that need none (``image`` None, ``pixel_pitch_m`` 0.0).
+
+    The same checks as :func:`decode_frame` but the image's; a head that carries an image field is
+    refused (:class:`InvalidField`): it is not a head.
+    """
+    msg = _parse(pb.Frame(), data, "Frame head")
+    if msg.HasField("image"):
+        raise InvalidField("Frame head",
+                           f"the head of a frame has no image field (15); this one ({len(data)} bytes) has one")
+    if msg.seq == 0:
+        raise InvalidField("Frame head", "seq must be >= 1")
+    control = _frame_control(msg, "Frame head", channels)
+    return Frame(
+        seq=msg.seq,
+        command_seq=msg.command_seq,
+        sim_time_s=msg.sim_time_s,
+        metric=msg.metric,
+        image=None,
+        control=control,
+        pixel_pitch_m=0.0,
         publish_time_ns=msg.publish_time_ns,
         flags=msg.flags,
         version=msg.version,

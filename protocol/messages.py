@@ -75,13 +75,14 @@ class Command:
 
 @dataclass(frozen=True)
 class Frame:
-    """One sensor frame, plant -> controller."""
+    """One sensor frame, plant -> controller. ``image`` is None (and ``pixel_pitch_m`` 0.0) for a frame read
+    from its head, without its pixels (``protocol.codec.decode_frame_head``)."""
 
     seq: int
     command_seq: int
     sim_time_s: float
     metric: float
-    image: np.ndarray
+    image: np.ndarray | None
     control: np.ndarray
     pixel_pitch_m: float
     publish_time_ns: int = 0

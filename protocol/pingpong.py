@@ -27,8 +27,10 @@ def _keys(rig: str) -> tuple[str, str]:
     return f"{keys.prefix(rig)}/bench/ping", f"{keys.prefix(rig)}/bench/pong"
 
 
-def run_pong(rig: str, transport: TransportConfig, reply_bytes: int, wait: WaitConfig | None = None) -> int:
-    """Answer every ping with ``reply_bytes`` bytes until stopped; returns the number answered."""
+def run_pong(rig: str, transport: TransportConfig, reply_bytes: int, wait: WaitConfig | None = None,
+             head_bytes: int = 0) -> int:
+    """Answer every ping with ``reply_bytes`` bytes (and ``head_bytes`` attached, when > 0) until stopped;
+    returns the number answered."""
     wait = wait or WaitConfig()
     wait.apply_affinity()
     node = Node(rig, "pong", "bench", transport)
@@ -41,6 +43,7 @@ def run_pong(rig: str, transport: TransportConfig, reply_bytes: int, wait: WaitC
         node.wake_on_stop(ping_key)
         node.announce()
         template = np.arange(reply_bytes, dtype=np.uint8)
+        head = bytes(head_bytes) if head_bytes > 0 else None
         receive = wait.receiver(sub)
 
         def loop() -> None:
@@ -49,7 +52,7 @@ def run_pong(rig: str, transport: TransportConfig, reply_bytes: int, wait: WaitC
                 data = receive().payload.to_bytes()
                 if data == node.wake_token:
                     continue
-                pub.put(template.tobytes())  # a fresh buffer each time, like an encoded frame
+                pub.put(template.tobytes(), attachment=head)  # a fresh buffer each time, like an encoded frame
                 answered += 1
 
         node.install_signal_handlers()
@@ -76,6 +79,7 @@ def run_ping(rig: str, transport: TransportConfig, ping_bytes: int, duration_s: 
         payload = bytes(ping_bytes)
         receive = wait.receiver(sub)
         rtts = []
+        heads = 0
         end = None
         i = 0
         t_start = time.perf_counter()
@@ -84,7 +88,9 @@ def run_ping(rig: str, transport: TransportConfig, ping_bytes: int, duration_s: 
             pub.put(payload)
             sample = receive()
             t1 = time.perf_counter_ns()
-            sample.payload.to_bytes()
+            head = sample.attachment
+            (sample.payload if head is None else head).to_bytes()
+            heads += head is not None
             i += 1
             if i == warmup:
                 end = time.perf_counter() + duration_s
@@ -97,7 +103,7 @@ def run_ping(rig: str, transport: TransportConfig, ping_bytes: int, duration_s: 
     samples = np.asarray(rtts, dtype=np.float64)
     summary = latency_summary(samples)
     summary.update(exchanges=int(samples.size), exchanges_per_s=samples.size / wall if wall > 0 else 0.0,
-                   overruns=None, ping_bytes=ping_bytes, zenoh_threads=zenoh_threads())
+                   overruns=None, ping_bytes=ping_bytes, zenoh_threads=zenoh_threads(), frames_from_head=heads)
     if out:
         write_json(out, {"summary": summary, "rtt_us": (samples / 1e3).tolist()}, indent=None)
     return summary

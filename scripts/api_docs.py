@@ -45,7 +45,8 @@ SURFACE: dict[str, list[str]] = {
     # protocol
     "protocol.messages": ["Frame", "Command", "CommandKind", "FrameFlag", "TimingMode", "RigDescription",
                           "ChannelSpec", "ImageSpec", "Geometry", "Status", "ControlRequest", "ControlReply"],
-    "protocol.codec": ["encode_frame", "decode_frame", "encode_command", "decode_command",
+    "protocol.codec": ["encode_frame", "decode_frame", "encode_frame_parts", "decode_frame_head",
+                       "encode_command", "decode_command",
                        "encode_rig_description", "decode_rig_description", "encode_status", "decode_status"],
     "protocol.errors": ["UserError", "ProtocolError", "MalformedMessage", "VersionMismatch", "ChannelCountMismatch",
                         "ImageShapeMismatch", "NonFiniteValue", "InvalidField"],

@@ -38,6 +38,7 @@ def test_ai_train_save_then_load_and_infer_over_zenoh(tmp_path) -> None:
     s = json.loads(out.stdout)
     phases = {p["name"]: p for p in s["phases"]}
     assert phases["train"]["exchanges"] == 200 and phases["inference"]["exchanges"] == 100
+    assert s["frames_from_head"] == 0  # the network reads pixels: every frame from its payload
     assert s["updates"] > 0 and net.stat().st_size > 1000
     again = launch(parse_run_config({"seed": 1, "recorder": {"enabled": False}, "controller": {
         "name": "ai", "exchanges": 300, "train_exchanges": 0, "load": str(net)}}), workdir=str(tmp_path / "again"))
@@ -102,6 +103,47 @@ def test_runtime_control_of_a_running_controller(tmp_path, free_ports) -> None:
     finally:
         ctrl.stop()
         plant.stop()
+    assert not descendants()
+
+
+def test_a_network_loaded_into_a_running_spgd_controller_reads_pixels(tmp_path, free_ports) -> None:
+    """SPGD reads frames from their heads (no pixels); a network loaded in its place at runtime gets every frame
+    with its image from then on, the one in flight when the request is served included."""
+    desc = make_rig("tracking").describe()
+    net = build_controller("ai", desc, {"threads": 1})
+    net.reset(desc)
+    net.save(tmp_path / "net.pt")
+    plant_port, ctrl_port = free_ports(2)
+    plant = service("plant", tmp_path, "plant", "--listen", f"tcp/127.0.0.1:{plant_port}")
+    ctrl = service("controller", tmp_path, "controller", "--listen", f"tcp/127.0.0.1:{ctrl_port}", "--connect",
+                   f"tcp/127.0.0.1:{plant_port}", "--controller", "spgd", "--exchanges", "0",
+                   "--summary", str(tmp_path / "summary.json"), "--quiet")
+    transport = TransportConfig(connect=(loopback(ctrl_port),))
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                status = ask("sim", "controller", transport, "status", timeout_s=1.0)
+                if status.ok and status.values.get("updates", 0) > 50:
+                    break
+            except Exception:
+                pass
+            assert time.monotonic() < deadline, (tmp_path / "controller.log").read_text()
+            time.sleep(0.3)
+        # the controller process imports torch for the load: seconds on a busy machine
+        loaded = ask("sim", "controller", transport, "load", path=str(tmp_path / "net.pt"), timeout_s=60.0)
+        assert loaded.ok and loaded.controller == "ai", loaded.message
+        before = ask("sim", "controller", transport, "status", timeout_s=30.0).values["updates"]
+        deadline = time.monotonic() + 60
+        while ask("sim", "controller", transport, "status", timeout_s=30.0).values["updates"] < before + 20:
+            assert ctrl.poll() is None and time.monotonic() < deadline, (tmp_path / "controller.log").read_text()
+            time.sleep(0.3)
+    finally:
+        ctrl.stop()
+        plant.stop()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert ctrl.poll() == 0 and summary["protocol_errors"] == 0, (tmp_path / "controller.log").read_text()
+    assert 50 < summary["frames_from_head"] < summary["exchanges"]
     assert not descendants()
 
 

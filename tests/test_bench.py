@@ -37,6 +37,10 @@ def test_bench_latency_reports_every_figure(tmp_path) -> None:
         for key in FIGURES:
             assert isinstance(case[key], (int, float)), (name, key)
         assert case["exchanges"] > 50 and case["rtt_p50_us"] > 0
+    # The same work on both sides: the raw ping reads each reply's head-sized attachment, as SPGD's and the
+    # null controller read each frame's head, and no payload.
+    assert r["payload_bytes"]["frame_head"] > 0
+    assert all(case["frames_from_head"] >= case["exchanges"] for case in r["cases"].values())
     # The raw ping-pong has no compute budget: its overruns are not a number (n/a), the loops' are counted.
     assert r["cases"]["raw"]["overruns"] is None
     assert all(isinstance(r["cases"][c]["overruns"], int) for c in ("loop_null", "loop_spgd"))
@@ -142,7 +146,7 @@ def test_hot_cache_ratio_adds_every_pass_at_its_alone_time() -> None:
 
 def test_bench_controller() -> None:
     r = bench("controller", "--duration", "0.1", "--repeats", "20")
-    assert r["spgd"]["k"] == 57 and r["spgd"]["step_us"] > 0
+    assert r["spgd"]["k"] == 57 and r["spgd"]["step_us"] > 0 and r["spgd"]["step_with_head_decode_us"] > 0
     for preset in ("paper", "compact"):
         ai = r["ai"][preset]
         assert ai["parameters"] > 0 and 0 < ai["inference_ms"] <= ai["inference_p90_ms"], (preset, ai)

@@ -24,10 +24,12 @@ from protocol import (
     VersionMismatch,
     decode_command,
     decode_frame,
+    decode_frame_head,
     decode_rig_description,
     decode_status,
     encode_command,
     encode_frame,
+    encode_frame_parts,
     encode_rig_description,
     encode_status,
 )
@@ -73,6 +75,57 @@ def test_frame_encoding_is_canonical_protobuf() -> None:
                                    data=f.image.tobytes()),
                 ).SerializeToString()
                 assert encode_frame(f) == ref, (shape, pitch)
+
+
+def test_frame_head_is_the_payload_without_its_image() -> None:
+    """The head is the payload's bytes before the image field and, read by protobuf, the payload's message
+    with the image cleared; decoded, it gives every field of the frame but the pixels."""
+    for shape in [(16, 12), (256, 256), (1, 1)]:
+        f = make_frame(*shape, k=5)
+        payload, head = encode_frame_parts(f)
+        assert payload == encode_frame(f) and payload.startswith(head)
+        whole, alone = pb.Frame(), pb.Frame()
+        whole.ParseFromString(payload)
+        alone.ParseFromString(head)
+        whole.ClearField("image")
+        assert alone == whole and not alone.HasField("image")
+        g = decode_frame_head(head, channels=5)
+        for name in ("seq", "command_seq", "sim_time_s", "metric", "publish_time_ns", "flags", "version"):
+            assert getattr(g, name) == getattr(f, name), name
+        assert np.array_equal(g.control, f.control) and g.image is None and g.pixel_pitch_m == 0.0
+
+
+@pytest.mark.parametrize(
+    "mutate, error, text",
+    [
+        (lambda m: setattr(m, "version", 3), VersionMismatch, "version 3"),
+        (lambda m: setattr(m, "version", 0), VersionMismatch, "no protocol version"),
+        (lambda m: setattr(m, "seq", 0), InvalidField, "seq"),
+        (lambda m: setattr(m, "metric", float("inf")), NonFiniteValue, "metric"),
+        (lambda m: m.control.pop(), ChannelCountMismatch, "4 values"),
+        (lambda m: m.control.__setitem__(2, float("nan")), NonFiniteValue, "control"),
+        (lambda m: setattr(m, "flags", 1 << 20), InvalidField, "flag"),
+        (lambda m: m.image.CopyFrom(pb.Image(width=1, height=1, data=bytes(4))), InvalidField, "image field"),
+    ],
+)
+def test_bad_frame_head_rejected(mutate, error, text) -> None:
+    msg = pb.Frame()
+    msg.ParseFromString(encode_frame_parts(make_frame(k=5))[1])
+    mutate(msg)
+    with pytest.raises(error, match=text):
+        decode_frame_head(msg.SerializeToString(), channels=5)
+
+
+def test_frame_head_garbage_is_malformed() -> None:
+    with pytest.raises(MalformedMessage, match="Frame head"):
+        decode_frame_head(b"\xff" * 10)
+    head = encode_frame_parts(make_frame(k=5))[1]
+    for n in range(1, len(head)):  # every truncation fails or loses fields the checks then refuse
+        try:
+            g = decode_frame_head(head[:n], channels=5)
+        except ProtocolError:
+            continue
+        raise AssertionError(f"a {n}-byte prefix of a {len(head)}-byte head decoded: {g}")
 
 
 def test_command_round_trip() -> None:

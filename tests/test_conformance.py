@@ -153,6 +153,11 @@ def _echo_next(self, flags, clock=time.time_ns):
     return dataclasses.replace(frame, command_seq=frame.command_seq + 1)
 
 
+def _head_with_another_metric(frame):
+    payload, _ = _encode_frame_parts(frame)
+    return payload, _encode_frame_parts(dataclasses.replace(frame, metric=frame.metric + 0.25))[1]
+
+
 def _unclamped(self, control):
     self._last = np.array(control)
     return np.array(control), 0
@@ -165,10 +170,13 @@ DEFECTS = {
     "NaN accepted": ("protocol.codec._control_vector", _accept_non_finite, "reject non_finite"),
     "duplicates re-applied": ("plant.core.PlantCore.classify", lambda self, command: "fresh", "duplicate command"),
     "wrong sequence echo": ("plant.core.PlantCore.measure", _echo_next, "frame fields"),
+    "head disagrees with its payload": ("plant.service.encode_frame_parts", _head_with_another_metric,
+                                        "frame fields"),
     "no watchdog": (None, None, "watchdog"),
 }
 _control_vector = codec._control_vector
 _measure = PlantCore.measure
+_encode_frame_parts = codec.encode_frame_parts
 
 
 @pytest.mark.parametrize(("defect", "mode"), [(d, TimingMode.LOCKSTEP) for d in DEFECTS]

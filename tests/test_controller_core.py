@@ -10,7 +10,7 @@ import numpy as np
 
 from controller.core import ControllerCore, FrameAccounting
 from controller.registry import build_controller
-from controller.service import newest_payload
+from controller.service import frame_bytes, newest_sample
 from plant.scenarios import make_rig
 from protocol.messages import Frame, FrameFlag
 
@@ -112,18 +112,34 @@ class _Payload:
 
 
 class _Queue:
-    def __init__(self, *payloads: bytes) -> None:
-        self.samples = [SimpleNamespace(payload=_Payload(p)) for p in payloads]
+    def __init__(self, *payloads: bytes, heads: bool = False) -> None:
+        self.samples = [SimpleNamespace(payload=_Payload(p), attachment=_Payload(b"head:" + p) if heads else None)
+                        for p in payloads]
 
     def try_recv(self):
         return self.samples.pop(0) if self.samples else None
 
 
+def _newest(queue: _Queue, wake: bytes, uses_image: bool = True):
+    sample, queued = newest_sample(queue, wake)
+    return (None if sample is None else frame_bytes(sample, uses_image)), queued
+
+
 def test_free_run_acts_on_the_newest_queued_frame_and_copies_only_it() -> None:
     wake = b"wake"
     _Payload.copies = 0
-    assert newest_payload(b"frame1", _Queue(b"frame2", wake, b"frame3"), wake) == (b"frame3", 2)
+    assert _newest(_Queue(b"frame2", wake, b"frame3"), wake) == ((None, b"frame3"), 2)
     assert _Payload.copies == 2  # the token's check and the newest frame: frame2 is never copied
-    assert newest_payload(b"frame1", _Queue(b"frame2", b"wak!"), wake) == (b"wak!", 2)  # as long as the token
-    assert newest_payload(b"frame1", _Queue(wake), wake) == (b"frame1", 0)
-    assert newest_payload(b"frame1", _Queue(), wake) == (b"frame1", 0)
+    assert _newest(_Queue(b"frame2", b"wak!"), wake) == ((None, b"wak!"), 2)  # as long as the token
+    assert _newest(_Queue(wake), wake) == (None, 0)
+    assert _newest(_Queue(), wake) == (None, 0)
+
+
+def test_a_controller_that_reads_no_pixels_reads_the_head_and_copies_no_payload() -> None:
+    wake = b"wake"
+    _Payload.copies = 0
+    # a frame with a head is never taken for the token, even at the token's length, nor its payload read
+    assert _newest(_Queue(b"frame2", b"wake", heads=True), wake, uses_image=False) == ((b"head:wake", b""), 2)
+    assert _Payload.copies == 1  # the newest head only
+    assert _newest(_Queue(b"frame2", heads=True), wake, uses_image=True) == ((None, b"frame2"), 1)
+    assert _newest(_Queue(b"frame2"), wake, uses_image=False) == ((None, b"frame2"), 1)  # no head sent

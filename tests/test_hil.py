@@ -55,6 +55,9 @@ def test_two_process_lockstep_equals_in_process(tmp_path, free_ports) -> None:
                for a, b in zip(commands, ref.commands, strict=True))
     assert summary["exchanges"] == iterations
     assert summary["mean_metric"] == pytest.approx(ref.summary["mean_metric"], abs=0)
+    # SPGD reads no pixels: every frame came from its head (the sample's attachment), and the loop is still
+    # the in-process one bit for bit
+    assert summary["frames_from_head"] == iterations
     assert not descendants()
 
 
@@ -71,6 +74,7 @@ def test_freerun_loop_closes(tmp_path, free_ports) -> None:
                                          "--frame-rate", "500")
     assert summary["mode"] == "freerun"
     assert summary["exchanges"] == 400
+    assert summary["frames_from_head"] >= 400  # the newest frame's head each time, stale ones included
     # In free run the plant keeps publishing: frames held without a fresh command are flagged HELD.
     assert len(frames) >= 400
     # No control keeps J = exp(-1/1.16) = 0.422 on the unit circle: the loop must have closed by the second half.

@@ -17,9 +17,9 @@ import numpy as np
 import zenoh
 
 from protocol import keys
-from protocol.codec import decode_frame, decode_status
+from protocol.codec import decode_frame, decode_frame_head, decode_status
 from protocol.errors import ProtocolError
-from protocol.messages import RigDescription, Status, TimingMode
+from protocol.messages import Frame, RigDescription, Status, TimingMode
 from protocol.session import COMMAND_QOS, TransportConfig
 
 PLANT_STATES = ("running", "waiting", "safe", "fault")
@@ -30,6 +30,24 @@ CLOCK_TOLERANCE_S = 300.0
 """A frame's publish time must be within this of our clock (hosts are assumed roughly synchronized)."""
 CONTROL_TOLERANCE = 1e-3
 """Applied control may differ from the command by this fraction of the channel range (DAC quantization)."""
+
+
+HEAD_FIELDS = ("version", "seq", "command_seq", "sim_time_s", "publish_time_ns", "metric", "flags", "control")
+"""The fields a frame's head repeats (docs/protocol.md, section 3.1)."""
+
+
+def head_problem(head: bytes, frame: Frame, channels: int | None) -> str | None:
+    """What is wrong with a frame sample's head (its attachment) against the frame in its payload, or None:
+    a receiver that reads no pixels acts on the head alone, so it must say what the payload says."""
+    try:
+        h = decode_frame_head(head, channels=channels)
+    except ProtocolError as exc:
+        return f"the head of frame {frame.seq} (the sample's attachment) is refused: {exc}"
+    differ = [n for n in HEAD_FIELDS
+              if not np.array_equal(getattr(h, n), getattr(frame, n), equal_nan=n in ("sim_time_s", "control"))]
+    if differ:
+        return f"the head of frame {frame.seq} (the sample's attachment) differs from its payload: {', '.join(differ)}"
+    return None
 
 
 @dataclass(frozen=True)
@@ -146,6 +164,10 @@ class _Probe:
         d = self._desc
         try:
             f = decode_frame(payload, channels=d.num_channels, image_shape=d.image_shape)
+            head = sample.attachment
+            problem = None if head is None else head_problem(head.to_bytes(), f, d.num_channels)
+            if problem is not None:
+                raise ProtocolError("Frame", problem)
             digest = b""
             if self._digests:
                 h = hashlib.blake2b(digest_size=16)
