@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -68,6 +69,20 @@ def test_ai_on_the_beam_plant(tmp_path) -> None:
     assert s["mean_metric"] > 0.8 * focus.summary["mean_metric"], (s["mean_metric"], focus.summary["mean_metric"])
 
 
+def _status_when(transport: TransportConfig, ready, log: Path, timeout_s: float = 60.0):
+    """The running controller's status once ``ready(status)`` holds (asked every 0.3 s; its log on a timeout)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            status = ask("sim", "controller", transport, "status", timeout_s=1.0)
+            if ready(status):
+                return status
+        except Exception:
+            pass
+        assert time.monotonic() < deadline, log.read_text()
+        time.sleep(0.3)
+
+
 def test_runtime_control_of_a_running_controller(tmp_path, free_ports) -> None:
     plant_port, ctrl_port = free_ports(2)
     plant = service("plant", tmp_path, "plant", "--listen", f"tcp/127.0.0.1:{plant_port}")
@@ -75,16 +90,7 @@ def test_runtime_control_of_a_running_controller(tmp_path, free_ports) -> None:
                    f"tcp/127.0.0.1:{plant_port}", "--controller", "ai", "--exchanges", "0", "--quiet")
     transport = TransportConfig(connect=(loopback(ctrl_port),))
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                status = ask("sim", "controller", transport, "status", timeout_s=1.0)
-                if status.ok:
-                    break
-            except Exception:
-                pass
-            assert time.monotonic() < deadline, (tmp_path / "controller.log").read_text()
-            time.sleep(0.3)
+        status = _status_when(transport, lambda s: s.ok, tmp_path / "controller.log")
         assert status.controller == "ai" and status.phase == "train" and status.training
         off = ask("sim", "controller", transport, "train", training=False)
         assert off.ok and not off.training
@@ -120,16 +126,7 @@ def test_a_network_loaded_into_a_running_spgd_controller_reads_pixels(tmp_path, 
                    "--summary", str(tmp_path / "summary.json"), "--quiet")
     transport = TransportConfig(connect=(loopback(ctrl_port),))
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                status = ask("sim", "controller", transport, "status", timeout_s=1.0)
-                if status.ok and status.values.get("updates", 0) > 50:
-                    break
-            except Exception:
-                pass
-            assert time.monotonic() < deadline, (tmp_path / "controller.log").read_text()
-            time.sleep(0.3)
+        _status_when(transport, lambda s: s.ok and s.values.get("updates", 0) > 50, tmp_path / "controller.log")
         # the controller process imports torch for the load: seconds on a busy machine
         loaded = ask("sim", "controller", transport, "load", path=str(tmp_path / "net.pt"), timeout_s=60.0)
         assert loaded.ok and loaded.controller == "ai", loaded.message
