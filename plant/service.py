@@ -2,7 +2,8 @@
 
 It answers the rig description on ``powerbeam/<rig>/info``, receives commands on
 ``powerbeam/<rig>/command`` and publishes frames on ``powerbeam/<rig>/frame``, each
-with its head as the sample's attachment (docs/protocol.md). It does not know whether the rig is emulated or hardware.
+with its head as the sample's attachment (docs/protocol.md). It does not know whether
+the rig is emulated or hardware.
 
 Lockstep: one frame per accepted command. Free-run: frames at a fixed rate with
 the latest accepted command (the rig's safe command until the first one).

@@ -223,14 +223,19 @@ def decode_frame(
         )
     control = _frame_control(msg, "Frame", channels)
     image = np.frombuffer(buffer, dtype=_PIXEL, count=nbytes // _PIXEL.itemsize, offset=offset)
+    return _frame(msg, control, image.reshape(img.height, img.width), img.pixel_pitch_m)
+
+
+def _frame(msg: Message, control: np.ndarray, image: np.ndarray | None, pixel_pitch_m: float) -> Frame:
+    """The :class:`Frame` of a checked message (a whole frame's, or a head's with no image)."""
     return Frame(
         seq=msg.seq,
         command_seq=msg.command_seq,
         sim_time_s=msg.sim_time_s,
         metric=msg.metric,
-        image=image.reshape(img.height, img.width),
+        image=image,
         control=control,
-        pixel_pitch_m=img.pixel_pitch_m,
+        pixel_pitch_m=pixel_pitch_m,
         publish_time_ns=msg.publish_time_ns,
         flags=msg.flags,
         version=msg.version,
@@ -260,19 +265,7 @@ def decode_frame_head(data: bytes, *, channels: int | None = None) -> Frame:
                            f"the head of a frame has no image field (15); this one ({len(data)} bytes) has one")
     if msg.seq == 0:
         raise InvalidField("Frame head", "seq must be >= 1")
-    control = _frame_control(msg, "Frame head", channels)
-    return Frame(
-        seq=msg.seq,
-        command_seq=msg.command_seq,
-        sim_time_s=msg.sim_time_s,
-        metric=msg.metric,
-        image=None,
-        control=control,
-        pixel_pitch_m=0.0,
-        publish_time_ns=msg.publish_time_ns,
-        flags=msg.flags,
-        version=msg.version,
-    )
+    return _frame(msg, _frame_control(msg, "Frame head", channels), None, 0.0)
 
 
 # --- RigDescription ----------------------------------------------------------

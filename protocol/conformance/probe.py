@@ -17,6 +17,7 @@ import numpy as np
 import zenoh
 
 from protocol import keys
+from protocol import powerbeam_pb2 as pb
 from protocol.codec import decode_frame, decode_frame_head, decode_status
 from protocol.errors import ProtocolError
 from protocol.messages import Frame, RigDescription, Status, TimingMode
@@ -32,8 +33,9 @@ CONTROL_TOLERANCE = 1e-3
 """Applied control may differ from the command by this fraction of the channel range (DAC quantization)."""
 
 
-HEAD_FIELDS = ("version", "seq", "command_seq", "sim_time_s", "publish_time_ns", "metric", "flags", "control")
-"""The fields a frame's head repeats (docs/protocol.md, section 3.1)."""
+HEAD_FIELDS = tuple(f.name for f in pb.Frame.DESCRIPTOR.fields if f.name != "image")
+"""The fields a frame's head repeats: every field of the schema's Frame but ``image`` (docs/protocol.md, 3.1;
+``Frame``'s attributes carry the same names)."""
 
 
 def head_problem(head: bytes, frame: Frame, channels: int | None) -> str | None:
