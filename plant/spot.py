@@ -7,8 +7,9 @@ product) at 1.5-3 us each on this machine kind, most of the plant's work per loc
 it is one call of a numba kernel that writes the profiles and every pixel of the frame.
 
 The kernel reproduces the numpy code it replaced **bit for bit**: each profile value is
-exp(((a - x) + u)^2 / -beta1^2) in float64, in that order of operations (numpy's float64 ``exp`` on
-this CPU is libm's, as numba's is), set to zero below the 1.1e-19 cut (a NaN stays NaN), and each
+exp(((a - x) + u)^2 / -beta1^2) in float64, in that order of operations, with libm's ``exp`` as numba's
+(numpy's float64 ``exp`` is libm's on CPUs without AVX-512; on CPUs with it numpy uses its own SIMD exp,
+an ulp apart at some arguments), set to zero below the 1.1e-19 cut (a NaN stays NaN), and each
 pixel is the float32 product of the two profiles rounded to float32. tests/test_tracking.py checks
 the frame against the formula; the seeded frames were hashed against the numpy code (docs/benchmarks.md).
 

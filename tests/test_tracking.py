@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -71,7 +73,9 @@ def _numpy_spot(rig: TrackingRig, u: np.ndarray, t: float) -> tuple[np.ndarray, 
     g += u[:, None]
     np.square(g, out=g)
     np.divide(g, -(c.beta1**2), out=g)
-    np.exp(g, out=g)
+    # libm's exp, as the kernel's: numpy's own float64 exp is libm's on CPUs without AVX-512 but its SIMD
+    # one (an ulp apart at some arguments) on CPUs with it.
+    g[...] = np.frompyfunc(math.exp, 1, 1)(g).astype(np.float64)
     np.putmask(g, g < spot.UNDERFLOW, 0.0)
     g32 = g.astype(np.float32)
     image = np.outer(g32[1], g32[0])  # float32 products, one rounding each
