@@ -135,6 +135,7 @@ class ControllerName(enum.StrEnum):
     AI = "ai"
     AI_ONESTEP = "ai-onestep"
     AI_SPGD = "ai-spgd"
+    AI_GRADIENT = "ai-gradient"
 
 
 CONTROLLERS: dict[str, ControllerInfo] = {
@@ -147,6 +148,9 @@ CONTROLLERS: dict[str, ControllerInfo] = {
                                  summary="the AI controller, one-step training (os)"),
     "ai-spgd": ControllerInfo(_ai("ai-spgd"), learns=True, exchanges_per_step=2, load=_ai_load,
                               summary="SPGD plus the AI controller combined (section 2.4)"),
+    "ai-gradient": ControllerInfo(_ai("ai-gradient"), learns=True, exchanges_per_step=2, load=_ai_load,
+                                  summary="probe regression: SPGD that fits the gradient G(I, x, J) to its "
+                                  "probes, then steps along G with no probes (beyond the paper)"),
 }
 
 

@@ -187,9 +187,14 @@ def test_spec_counts_exchanges() -> None:
 def test_run_lists_per_conditioning_seeds_and_train_factor() -> None:
     image = runs("fig9", "tiny", 1, seeds=2)
     names = [s.name for s in image]
-    assert len(names) == len(set(names)) == 12 and {s.seed for s in image} == {1, 2}
-    bound = next(s for s in image if s.name == "bound-s2")
-    assert bound.teacher == "spgd-s2" and bound.train_steps == 0 and bound.seed == 2
+    assert len(names) == len(set(names)) == 14 and {s.seed for s in image} == {1, 2}
+    # Beside the paper's AI: the probe-regression learner; the references include the centroid law everywhere.
+    assert next(s for s in image if s.name == "gradient-s1").controller == "ai-gradient"
+    sweep = runs("fig11", "tiny", 1)
+    for group in {s.group for s in sweep}:
+        assert {s.controller for s in sweep if s.group == group} >= {"none", "spgd", "centroid", "ai", "ai-gradient"}
+    clone = next(s for s in image if s.name == "clone-s2")
+    assert clone.teacher == "spgd-s2" and clone.train_steps == 0 and clone.seed == 2
     assert next(s for s in image if s.name == "spgd-s1").settings["offset"] == "focus"
     literal = runs("fig9", "tiny", 1, conditioning="paper-literal")
     assert [s.name for s in literal] == ["none-s1", "ai-soft-zernike-s1"]
@@ -204,7 +209,7 @@ def test_run_lists_per_conditioning_seeds_and_train_factor() -> None:
 
 
 def test_zernike_probes_change_only_the_channel_networks(tmp_path: Path) -> None:
-    """``--probes zernike``: figure 10's AI runs and its bound (the same network) probe in Zernike modes; the
+    """``--probes zernike``: figure 10's AI runs and its SPGD clone (the same network) probe in Zernike modes; the
     references, the Zernike-space figures and the combined mode (its SPGD draws the probes) do not change."""
     for name in ("fig8", "fig10", "fig11"):
         base, modal = runs(name, "tiny", 1), runs(name, "tiny", 1, probes="zernike")
@@ -214,7 +219,7 @@ def test_zernike_probes_change_only_the_channel_networks(tmp_path: Path) -> None
             assert b.settings == ({**a.settings, "probe_basis": "zernike", "a_sigma": 0.08, "b_sigma": 0.01}
                                   if changed else a.settings), a.name
     assert {s.name for s in runs("fig10", "tiny", 1, probes="zernike") if "probe_basis" in s.settings} == {
-        "ai-soft-s1", "ai-aggressive-s1", "bound-s1"}
+        "ai-soft-s1", "ai-aggressive-s1", "clone-s1"}
     with pytest.raises(ExperimentError, match="unknown probes 'modes'"):
         runs("fig10", "tiny", 1, probes="modes")
     folder = experiment_directory(tmp_path, "fig10", "fast", probes="zernike")
@@ -224,13 +229,13 @@ def test_zernike_probes_change_only_the_channel_networks(tmp_path: Path) -> None
 
 
 def test_ai_settings_change_only_the_ai_runs(tmp_path: Path) -> None:
-    """``--ai KEY=VALUE``: every AI run (the pure AI, the combined mode, the bound) takes the setting, the
+    """``--ai KEY=VALUE``: every AI run (the pure AI, the combined mode, the clone) takes the setting, the
     references do not; a setting that is no AIConfig field, out of its range or the experiment's own is one line."""
     base, tuned = runs("fig11", "tiny", 1), runs("fig11", "tiny", 1, ai_settings={"learning_rate": 4e-4})
     assert [s.name for s in base] == [s.name for s in tuned]
     changed = {b.name for a, b in zip(base, tuned, strict=True) if a.settings != b.settings}
-    assert changed == {s.name for s in base if s.controller in ("ai", "ai-spgd")}
-    assert any(n.startswith("ai-spgd-") for n in changed) and any(n.startswith("bound-") for n in changed)
+    assert changed == {s.name for s in base if s.controller in ("ai", "ai-spgd", "ai-gradient")}
+    assert any(n.startswith("ai-spgd-") for n in changed) and any(n.startswith("clone-") for n in changed)
     assert all(s.settings["learning_rate"] == 4e-4 for s in tuned if s.name in changed)
     folder = experiment_directory(tmp_path, "fig11", "fast", ai_settings={"learning_rate": 4e-4, "a_learning_rate": 0})
     assert folder == tmp_path / "fast-ai-a_learning_rate=0-learning_rate=0.0004" / "fig11"

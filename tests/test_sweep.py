@@ -45,10 +45,10 @@ def test_engine_choice(monkeypatch) -> None:
 
 
 class _Run(NamedTuple):
-    """What the schedule reads of a run spec: its name and its teacher."""
+    """What the schedule reads of a run spec: its name and the run it depends on (a teacher, or a network's run)."""
 
     name: str
-    teacher: str | None = None
+    depends_on: str | None = None
 
 
 def test_scheduled_wall_is_the_drivers_schedule() -> None:
@@ -62,11 +62,11 @@ def test_scheduled_wall_is_the_drivers_schedule() -> None:
     assert wall(independent, 2) == 11.0
     assert wall(independent, 1) == 21.0
     assert wall(independent, 10) == 7.0
-    # A bound run starts when its own teacher has finished and a slot is free, not after every teacher-less
-    # run: two slots, A (10) | B (1) then B's bound (3) -> 10 (waiting for every teacher-less run: 13).
-    assert wall([("A", 10.0, None), ("B", 1.0, None), ("bound-B", 3.0, "B")], 2) == 10.0
-    # ... and waits for it when it is the last to finish: A's bound after A -> 10 + 3.
-    assert wall([("A", 10.0, None), ("B", 1.0, None), ("bound-A", 3.0, "A")], 2) == 13.0
+    # A clone run starts when its own teacher has finished and a slot is free, not after every teacher-less
+    # run: two slots, A (10) | B (1) then B's clone (3) -> 10 (waiting for every teacher-less run: 13).
+    assert wall([("A", 10.0, None), ("B", 1.0, None), ("clone-B", 3.0, "B")], 2) == 10.0
+    # ... and waits for it when it is the last to finish: A's clone after A -> 10 + 3.
+    assert wall([("A", 10.0, None), ("B", 1.0, None), ("clone-A", 3.0, "A")], 2) == 13.0
 
 
 def test_next_ready_starts_a_bound_as_soon_as_its_teacher_has_finished() -> None:
@@ -91,6 +91,17 @@ def test_next_ready_starts_a_bound_as_soon_as_its_teacher_has_finished() -> None
     assert [s.name for s in queue] == ["bound-a"] and not failures
     assert next_ready(queue, {"b": object()}, failures, set()) is None  # a failed (not finished, not running)
     assert not queue and [f.name for f in failures] == ["bound-a"] and "its teacher run a " in failures[0].message
+    # A transfer test run waits for the run whose trained network it loads.
+    transfer = runs("transfer", "tiny", 1)
+    queue = queue_order(list(transfer))
+    trained = {s.name for s in transfer if s.network_from is None}
+    assert {s.name for s in queue[: len(trained)]} == trained
+    test = next(s for s in transfer if s.network_from == "gradient-train-s1")
+    failures = []
+    assert next_ready([test], {}, failures, {"gradient-train-s1"}) is None and not failures
+    assert next_ready([test], {"gradient-train-s1": object()}, failures, set()) is test
+    assert next_ready([test], {}, failures, set()) is None
+    assert "the run whose network it loads, gradient-train-s1, did not finish" in failures[0].message
     # Runs that wait on each other, nothing running: they fail rather than wait forever.
     loop = [spec("x", "y"), spec("y", "x")]
     failures = []

@@ -19,6 +19,11 @@ u = to_rig(x). One "step" is one time step t of the paper.
   (gamma_t / a_sigma) dJ_t); v_{t+1} = U(I_t, v_t, w_{t+1}, J_t) -> APPLY w_{t+1} + v_{t+1}.
   With training off SPGD keeps running (``ai_spgd_inference="spgd"``, the paper's listing)
   or w is held and each step is one APPLY (``"hold"``).
+- ``gradient`` (beyond the paper): :class:`controller.ai.gradient.ProbeRegression`, the probe-regression
+  learner (SPGD while it trains, a fitted gradient in inference).
+
+With a loop-gain bound (``loop_gain_bound``, controller.ai.loopgain) the two-step algorithm's inference
+step is x_{t+1} = x_t + kappa (U - x_t), kappa keeping its tilt-gain ratio at or below the bound.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from controller.ai.gradient import ProbeRegression
 from controller.base import Action
 from protocol.messages import CommandKind, Frame
 
@@ -69,9 +75,16 @@ class TwoStep:
         return self._advance()
 
     def _advance(self) -> Action:
-        self.x = self.ctl.infer()
-        self.ctl.end_step()
-        return Action(self.ctl.space.to_rig(self.x), CommandKind.APPLY)
+        ctl = self.ctl
+        if ctl.loop_bound is not None and not ctl.step_training:
+            # Inference with a loop-gain bound (controller.ai.loopgain): x_{t+1} = x_t + kappa (U - x_t).
+            x = self.x
+            kappa = ctl.loop_gain(lambda outputs: outputs - x)
+            self.x = x + kappa * (ctl.infer(kappa) - x)
+        else:
+            self.x = ctl.infer()
+        ctl.end_step()
+        return Action(ctl.space.to_rig(self.x), CommandKind.APPLY)
 
 
 class OneStep:
@@ -164,4 +177,4 @@ class CombinedSPGD:
         return Action(self.ctl.space.to_rig(w + self.v), CommandKind.APPLY)
 
 
-ALGORITHMS = {"two_step": TwoStep, "one_step": OneStep, "ai_spgd": CombinedSPGD}
+ALGORITHMS = {"two_step": TwoStep, "one_step": OneStep, "ai_spgd": CombinedSPGD, "gradient": ProbeRegression}

@@ -38,7 +38,7 @@ from typing import Any, Literal
 
 from pydantic import AliasChoices, BaseModel, ConfigDict, Field, model_validator
 
-Algorithm = Literal["two_step", "one_step", "ai_spgd"]
+Algorithm = Literal["two_step", "one_step", "ai_spgd", "gradient"]
 Conditioning = Literal["image", "paper-literal"]
 
 STRATEGY_PRESETS: dict[str, dict[str, Any]] = {
@@ -84,7 +84,9 @@ class AIConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    algorithm: Algorithm = Field("two_step", description="two_step (ts), one_step (os) or ai_spgd (section 2.4)")
+    algorithm: Algorithm = Field(
+        "two_step", description="two_step (ts), one_step (os), ai_spgd (section 2.4) or gradient (the probe-regression "
+        "learner, controller.ai.gradient; beyond the paper)")
     strategy: Literal["soft", "aggressive"] = "soft"
     topology: Literal["paper", "compact", "spatial"] = "paper"
     conditioning: Conditioning = Field(
@@ -136,12 +138,33 @@ class AIConfig(BaseModel):
         "output that computed the probed control u_t (eq. (08) with U_t = u_t)",
     )
     spgd_a_gamma: float | None = Field(
-        None, ge=0, description="ai_spgd: a_gamma of the SPGD part w (section 2.4; None: SPGD's own default for "
-        "the rig and space, controller.spgd)")
-    spgd_b_gamma: float | None = Field(None, ge=0, description="ai_spgd: b_gamma of the SPGD part w")
+        None, ge=0, description="ai_spgd: a_gamma of the SPGD part w (section 2.4); gradient: of the SPGD it runs "
+        "while it trains (None: SPGD's own default for the rig and space, controller.spgd)")
+    spgd_b_gamma: float | None = Field(None, ge=0, description="ai_spgd and gradient: b_gamma of that SPGD")
     ai_spgd_inference: Literal["spgd", "hold"] = Field(
         "spgd", description="ai_spgd with training off: keep SPGD on w (section 2.4) or hold w"
     )
+
+    # --- the probe-regression learner (algorithm gradient; controller.ai.gradient, beyond the paper) ---
+    replay_capacity: int = Field(8192, ge=1, description="probes the replay buffer keeps (the oldest overwritten)")
+    replay_batch: int = Field(32, ge=1, description="probes per minibatch of the least-squares fit")
+    replay_passes: int = Field(1, ge=1, description="minibatches per fit update")
+    replay_every: int = Field(16, ge=1, description="training steps (probes) between fit updates")
+    replay_warmup: int = Field(256, ge=1, description="probes stored before the first fit update")
+    gradient_gain: float = Field(
+        1.0, gt=0, description="c of the inference step x <- x + c gamma(J) E[du^2](J) G: 1 is the mean of SPGD's "
+        "update with the fitted gradient G in place of its one-probe estimate")
+
+    training_gradient_share: float = Field(
+        0.0, ge=0, description="gradient learner while training: the control step is SPGD's update plus this share of "
+        "the inference step (on-policy data, so the probes see the states the fitted gradient leads to; 0: SPGD only)")
+
+    # --- the inference loop gain (controller.ai.loopgain, beyond the paper) ---
+    loop_gain_bound: float | Literal["auto", "off"] = Field(
+        "auto", description="the largest tilt-gain ratio the inference step may have (kappa scales it down); "
+        "'auto': 1 (deadbeat) for the gradient learner, off for the paper's algorithms (their documented numbers); "
+        "applies to two_step and gradient")
+    loop_gain_every: int = Field(10, ge=1, description="inference steps between loop-gain measurements")
 
     # --- regularization (section 2.5) ---
     smoothness_gain: float = Field(1e-2, ge=0, description="gamma_S of the output functional S_t")
@@ -223,9 +246,25 @@ class AIConfig(BaseModel):
             raise ValueError("probe_basis = zernike applies to the channels space (Zernike space already probes modes)")
         if self.probe_basis == "zernike" and self.algorithm == "ai_spgd":
             raise ValueError("probe_basis = zernike with ai_spgd: the SPGD part draws the probes (SPGD's space)")
+        if self.algorithm == "gradient" and self.output != "absolute":
+            raise ValueError("the gradient learner's output is the gradient itself: output must be absolute")
+        if self.algorithm == "gradient" and self.probe_basis == "zernike":
+            raise ValueError("probe_basis = zernike with the gradient learner: its step assumes per-coordinate probes")
+        if isinstance(self.loop_gain_bound, float | int) and self.loop_gain_bound <= 0:
+            raise ValueError(f"loop_gain_bound must be > 0, 'auto' or 'off', got {self.loop_gain_bound}")
+        if self.loop_gain_bound not in ("auto", "off") and self.algorithm in ("one_step", "ai_spgd"):
+            raise ValueError(f"loop_gain_bound applies to two_step and gradient, not {self.algorithm}")
         if self.update_every is not None and self.update_every > self.window:
             raise ValueError(f"update_every = {self.update_every} exceeds the window N_ws = {self.window}")
         return self
+
+    def effective_loop_gain_bound(self) -> float | None:
+        """The inference loop-gain bound in force (``loop_gain_bound`` resolved; None: none)."""
+        if self.loop_gain_bound == "off":
+            return None
+        if self.loop_gain_bound == "auto":
+            return 1.0 if self.algorithm == "gradient" else None
+        return float(self.loop_gain_bound)
 
     def gru_width(self, outputs: int) -> int:
         """GRU units: ``gru_units`` or 10 K (section 2.2)."""

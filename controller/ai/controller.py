@@ -25,7 +25,10 @@ from controller.ai.algorithms import ALGORITHMS
 from controller.ai.config import AIConfig, auto_pools
 from controller.ai.diagnostics import Diagnostics
 from controller.ai.learner import Learner
+from controller.ai.loopgain import LoopGainBound
 from controller.ai.network import TopologySpec, describe_topology, parameter_count
+from controller.ai.regression import GradientFit
+from controller.ai.replay import ProbeReplay
 from controller.base import Action, Controller
 from controller.perturbation import PerturbationSchedule, perturbation_rng
 from controller.space import ControlSpace
@@ -76,7 +79,8 @@ def topology_for(config: AIConfig, description: RigDescription, space: ControlSp
 
 
 class AIController(Controller):
-    """Self-learning AI controller: two-step (ts), one-step (os) or combined SPGD + AI (section 2.4)."""
+    """Self-learning AI controller: two-step (ts), one-step (os), combined SPGD + AI (section 2.4), or the
+    probe-regression learner (``gradient``, controller.ai.gradient; beyond the paper)."""
 
     learns = True
 
@@ -135,11 +139,48 @@ class AIController(Controller):
             self.diagnostics = Diagnostics(self.learner.network, self.space, description, c.diagnostics_every)
             self.learner.diagnostics = self.diagnostics
             self.learner.measure_every = max(1, c.diagnostics_every // (c.update_every or c.window))
+        self.replay: ProbeReplay | None = None
+        self.fit: GradientFit | None = None
+        if c.algorithm == "gradient":
+            self._build_fit(spec)
+        self.loop_bound: LoopGainBound | None = None
+        bound = c.effective_loop_gain_bound()
+        if bound is not None:
+            try:
+                self.loop_bound = LoopGainBound(self.learner.network, self.space, description, bound,
+                                                c.loop_gain_every)
+            except ValueError as exc:
+                from controller.settings import ControllerConfigError
+
+                raise ControllerConfigError(f"{self.name}: {exc}") from None
         self.algorithm = ALGORITHMS[c.algorithm](self)
         self._training = c.train_exchanges != 0
         self._resumed = False
         self.step_training = False
         self.exchanges = 0
+
+    def _build_fit(self, spec: TopologySpec) -> None:
+        """The probe replay and the least-squares fit of the ``gradient`` algorithm (controller.ai.gradient)."""
+        c = self.config
+        learner = self.learner
+        self.replay = ProbeReplay(c.replay_capacity, spec.image_shape, spec.num_extra_inputs, spec.num_outputs,
+                                  spec.gru_units, learner.device, learner.dtype, seed=c.seed)
+        probe_scale = c.a_sigma + c.b_sigma
+        self.fit = GradientFit(learner.network, self.replay, batch=c.replay_batch, passes=c.replay_passes,
+                               warmup=c.replay_warmup, optimizer=c.optimizer, learning_rate=c.learning_rate,
+                               momentum=c.momentum, l2_gain=c.l2_gain, probe_scale=probe_scale)
+
+    def loop_gain(self, step_of) -> float:
+        """kappa of this inference step (controller.ai.loopgain; 1 without a bound), measured on the loaded
+        inputs before the inference that uses them; ``step_of`` maps outputs (B, K) to unscaled steps."""
+        if self.loop_bound is None:
+            return 1.0
+        learner = self.learner
+        return self.loop_bound.update(learner.image, learner.extra, learner.inference.state, step_of)
+
+    def perturbation_tensor(self, du: np.ndarray) -> torch.Tensor:
+        """du on the learner's device, in its preallocated buffer (overwritten by the next call)."""
+        return self.learner.perturbation(du)
 
     def _probe_basis(self, description: RigDescription) -> np.ndarray | None:
         """Modal probes on the channels (``probe_basis = "zernike"``): the Zernike modes R (section 2.6) in the
@@ -245,12 +286,13 @@ class AIController(Controller):
         self.step_training = False
         self.updates = self.learner.updates
 
-    def infer(self):
-        """The network's next output on the loaded inputs (diagnostics sampled first when due)."""
+    def infer(self, scale: float = 1.0):
+        """The network's next output on the loaded inputs (diagnostics sampled first when due; ``scale``: the
+        controller's step per unit of output, so their tilt-gain ratio is the step's)."""
         d = self.diagnostics
         if d is not None and d.due():
             learner = self.learner
-            d.sample(learner.image, learner.extra, learner.inference.state, self.phase == "train")
+            d.sample(learner.image, learner.extra, learner.inference.state, self.phase == "train", scale)
         return self.learner.infer()
 
     def applied(self, x):
@@ -299,6 +341,12 @@ class AIController(Controller):
                 out["objective"] = float(self.learner.update.last_objective)
         if self.config.algorithm == "ai_spgd" and self.learner is not None:
             out["spgd_updates"] = float(self.spgd.updates)
+        if getattr(self, "fit", None) is not None:
+            out["replay_probes"] = float(self.replay.count)
+            if self.fit.last_loss is not None:
+                out["fit_loss"] = float(self.fit.last_loss)
+        if getattr(self, "loop_bound", None) is not None:
+            out["loop_gain_kappa"] = float(self.loop_bound.kappa)
         if getattr(self, "diagnostics", None) is not None:
             out.update(self.diagnostics.latest())
         return out
@@ -306,7 +354,12 @@ class AIController(Controller):
     def diagnostics_report(self) -> dict | None:
         """The run's diagnostics (controller.ai.diagnostics: summary and series), None when off."""
         d = getattr(self, "diagnostics", None)
-        return d.report() if d is not None else None
+        if d is None:
+            return None
+        report = d.report()
+        if getattr(self, "loop_bound", None) is not None:
+            report["summary"]["loop_gain"] = self.loop_bound.report()
+        return report
 
     def _network(self):
         if self.learner is None:
@@ -327,18 +380,30 @@ class AIController(Controller):
             Path(path),
         )
 
-    @classmethod
-    def load(cls, path: str | Path, **overrides) -> AIController:
-        """A controller with the saved config (``overrides`` replace settings, e.g. ``device``) and weights.
-
-        The weights are loaded at :meth:`reset`, which checks that the rig gives the same topology.
-        """
+    @staticmethod
+    def _read(path: str | Path) -> dict:
         try:
             data = torch.load(Path(path), map_location="cpu", weights_only=True)
         except Exception:  # torch's own message suggests unsafe loading; the file is simply not ours
             raise ValueError(f"{path} is not a saved AI controller (torch cannot read it)") from None
         if not isinstance(data, dict) or data.get("format") != SAVE_FORMAT:
             raise ValueError(f"{path} is not a saved AI controller ({SAVE_FORMAT})")
+        return data
+
+    @classmethod
+    def load(cls, path: str | Path, **overrides) -> AIController:
+        """A controller with the saved config (``overrides`` replace settings, e.g. ``device``) and weights.
+
+        The weights are loaded at :meth:`reset`, which checks that the rig gives the same topology.
+        """
+        data = cls._read(path)
         controller = cls(AIConfig.model_validate({**data["config"], **overrides}))
         controller._loaded = (data["spec"], data["state_dict"])
         return controller
+
+    def load_weights(self, path: str | Path) -> None:
+        """Take a saved network's weights (and running statistics) with this controller's own settings: they
+        replace the weights at the next :meth:`reset`, which checks that the topology is the same."""
+        data = self._read(path)
+        self._loaded = (data["spec"], data["state_dict"])
+        self.learner = None  # rebuilt at reset, from the loaded weights

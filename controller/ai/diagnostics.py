@@ -39,6 +39,7 @@ import math
 import numpy as np
 import torch
 
+from controller.ai.loopgain import TiltResponse, shifted_images
 from controller.space import ControlSpace
 from protocol.messages import RigDescription
 
@@ -75,17 +76,10 @@ class Diagnostics:
         self.network = network
         self.every = every
         self.shift = shift_px
-        # Without a fiber array (the tracking rig of section 3.1) the outputs are the spot's
-        # coordinates: u moves the spot by -u, so one pixel is corrected by +1 pixel pitch.
-        geometry = bool(description.geometry.subaperture_x_m)
-        self.reference_gain = space.rig_tilt_gain(description) if geometry else description.image.pixel_pitch_m
-        self._sign = -1.0 if geometry else 1.0
+        self._response = TiltResponse(space, description, shift_px)
+        self.reference_gain = self._response.reference_gain
         self._increment = network.spec.output == "increment"
-        k = network.spec.num_outputs
-        self._k = k
-        # Output change (controller coordinates) -> Zernike tilt (rad RMS); None on the tracking rig,
-        # whose outputs are the spot's coordinates.
-        self._to_tilt = space.tilt_map(description)
+        self._k = network.spec.num_outputs
         self.feature_window = feature_window
         self.reset()
 
@@ -112,23 +106,13 @@ class Diagnostics:
         return self.every > 0 and (self.steps - 1) % self.every == 0
 
     def _shifted(self, image: torch.Tensor) -> torch.Tensor:
-        """[I, I moved +s/-s pixels along x (columns), +s/-s along y (rows), I_ref]; moved-in pixels are zero."""
-        base = image[0]
-        out = [base]
-        for dim in (2, 1):
-            for s in (self.shift, -self.shift):
-                n = base.shape[dim]
-                moved = torch.zeros_like(base)
-                if s > 0:
-                    moved.narrow(dim, s, n - s).copy_(base.narrow(dim, 0, n - s))
-                else:
-                    moved.narrow(dim, 0, n + s).copy_(base.narrow(dim, -s, n + s))
-                out.append(moved)
-        out.append(self.reference[0])
-        return torch.stack(out)
+        """[I, I moved +s/-s pixels along x, +s/-s along y (controller.ai.loopgain), I_ref]."""
+        return torch.cat((shifted_images(image, self.shift), self.reference))
 
-    def sample(self, image: torch.Tensor, extra: torch.Tensor, state: torch.Tensor, training: bool) -> None:
-        """Measure on the step's loaded inputs (call before the inference that uses them)."""
+    def sample(self, image: torch.Tensor, extra: torch.Tensor, state: torch.Tensor, training: bool,
+               scale: float = 1.0) -> None:
+        """Measure on the step's loaded inputs (call before the inference that uses them); ``scale`` is the
+        controller's step per unit of output (the probe-regression learner's), so the tilt gain is the step's."""
         if self.reference is None:
             self.reference = image.detach().clone()
         images = self._shifted(image)
@@ -140,16 +124,7 @@ class Diagnostics:
         self._own[phase].add(own)
         self._ref[phase].add(own_ref)
         self._diff[phase].add(own - own_ref)
-        # Central differences per pixel of shift: columns = x, rows = y.
-        dx = (u[1] - u[2]) / (2 * self.shift)
-        dy = (u[3] - u[4]) / (2 * self.shift)
-        if self._to_tilt is not None:
-            gx, gy = dx @ self._to_tilt, dy @ self._to_tilt
-        else:
-            gx, gy = dx, dy
-        tilt_gain = self._sign * 0.5 * (gx[0] + gy[1])
-        image_sensitivity = math.sqrt(0.5 * (gx[0] ** 2 + gy[1] ** 2))
-        ratio = tilt_gain / self.reference_gain if self.reference_gain else float("nan")
+        tilt_gain, image_sensitivity, ratio = self._response.gain(scale * u)
         self._features.append(raw[0].to("cpu", torch.float64).numpy())
         if len(self._features) > self.feature_window:
             self._features.pop(0)

@@ -8,8 +8,9 @@ from controller.base import Controller
 from controller.space import ControlSpace
 from protocol.messages import RigDescription
 
-AI_CONTROLLERS: dict[str, str] = {"ai": "two_step", "ai-onestep": "one_step", "ai-spgd": "ai_spgd"}
-"""Registry name -> algorithm (eq. (ts), eq. (os), section 2.4)."""
+AI_CONTROLLERS: dict[str, str] = {"ai": "two_step", "ai-onestep": "one_step", "ai-spgd": "ai_spgd",
+                                  "ai-gradient": "gradient"}
+"""Registry name -> algorithm (eq. (ts), eq. (os), section 2.4, the probe-regression learner)."""
 
 
 def scenario_key(description: RigDescription) -> str | None:
@@ -37,6 +38,10 @@ def ai_config(name: str, description: RigDescription, overrides: dict, seed: int
     conditioning = overrides.get("conditioning", "image")
     key = scenario_key(description)
     defaults = dict(SCENARIO_DEFAULTS.get(key, {}).get(conditioning, {}).get(strategy, {})) if key else {}
+    if algorithm == "gradient":
+        # The learner's output is the gradient itself: a scenario's incremental-output network does not apply.
+        defaults.pop("output", None)
+        defaults.pop("increment_leak", None)
     if "topology" in overrides:
         # An explicit topology preset replaces the scenario's network widths.
         for name_ in TOPOLOGY_PRESETS.get(overrides["topology"], {}):
@@ -45,7 +50,7 @@ def ai_config(name: str, description: RigDescription, overrides: dict, seed: int
 
 
 def build_ai_controller(name: str, description: RigDescription, overrides: dict, seed: int) -> Controller:
-    """An :class:`AIController` for registry name ``ai``, ``ai-onestep`` or ``ai-spgd``.
+    """An :class:`AIController` for registry name ``ai``, ``ai-onestep``, ``ai-spgd`` or ``ai-gradient``.
 
     Raises controller.settings.ControllerConfigError (one line) for an invalid setting,
     including a Zernike space on a rig without transmitter geometry.

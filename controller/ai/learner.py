@@ -129,6 +129,12 @@ class Learner:
             self._has_applied = True
         return self.inference.step(self.image, self.extra)[0].to("cpu", torch.float64).numpy()
 
+    def perturbation(self, du: np.ndarray) -> torch.Tensor:
+        """du copied to the device through preallocated buffers (overwritten by the next call)."""
+        self._perturbation_host.copy_(torch.from_numpy(du))
+        self._perturbation.copy_(self._perturbation_host)
+        return self._perturbation
+
     def record(self, perturbation: np.ndarray, weight: float, metric: float = 0.0) -> bool:
         """Buffer a step with its du and (gamma / a_sigma) dJ; update alpha when due. True if updated.
 
@@ -147,9 +153,7 @@ class Learner:
             image, extra, state = self._applied_image, self._applied_extra, self._applied_state
         else:
             image, extra, state = self.image, self.extra, self.inference.state
-        self._perturbation_host.copy_(torch.from_numpy(perturbation))
-        self._perturbation.copy_(self._perturbation_host)
-        self.window.push(image, extra, self._perturbation, weight, state)
+        self.window.push(image, extra, self.perturbation(perturbation), weight, state)
         self._metrics[self._metric_slot] = metric
         self._metric_slot = (self._metric_slot + 1) % self._metrics.shape[0]
         self._since_update += 1

@@ -262,10 +262,23 @@ class ControlNetwork(nn.Module):
         ``images`` (B, 1, Nx, Ny), ``extra`` (B, E), ``state`` (1, 1, H). Nothing is changed:
         no GRU state is advanced, no running statistic observed (controller.ai.diagnostics).
         """
+        return self._single_steps(images, extra, state.reshape(1, -1).expand(images.shape[0], -1))
+
+    def steps(self, images: torch.Tensor, extra: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        """U of B independent single steps, each from its own GRU state, differentiable (replayed probes).
+
+        ``images`` (B, 1, Nx, Ny), ``extra`` (B, E), ``states`` (B, H): the GRU state before each step,
+        as the inference replica had it (controller.ai.replay). No statistic is observed.
+        """
+        return self._single_steps(images, extra, states)[0]
+
+    def _single_steps(
+        self, images: torch.Tensor, extra: torch.Tensor, states: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         raw = self.features(images)
         features = self.standardizer(raw) if self.standardizer is not None else raw
         sequence = torch.cat((features, self._scalars(extra)), dim=1).unsqueeze(0)
-        hidden, _ = self.gru(sequence, state.reshape(1, 1, -1).expand(1, images.shape[0], -1).contiguous())
+        hidden, _ = self.gru(sequence, states.unsqueeze(0).contiguous())
         return self._head(hidden[0], extra), raw
 
 

@@ -1,10 +1,9 @@
-"""The supervised bound: the AI controller's own network trained by backprop on a recorded SPGD run.
+"""The SPGD clone: the AI controller's own network trained by backprop to imitate a recorded SPGD run.
 
-The question it answers (issue: the image path): can this network, fed this rig's PVA
-images at this resolution, represent a control law that keeps the beam on the PVA at all?
-If even ordinary supervised learning on a teacher's trajectory cannot give a network that
-holds the compensation in inference, no online training rule (eq. (ts), (os)) can; if it
-can, the gap between it and the online-trained network is the training rule's.
+What it answers: how much of SPGD's compensation a network fed this rig's PVA images can hold in
+inference when it imitates SPGD's trajectory. It is a reference, not a bound: a behaviour clone
+bounds nothing that training could reach (a J-trained network can beat it, and does on figure 9;
+the classical centroid law beats it on figure 10); only a proof or an oracle bounds that.
 
 Data: the APPLY frames of an SPGD run (PVA image I_t, the applied control x_t in the AI's
 coordinates, J_t), exactly the inputs the network gets online (section 2.2: image, J,

@@ -13,11 +13,11 @@ Modules: ``spec`` (a run as data), ``definitions`` (the experiments and their pr
 ``EXPERIMENTS``: ``fig6``, ``fig8``, ``fig9``, ``fig10``, ``fig11``; ``PRESETS``: ``tiny`` (tests,
 seconds), ``fast`` (beam preset ``fast``, this 2-core CPU in minutes), ``paper`` (beam preset
 ``paper``, the paper's durations and sweep). With the ``image`` conditioning figures 8-11 add the
-focus held (``focus-*``), SPGD from the focus (``spgd-*``) and the supervised bound (``bound-*``, a
+focus held (``focus-*``), SPGD from the focus (``spgd-*``) and the SPGD clone (``clone-*``, a
 run with a ``teacher``: the AI network fitted to that SPGD run's recording, then inference only),
 and figure 11 the combined SPGD + AI (``ai-spgd-*``); ``paper-literal`` is the run list of the
 section 2.2 network as the earlier experiments had it. ``--ai KEY=VALUE`` (``runs(..., ai_settings=)``)
-sets a field of controller.ai.config.AIConfig on every AI run (the pure AI, the combined mode, the bound),
+sets a field of controller.ai.config.AIConfig on every AI run (the pure AI, the combined mode, the clone),
 into ``<out>/<preset>-ai-KEY=VALUE/...``. Results and the comparison with the paper: docs/results.md.
 
 Output (``<out>/<preset>-paper-literal/...`` for that conditioning):
@@ -27,8 +27,8 @@ phase, wall times, machine; with several seeds means with ``per_seed`` and ``ran
 ``record_every``-th, the rig description on ``info``, phase switches on ``powerbeam/<rig>/phase``
 as JSON ``{sim_time_s, phase, frame_seq}``; opens with ``powerbeam report``), ``trace.npz`` (per
 APPLY frame: time, J, control, phase), ``summary.json`` (an AI run's diagnostics summary under
-``diagnostics``, a bound run's fit under ``supervised``), ``diagnostics.json`` (AI runs: the
-sampled series), ``network.pt`` (bound runs: the fitted network, ``AIController.load``) and
+``diagnostics``, a clone run's fit under ``supervised``), ``diagnostics.json`` (AI runs: the
+sampled series), ``network.pt`` (clone runs: the fitted network, ``AIController.load``) and
 ``config.toml`` (the run as a powerbeam.config.RunConfig: ``powerbeam run --config
 runs/<run>/config.toml`` re-runs it over Zenoh, frame for frame in lockstep; ``config.json`` if a
 setting is None). A run whose ``summary.json`` holds the same spec is finished and skipped on the

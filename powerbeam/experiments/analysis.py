@@ -113,6 +113,34 @@ def _diagnostics(run: RunResult, key: str) -> dict:
     return out
 
 
+def inference_detail(run: RunResult, key: str) -> dict:
+    """A learning run's pure inference in detail: J by quarters of the window and its lowest value, and the
+    loop-gain bound's largest tilt-gain ratio raw and applied (controller.ai.loopgain) where it had one."""
+    trace = run.trace()
+    mask = trace.phase_mask("inference")
+    out: dict = {}
+    if mask.any():
+        j = trace.metric[mask].astype(np.float64)
+        for i, quarter in enumerate(np.array_split(j, 4)):
+            out[f"{key}_inference_q{i + 1}"] = _mean(quarter)
+        out[f"{key}_inference_lowest"] = float(j.min())
+    loop = (run.summary.get("diagnostics") or {}).get("loop_gain")
+    if loop:
+        out[f"{key}_loop_gain_max_ratio"] = loop["loop_gain_max_ratio"]
+        out[f"{key}_loop_gain_max_applied"] = loop["loop_gain_max_applied"]
+    return out
+
+
+def _gradient(results: Results, key: str = "gradient") -> dict:
+    """The probe-regression learner's run (``gradient-*``): J in its training and inference, its details."""
+    found = _by_prefix(results, "gradient-")
+    if not found:
+        return {}
+    trace = found[0].trace()
+    return {f"{key}_train": phase_mean(trace, "train"), f"{key}_inference": phase_mean(trace, "inference"),
+            **inference_detail(found[0], key), **_diagnostics(found[0], key)}
+
+
 def _windows(results: Results, prefix: str, windows: dict[str, tuple[float, float] | None]) -> dict:
     """Mean J of the run named ``prefix...`` in each named window (None when the run is absent)."""
     found = _by_prefix(results, prefix)
@@ -122,27 +150,27 @@ def _windows(results: Results, prefix: str, windows: dict[str, tuple[float, floa
     return {f"{prefix.rstrip('-')}_{name}": window_mean(trace, span) for name, span in windows.items()}
 
 
-def _bound(results: Results, windows: dict[str, tuple[float, float] | None]) -> dict:
-    """The supervised bound (controller.ai.supervised): J in the AI's windows, the fit's hold-out R^2."""
-    found = _by_prefix(results, "bound-")
+def _clone(results: Results, windows: dict[str, tuple[float, float] | None]) -> dict:
+    """The SPGD clone (controller.ai.supervised): J in the AI's windows, the fit's hold-out R^2."""
+    found = _by_prefix(results, "clone-")
     if not found:
         return {}
-    out = _windows(results, "bound-", windows)
+    out = _windows(results, "clone-", windows)
     fit = found[0].summary.get("supervised") or {}
     if fit.get("r2_control_holdout"):
-        out["bound_r2_control_holdout"] = float(np.mean(fit["r2_control_holdout"]))
+        out["clone_r2_control_holdout"] = float(np.mean(fit["r2_control_holdout"]))
     if fit.get("r2_holdout_tilt"):
-        out["bound_r2_holdout_tilt"] = float(np.mean(fit["r2_holdout_tilt"]))
-        out["bound_r2_train_tilt"] = float(np.mean(fit["r2_train_tilt"]))
+        out["clone_r2_holdout_tilt"] = float(np.mean(fit["r2_holdout_tilt"]))
+        out["clone_r2_train_tilt"] = float(np.mean(fit["r2_train_tilt"]))
     if "teacher_mean_metric" in fit:
-        out["bound_teacher_mean_metric"] = fit["teacher_mean_metric"]
-    out.update({k.replace("ai_", "bound_", 1): v for k, v in _diagnostics(found[0], "ai").items()
+        out["clone_teacher_mean_metric"] = fit["teacher_mean_metric"]
+    out.update({k.replace("ai_", "clone_", 1): v for k, v in _diagnostics(found[0], "ai").items()
                 if k.endswith("_inference")})
     return out
 
 
 def _zernike_pair(results: Results) -> dict:
-    """Figures 8, 9: AI (Zernike) against no compensation, the focus held, SPGD and the supervised bound,
+    """Figures 8, 9: AI (Zernike) against no compensation, the focus held, SPGD and the SPGD clone,
     in the AI's training and inference windows."""
     ai = _by_prefix(results, "ai")[0]
     none = _by_prefix(results, "none")[0]
@@ -161,7 +189,7 @@ def _zernike_pair(results: Results) -> dict:
         **_windows(results, "focus-", windows),
         **_windows(results, "spgd-", windows),
         **_windows(results, "centroid-", windows),
-        **_bound(results, windows),
+        **_clone(results, windows),
         "ai_final": float(ai_trace.metric[-1]),
         "none_final": float(none_trace.metric[-1]),
         "switch_s": ai.summary["switch_s"],
@@ -171,6 +199,8 @@ def _zernike_pair(results: Results) -> dict:
         "zernike_final": dict(zip(names[:3], coefficients[-1, :3].tolist(), strict=True)),
         "ai_parameters": ai.summary["controller_status"].get("parameters"),
         **_diagnostics(ai, "ai"),
+        **inference_detail(ai, "ai"),
+        **_gradient(results),
     }
     out["ai_inference_over_train"] = _ratio(out["ai_inference"], out["ai_train"])
     return out
@@ -178,7 +208,7 @@ def _zernike_pair(results: Results) -> dict:
 
 def fig10(results: Results) -> dict:
     """SPGD (iterate, hold), AI soft and aggressive (train, inference), no compensation, the focus held and
-    the supervised bound in the same windows."""
+    the SPGD clone in the same windows."""
     spgd = _by_prefix(results, "spgd")[0]
     none = _by_prefix(results, "none")[0]
     step = spgd.summary["time_step_s"]
@@ -190,7 +220,7 @@ def fig10(results: Results) -> dict:
         "none_on": window_mean(none_trace, on), "none_off": window_mean(none_trace, off),
         **_windows(results, "focus-", windows),
         **_windows(results, "centroid-", windows),
-        **_bound(results, windows),
+        **_clone(results, windows),
         "switch_s": spgd.summary["switch_s"],
     }
     for strategy in ("soft", "aggressive"):
@@ -203,6 +233,11 @@ def fig10(results: Results) -> dict:
                                                if trace.phase_mask("inference").any() else None)
         out[f"ai_{strategy}_learning_rate"] = ai.summary["controller_status"].get("learning_rate")
         out.update(_diagnostics(ai, f"ai_{strategy}"))
+        out.update(inference_detail(ai, f"ai_{strategy}"))
+    out.update(_gradient(results))
+    if "gradient_train" in out:
+        out["gradient_train_vs_spgd"] = _ratio(out["gradient_train"], out["spgd_on"])
+        out["gradient_inference_vs_spgd"] = _ratio(out["gradient_inference"], out["spgd_on"])
     out["ai_soft_train_vs_spgd"] = _ratio(out["ai_soft_train"], out["spgd_on"])
     out["ai_aggressive_train_vs_spgd"] = _ratio(out["ai_aggressive_train"], out["spgd_on"])
     out["ai_soft_inference_vs_spgd"] = _ratio(out["ai_soft_inference"], out["spgd_on"])
@@ -211,7 +246,7 @@ def fig10(results: Results) -> dict:
 
 def fig11(results: Results) -> dict:
     """Per (Cn2, wind): no compensation, the focus held, SPGD, AI training and inference, the combined
-    SPGD + AI (section 2.4) and the supervised bound; AI relative to SPGD."""
+    SPGD + AI (section 2.4) and the SPGD clone; AI relative to SPGD."""
     points = []
     windows = {}
 
@@ -246,15 +281,25 @@ def fig11(results: Results) -> dict:
             p["ai_spgd_inference"] = phase_mean(combined[0].trace(), "inference")
             p["ai_spgd_train_vs_spgd"] = _ratio(p["ai_spgd_train"], p["spgd"])
             p["ai_spgd_inference_vs_spgd"] = _ratio(p["ai_spgd_inference"], p["spgd"])
-        bound = [r for r in members.values() if r.spec.teacher is not None]
-        if bound:
-            trace = bound[0].trace()
-            p["bound_train"] = window_mean(trace, train)
-            p["bound_inference"] = window_mean(trace, inference)
-            p["bound_inference_vs_spgd"] = _ratio(p["bound_inference"], p["spgd"])
+        clone = [r for r in members.values() if r.spec.teacher is not None]
+        if clone:
+            trace = clone[0].trace()
+            p["clone_train"] = window_mean(trace, train)
+            p["clone_inference"] = window_mean(trace, inference)
+            p["clone_inference_vs_spgd"] = _ratio(p["clone_inference"], p["spgd"])
+        centroid = run("centroid", group)
+        if centroid is not None:
+            p["centroid"] = window_mean(centroid.trace(), inference)
+        gradient = run("ai-gradient", group)
+        if gradient is not None:
+            p["gradient_train"] = phase_mean(gradient.trace(), "train")
+            p["gradient_inference"] = phase_mean(gradient.trace(), "inference")
+            p["gradient_inference_vs_spgd"] = _ratio(p["gradient_inference"], p["spgd"])
+            p.update(inference_detail(gradient, "gradient"))
         p["ai_train_vs_spgd"] = _ratio(p["ai_train"], p["spgd"])
         p["ai_inference_vs_spgd"] = _ratio(p["ai_inference"], p["spgd"])
         p.update(_diagnostics(ai, "ai"))
+        p.update(inference_detail(ai, "ai"))
         points.append(p)
         windows = {"train_window_s": train, "inference_window_s": inference}
     out = {
@@ -263,10 +308,47 @@ def fig11(results: Results) -> dict:
         "ai_inference_vs_spgd": _range([p["ai_inference_vs_spgd"] for p in points]),
         **windows,
     }
-    for key in ("ai_spgd_train_vs_spgd", "ai_spgd_inference_vs_spgd", "bound_inference_vs_spgd"):
+    for key in ("ai_spgd_train_vs_spgd", "ai_spgd_inference_vs_spgd", "clone_inference_vs_spgd",
+                "gradient_inference_vs_spgd"):
         if any(key in p for p in points):
             out[key] = _range([p.get(key) for p in points])
     return out
+
+
+def transfer(results: Results) -> dict:
+    """Per training seed: each learner's inference on its training screens (warm, after training) and, from a cold
+    start, on every test condition, beside no compensation, SPGD and the centroid law on the same screens; each
+    learner's test J over its cold ``same``-screen J, and its margin over the centroid law. Then over seeds
+    (:func:`aggregate`), with the train and test seeds named."""
+    from powerbeam.experiments.definitions import TRANSFER_LEARNERS, TRANSFER_TESTS
+
+    per_seed: dict[int, dict] = {}
+    for name, r in results.items():
+        if not name.endswith(f"-train-s{r.spec.seed}"):
+            continue
+        seed = r.spec.seed
+        key = name[: -len(f"-train-s{seed}")]
+        numbers = per_seed.setdefault(seed, {"train_seed": seed, "test_seeds": {}})
+        numbers[f"{key}_train"] = phase_mean(r.trace(), "train")
+        numbers[f"{key}_inference_trained_screens"] = phase_mean(r.trace(), "inference")
+    for seed, numbers in per_seed.items():
+        for test in TRANSFER_TESTS:
+            suffix = f"-{test}-s{seed}"
+            for kind in ("none", "spgd", "centroid", *TRANSFER_LEARNERS):
+                run = results.get(kind + suffix)
+                if run is None:
+                    continue
+                numbers[f"{kind}_{test}"] = _mean(run.trace().metric)
+                numbers["test_seeds"][test] = run.spec.seed
+                if kind in TRANSFER_LEARNERS:
+                    numbers.update(inference_detail(run, f"{kind}_{test}"))
+            for key in TRANSFER_LEARNERS:
+                if test != "same" and f"{key}_{test}" in numbers:
+                    numbers[f"{key}_{test}_over_same"] = _ratio(numbers[f"{key}_{test}"], numbers.get(f"{key}_same"))
+                    centroid = numbers.get(f"centroid_{test}")
+                    if centroid is not None:
+                        numbers[f"{key}_{test}_minus_centroid"] = numbers[f"{key}_{test}"] - centroid
+    return aggregate(dict(sorted(per_seed.items())))
 
 
 def by_seed(results: Results) -> dict[int, Results]:
@@ -319,7 +401,7 @@ def per_seed_analysis(analysis: Callable[[Results], dict]) -> Callable[[Results]
         if "points" in out:
             # Ranges over the points of the seed-averaged numbers (not means of per-seed ranges).
             for key in ("ai_train_vs_spgd", "ai_inference_vs_spgd", "ai_spgd_train_vs_spgd",
-                        "ai_spgd_inference_vs_spgd", "bound_inference_vs_spgd"):
+                        "ai_spgd_inference_vs_spgd", "clone_inference_vs_spgd", "gradient_inference_vs_spgd"):
                 if key in out:
                     out[key] = _range([p.get(key) for p in out["points"]])
         return out
@@ -329,5 +411,5 @@ def per_seed_analysis(analysis: Callable[[Results], dict]) -> Callable[[Results]
 
 ANALYSES: dict[str, Callable[[Results], dict]] = {
     "fig6": fig6, "fig8": per_seed_analysis(_zernike_pair), "fig9": per_seed_analysis(_zernike_pair),
-    "fig10": per_seed_analysis(fig10), "fig11": per_seed_analysis(fig11),
+    "fig10": per_seed_analysis(fig10), "fig11": per_seed_analysis(fig11), "transfer": transfer,
 }

@@ -56,7 +56,7 @@ def format_numbers(summary: dict) -> str:
         for p in numbers["points"]:
             extra = "".join(f", {label} {_fmt(p[key])}" for key, label in (
                 ("focus", "focus"), ("ai_spgd_train", "AI+SPGD train"), ("ai_spgd_inference", "AI+SPGD inference"),
-                ("bound_inference", "bound inference")) if key in p)
+                ("clone_inference", "SPGD clone inference")) if key in p)
             lines.append(f"  Cn2 {p['cn2']:.1e} wind {p['wind_m_s']:g}: none {_fmt(p['none'])}, SPGD {_fmt(p['spgd'])}"
                          f", AI train {_fmt(p['ai_train'])}, AI inference {_fmt(p['ai_inference'])}{extra}")
     elif summary["experiment"] == "fig6":
@@ -82,7 +82,7 @@ def format_numbers(summary: dict) -> str:
 @click.option("--seeds", type=int, default=1, show_default=True,
               help="seeds --seed .. --seed + N - 1 (figures 8-11; the numbers are means with ranges)")
 @click.option("--conditioning", type=click.Choice(list(CONDITIONINGS)), default="image", show_default=True,
-              help="image: the AI conditioning that keeps the image path open, with focus, SPGD and supervised-bound "
+              help="image: the AI conditioning that keeps the image path open, with focus, SPGD and SPGD-clone "
               "references; paper-literal: the section 2.2 network as the earlier runs had it")
 @click.option("--train-factor", type=float, default=1.0, show_default=True,
               help="beyond the paper: lengthen every training window by this factor (inference windows unchanged)")

@@ -37,7 +37,7 @@ def ms(milliseconds: float) -> int:
 CONDITIONINGS = ("image", "paper-literal")
 """``image`` (default): the AI conditioning that keeps the image path open (controller.ai.config.BEAM_IMAGE),
 SPGD starting from the geometric focus like the AI, and beside every AI run the focus held, SPGD and
-the supervised bound; ``paper-literal``: the section 2.2 network and the run list these experiments had
+the SPGD clone; ``paper-literal``: the section 2.2 network and the run list these experiments had
 before it (docs/results.md reproduces those numbers)."""
 
 DIAGNOSTICS_EVERY = {"beam": 50, "tracking": 20}
@@ -90,17 +90,23 @@ MODAL_PROBES = dict(probe_basis="zernike", a_sigma=0.08, b_sigma=0.01)
 """``--probes zernike``: the Q = 14 Zernike modes as probes of the K = 57 channel network, at the Zernike
 network's amplitudes, the network 10Q / 6Q wide (controller.ai.config.AIConfig.probe_basis; chosen on figure 10,
 seeds 101, 102: docs/results.md)."""
+GRADIENT_CHANNELS = dict(IMAGE_CHANNELS, strategy="soft")
+"""The probe-regression learner on the K = 57 channels: while it trains it is SPGD with these amplitudes and
+SPGD's beam gains (controller.ai.gradient); the fit's settings are its defaults (docs/results.md, tuned on
+seeds >= 100)."""
+GRADIENT_ZERNIKE = dict(IMAGE_ZERNIKE, a_sigma=0.2, b_sigma=0.03)
+"""The probe-regression learner in Zernike space (figures 8, 9): SPGD's Zernike amplitudes and gains while it trains."""
 SPGD_FROM_FOCUS = dict(offset="focus")
 """SPGD starts where the AI starts (the geometric focus), so the two compare on the same footing."""
 SPGD_ZERNIKE = dict(SPGD_FROM_FOCUS, space="zernike", zernike_order=4)
-"""Figures 8, 9: SPGD in the AI's Zernike space (controller.spgd.ZERNIKE_DEFAULTS), the bound's teacher."""
+"""Figures 8, 9: SPGD in the AI's Zernike space (controller.spgd.ZERNIKE_DEFAULTS), the clone's teacher."""
 CENTROID = dict(gain=0.2)
 """The classical reference's integrator gain (controller.centroid): 0.05-0.2 gave the same J on figure 8's
 turbulence (seed 101: 0.72); 0.2 corrects a displacement in ~5 steps (0.25 ms)."""
 BOUND_FIT = {"tiny": dict(horizon=2, epochs=1, sequence=2, batch=2),
              "fast": dict(horizon=50, epochs=3, sequence=8, batch=16),
              "paper": dict(horizon=50, epochs=3, sequence=8, batch=16)}
-"""Supervised-bound training (controller.ai.supervised.supervised_fit) per preset."""
+"""SPGD-clone training (controller.ai.supervised.supervised_fit) per preset."""
 
 # --- durations (time steps) --------------------------------------------------------------------------
 
@@ -157,10 +163,10 @@ def _fig6(preset: str, seed: int, conditioning: str) -> list[RunSpec]:
 
 
 def _references(common: dict, seed: int, suffix: str, train: int, total: int, spgd: dict, ai: dict,
-                fit: dict, image: bool, centroid: bool = True) -> list[RunSpec]:
+                fit: dict, image: bool) -> list[RunSpec]:
     """No compensation, and with the image conditioning the focus held, SPGD (iterating for ``train`` steps,
-    then held), the supervised bound (the AI network fitted to that SPGD run, then inference only) and
-    (``centroid``) the classical focus + centroid-tilt law (controller.centroid)."""
+    then held), the SPGD clone (the AI network fitted to imitate that SPGD run, then inference only: a reference,
+    not a bound on what training can reach) and the classical focus + centroid-tilt law (controller.centroid)."""
     runs = [RunSpec(name=f"none-{suffix}", label="no compensation", controller="none", steps=total, **common)]
     if not image:
         return runs
@@ -169,13 +175,18 @@ def _references(common: dict, seed: int, suffix: str, train: int, total: int, sp
                 settings={"control": "focus"}, **common),
         RunSpec(name=f"spgd-{suffix}", label="SPGD", controller="spgd", steps=total, train_steps=train,
                 settings=spgd, **common),
-        RunSpec(name=f"bound-{suffix}", label="supervised bound", controller="ai", steps=total, train_steps=0,
-                settings=ai, teacher=f"spgd-{suffix}", fit=fit, **common),
+        RunSpec(name=f"clone-{suffix}", label="SPGD clone (supervised)", controller="ai", steps=total,
+                train_steps=0, settings=ai, teacher=f"spgd-{suffix}", fit=fit, **common),
     ]
-    if centroid:
-        runs.append(RunSpec(name=f"centroid-{suffix}", label="focus + centroid tilt (classical)",
-                            controller="centroid", steps=total, settings=CENTROID, **common))
+    runs.append(RunSpec(name=f"centroid-{suffix}", label="focus + centroid tilt (classical)",
+                        controller="centroid", steps=total, settings=CENTROID, **common))
     return runs
+
+
+def _gradient(common: dict, suffix: str, train: int, total: int, settings: dict) -> RunSpec:
+    """The probe-regression learner (controller.ai.gradient; beyond the paper) beside the paper's AI."""
+    return RunSpec(name=f"gradient-{suffix}", label="probe regression (beyond the paper)", controller="ai-gradient",
+                   steps=total, train_steps=train, settings=settings, **common)
 
 
 def _beam_pair(experiment: str, preset: str, seed: int, conditioning: str, plant: dict,
@@ -188,6 +199,8 @@ def _beam_pair(experiment: str, preset: str, seed: int, conditioning: str, plant
     runs = _references(common, seed, f"s{seed}", train, total, SPGD_ZERNIKE, ai, BOUND_FIT[preset], image)
     runs.append(RunSpec(name=f"ai-soft-zernike-s{seed}", label="AI (soft, Zernike Q = 14)", controller="ai",
                         steps=total, train_steps=train, settings=ai, **common))
+    if image:
+        runs.append(_gradient(common, f"s{seed}", train, total, GRADIENT_ZERNIKE))
     return runs
 
 
@@ -223,6 +236,8 @@ def _fig10(preset: str, seed: int, conditioning: str) -> list[RunSpec]:
         RunSpec(name=f"ai-aggressive-s{seed}", label="AI aggressive", controller="ai", steps=total,
                 train_steps=train, settings=aggressive, group="b", **common),
     ]
+    if image:
+        runs.append(_gradient(common, f"s{seed}", train, total, GRADIENT_CHANNELS))
     return runs
 
 
@@ -243,8 +258,7 @@ def _fig11(preset: str, seed: int, conditioning: str) -> list[RunSpec]:
                           plant=dict(screens="infinite", wind_speed_m_s=wind, cn2=cn2),
                           record_every=RECORD_SWEEP[preset])
             suffix = f"{group}-s{seed}"
-            runs += _references(common, seed, suffix, train, total, SPGD_FROM_FOCUS, ai, BOUND_FIT[preset], image,
-                                centroid=False)
+            runs += _references(common, seed, suffix, train, total, SPGD_FROM_FOCUS, ai, BOUND_FIT[preset], image)
             if not image:
                 runs.append(RunSpec(name=f"spgd-{suffix}", label="SPGD", controller="spgd", steps=train, **common))
             runs.append(RunSpec(name=f"ai-{suffix}", label="AI soft", controller="ai", steps=total,
@@ -252,8 +266,51 @@ def _fig11(preset: str, seed: int, conditioning: str) -> list[RunSpec]:
             if image:
                 # Section 2.4's hedge: SPGD on w (its own gains) plus the network's v, trained together;
                 # in inference SPGD keeps running on w (the paper's listing), the weights are frozen.
-                runs.append(RunSpec(name=f"ai-spgd-{suffix}", label="AI + SPGD (combined, section 2.4)",
-                                    controller="ai-spgd", steps=total, train_steps=train, settings=ai, **common))
+                runs.append(RunSpec(name=f"ai-spgd-{suffix}", label="AI + SPGD (combined, section 2.4; not pure "
+                                    "inference)", controller="ai-spgd", steps=total, train_steps=train, settings=ai,
+                                    **common))
+                runs.append(_gradient(common, suffix, train, total, GRADIENT_CHANNELS))
+    return runs
+
+
+TRANSFER_STEPS = {"tiny": (40, 30), "fast": (ms(1200), ms(400)), "paper": (ms(1200), ms(400))}
+"""Transfer (train, inference) steps: figure 10's training window, then its inference window on the training
+screens and, from a cold start (the focus, a zero GRU state), on each test condition."""
+TRANSFER_PLANT = dict(screens="infinite", wind_speed_m_s=4.0, cn2=1e-15)
+"""The training condition: figure 10's turbulence."""
+TRANSFER_TESTS = {"same": (0, {}), "fresh-a": (1000, {}), "fresh-b": (2000, {}), "cn2": (1000, dict(cn2=1.5e-15)),
+                  "wind": (1000, dict(wind_speed_m_s=6.0))}
+"""Test conditions: (seed offset, plant changes). ``same``: the training screens from t = 0 again (a cold start on
+what it trained on: the like-for-like reference of the others); fresh realizations of the same statistics (other
+seeds); a neighbouring Cn2 and wind on a fresh realization."""
+TRANSFER_LEARNERS = {"gradient": ("ai-gradient", GRADIENT_CHANNELS),
+                     "ai": ("ai", dict(IMAGE_CHANNELS, strategy="soft"))}
+"""The learners whose networks transfer: the probe-regression learner and the paper's AI (soft)."""
+
+
+def _transfer(preset: str, seed: int, conditioning: str) -> list[RunSpec]:
+    train, infer = TRANSFER_STEPS[preset]
+    beam = BEAM_PRESET[preset]
+    base = dict(experiment="transfer", scenario="beam", preset=beam, record_every=RECORD_BEAM[preset])
+    runs = []
+    for key, (controller, settings) in TRANSFER_LEARNERS.items():
+        runs.append(RunSpec(name=f"{key}-train-s{seed}", label=f"{key}: trained here, then inference",
+                            controller=controller, seed=seed, steps=train + infer, train_steps=train,
+                            settings=settings, plant=TRANSFER_PLANT, group="train", **base))
+    for test, (offset, change) in TRANSFER_TESTS.items():
+        common = dict(base, seed=seed + offset, plant={**TRANSFER_PLANT, **change}, group=test)
+        suffix = f"{test}-s{seed}"
+        runs += [
+            RunSpec(name=f"none-{suffix}", label="no compensation", controller="none", steps=infer, **common),
+            RunSpec(name=f"spgd-{suffix}", label="SPGD (iterating)", controller="spgd", steps=infer,
+                    settings=SPGD_FROM_FOCUS, **common),
+            RunSpec(name=f"centroid-{suffix}", label="focus + centroid tilt (classical)", controller="centroid",
+                    steps=infer, settings=CENTROID, **common),
+        ]
+        for key, (controller, settings) in TRANSFER_LEARNERS.items():
+            runs.append(RunSpec(name=f"{key}-{suffix}", label=f"{key}: network of seed {seed}, pure inference",
+                                controller=controller, steps=infer, train_steps=0, settings=settings,
+                                network_from=f"{key}-train-s{seed}", **common))
     return runs
 
 
@@ -279,6 +336,11 @@ EXPERIMENTS: dict[str, Experiment] = {
         "fig11", "Sweep over Cn2 and wind (figure 11): no compensation, SPGD, AI training, AI inference",
         {"ai_train_vs_spgd": "+5..7 %", "ai_inference_vs_spgd": "down to -10 % (worse at 1 m/s)"},
         _fig11, default_workers=2),
+    "transfer": Experiment(
+        "transfer", "Generalization (beyond the paper): train on one screen realization (figure 10's turbulence), "
+        "pure inference on fresh realizations and on a neighbouring Cn2 and wind, beside SPGD and the centroid law",
+        {"transfer": "not in the paper: a learned law must hold on screens it was not trained on"},
+        _transfer, default_workers=2),
 }
 
 
@@ -330,10 +392,10 @@ def runs(name: str, preset: str, seed: int, seeds: int = 1, conditioning: str = 
     ``train_factor`` (beyond the paper) lengthens the training window (AI training, SPGD iterating) by
     that factor and every run by the same number of steps, so the inference window keeps its length:
     node perturbation needs roughly K times the samples of true gradient descent. ``probes = "zernike"``
-    (beyond the paper) gives every AI network on the channels :data:`MODAL_PROBES` (the supervised bound's
+    (beyond the paper) gives every AI network on the channels :data:`MODAL_PROBES` (the SPGD clone's
     network too, so it stays the AI's network). ``ai_settings`` (:func:`check_ai_settings`) go over the settings
-    of every run of a learning controller (controller.registry's ``learns``: the pure AI, the combined mode and the
-    bound).
+    of every run of a learning controller (controller.registry's ``learns``: the pure AI, the combined mode, the
+    probe-regression learner and the SPGD clone).
     """
     if preset not in PRESETS:
         raise ExperimentError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")

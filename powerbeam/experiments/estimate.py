@@ -95,7 +95,7 @@ def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=Non
     """Estimated wall time of experiment ``name`` on ``preset``: one run after another on this machine, and on
     ``nodes`` nodes like this one running ``per_node`` runs each (default :func:`default_slots`).
 
-    The supervised bound's fit (controller.ai.supervised; about a minute per 10^4 frames on fast) is
+    The SPGD clone's fit (controller.ai.supervised; about a minute per 10^4 frames on fast) is
     not included: only its inference exchanges are. The wall time is the sweep driver's schedule of these
     costs (:func:`scheduled_wall`): runs in its queue order, each fitted to a teacher once that has finished.
     """
@@ -128,7 +128,7 @@ def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=Non
     return {
         "experiment": name, "preset": preset, "device": device, "conditioning": conditioning,
         "ai_settings": dict(ai_settings or {}),
-        "seeds": sorted({s.seed for s in specs}), "bound_fits_excluded": sum(s.teacher is not None for s in specs),
+        "seeds": sorted({s.seed for s in specs}), "clone_fits_excluded": sum(s.teacher is not None for s in specs),
         "runs": len(specs), "exchanges": sum(s.exchanges for s in specs),
         "costs": list(costs.values()), "per_run_s": per_run,
         "total_s": total, "total_h": total / 3600, "total_days": total / 86400,

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from powerbeam.experiments.analysis import ANALYSES
 from powerbeam.experiments.definitions import ai_settings_folder, experiment, runs
-from powerbeam.experiments.figures import FIGURES
+from powerbeam.experiments.figures import FIGURES, NEEDS_NUMBERS
 from powerbeam.experiments.runner import machine
 from powerbeam.experiments.spec import ExperimentError
 from powerbeam.experiments.sweep import EngineKind, choose_engine, run_all
@@ -94,7 +94,7 @@ def run_experiment(
     results = sweep.results
     numbers = ANALYSES[name](results)
     writer = FIGURES[name]
-    figures = writer(results, directory, numbers) if name == "fig11" else writer(results, directory)
+    figures = writer(results, directory, numbers) if name in NEEDS_NUMBERS else writer(results, directory)
     summary = {
         "experiment": name,
         "title": definition.title,
@@ -120,6 +120,7 @@ def run_experiment(
                 "group": r.spec.group,
                 "directory": str(r.directory.relative_to(directory)),
                 "teacher": r.spec.teacher,
+                "network_from": r.spec.network_from,
                 "skipped": r.skipped,
                 "exchanges": r.summary["exchanges"],
                 "simulated_s": r.summary["simulated_s"],

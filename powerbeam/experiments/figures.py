@@ -24,7 +24,8 @@ from powerbeam.experiments.trace import Trace
 
 DPI = 110
 COLORS = {"none": "0.55", "focus": "0.3", "spgd": "tab:blue", "ai": "tab:red", "ai_inference": "tab:orange",
-          "bound": "tab:purple", "ai_spgd": "tab:green", "centroid": "tab:brown"}
+          "clone": "tab:purple", "ai_spgd": "tab:green", "centroid": "tab:brown",
+          "gradient": "tab:cyan"}
 
 
 def _pyplot():
@@ -51,10 +52,10 @@ def _maybe(results: Results, prefix: str) -> RunResult | None:
 
 
 def _references(ax, results: Results, scale: float) -> None:
-    """The focus held, SPGD and the supervised bound of the first seed, where the experiment has them."""
+    """The focus held, SPGD and the SPGD clone of the first seed, where the experiment has them."""
     for prefix, label, color in (("focus-", "focus held", COLORS["focus"]), ("spgd-", "SPGD", COLORS["spgd"]),
                                  ("centroid-", "focus + centroid tilt", COLORS["centroid"]),
-                                 ("bound-", "supervised bound (inference)", COLORS["bound"])):
+                                 ("clone-", "SPGD clone (inference)", COLORS["clone"])):
         run = _maybe(results, prefix)
         if run is not None:
             _metric(ax, run.trace(), scale, label, color)
@@ -157,9 +158,9 @@ def _zernike(results: Results, out: Path, name: str, images: bool) -> list[str]:
     ax.legend(fontsize=7)
     ax = fig.add_subplot(grid[2, :])
     refs = [(ai, "AI controller", COLORS["ai"])]
-    bound = _maybe(results, "bound-")
-    if bound is not None:
-        refs.append((bound, "supervised bound", COLORS["bound"]))
+    clone = _maybe(results, "clone-")
+    if clone is not None:
+        refs.append((clone, "SPGD clone", COLORS["clone"]))
     _sensitivity(ax, refs, msec)
     _switch(ax, ai, msec)
     ax.set_xlabel("t, ms")
@@ -196,9 +197,9 @@ def fig10(results: Results, out: Path) -> list[str]:
         ax.legend(fontsize=8, loc="upper right")
     refs = [(_first(results, "ai-soft"), "AI soft", COLORS["ai"]),
             (_first(results, "ai-aggressive"), "AI aggressive", COLORS["ai_inference"])]
-    bound = _maybe(results, "bound-")
-    if bound is not None:
-        refs.append((bound, "supervised bound", COLORS["bound"]))
+    clone = _maybe(results, "clone-")
+    if clone is not None:
+        refs.append((clone, "SPGD clone", COLORS["clone"]))
     _sensitivity(axes[2], refs, msec)
     _switch(axes[2], spgd, msec)
     axes[2].set_xlabel("t, ms")
@@ -215,15 +216,23 @@ def fig11(results: Results, out: Path, numbers: dict) -> list[str]:
               ("spgd", "SPGD", COLORS["spgd"]), ("ai_train", "AI training", COLORS["ai"]),
               ("ai_inference", "AI inference", COLORS["ai_inference"]),
               ("ai_spgd_inference", "AI + SPGD inference", COLORS["ai_spgd"]),
-              ("bound_inference", "supervised bound", COLORS["bound"])]
+              ("clone_inference", "SPGD clone", COLORS["clone"]),
+              ("centroid", "focus + centroid tilt", COLORS["centroid"]),
+              ("gradient_inference", "probe regression inference", COLORS["gradient"])]
     series = [s for s in series if any(s[0] in p for p in points)]
+    # Each seed's value as a dot on its bar (the bar is the mean over seeds).
+    seeds = [v["points"] for v in (numbers.get("per_seed") or {}).values()]
     for ax, cn2 in zip(axes[0], cn2s, strict=True):
         chosen = sorted((p for p in points if p["cn2"] == cn2), key=lambda p: p["wind_m_s"])
         x = np.arange(len(chosen))
         width = 0.8 / len(series)
         for i, (key, label, color) in enumerate(series):
-            ax.bar(x + (i - (len(series) - 1) / 2) * width, [p.get(key) or 0.0 for p in chosen], width, label=label,
-                   color=color)
+            at = x + (i - (len(series) - 1) / 2) * width
+            ax.bar(at, [p.get(key) or 0.0 for p in chosen], width, label=label, color=color)
+            for seed_points in seeds:
+                by_group = {p["group"]: p for p in seed_points}
+                values = [by_group.get(p["group"], {}).get(key) for p in chosen]
+                ax.plot(at, [np.nan if v is None else v for v in values], "k.", markersize=3)
         ax.set_xticks(x, [f"{p['wind_m_s']:g}" for p in chosen])
         ax.set(xlabel="wind, m/s", title=f"Cn2 = {cn2:.1e} m^-2/3")
     axes[0, 0].set_ylabel("<J>")
@@ -235,6 +244,30 @@ def fig11(results: Results, out: Path, numbers: dict) -> list[str]:
     return [_save(fig, out / "fig11.png")]
 
 
+def transfer(results: Results, out: Path, numbers: dict) -> list[str]:
+    """Mean J per test condition: no compensation, SPGD, the centroid law and each learner's pure inference."""
+    from powerbeam.experiments.definitions import TRANSFER_LEARNERS, TRANSFER_TESTS
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4))
+    series = [("none", "no compensation", COLORS["none"]), ("spgd", "SPGD (iterating)", COLORS["spgd"]),
+              ("centroid", "focus + centroid tilt", COLORS["centroid"]),
+              *[(key, f"{key} (pure inference)", COLORS["gradient" if key == "gradient" else "ai_inference"])
+                for key in TRANSFER_LEARNERS]]
+    tests = list(TRANSFER_TESTS)
+    x = np.arange(len(tests))
+    width = 0.8 / len(series)
+    for i, (kind, label, color) in enumerate(series):
+        ax.bar(x + (i - (len(series) - 1) / 2) * width, [numbers.get(f"{kind}_{t}") or 0.0 for t in tests], width,
+               label=label, color=color)
+    ax.set_xticks(x, tests)
+    ax.set(ylabel="<J>", ylim=(0, 1), title="Trained on one realization, inference on others (cold start)")
+    ax.legend(fontsize=8, ncol=3, frameon=False)
+    fig.tight_layout()
+    return [_save(fig, out / "transfer.png")]
+
+
 FIGURES: dict[str, Callable[..., list[str]]] = {"fig6": fig6, "fig8": fig8, "fig9": fig9, "fig10": fig10,
-                                               "fig11": fig11}
-"""Figure writers by experiment; fig11 also takes the experiment's numbers."""
+                                               "fig11": fig11, "transfer": transfer}
+"""Figure writers by experiment; fig11 and transfer also take the experiment's numbers."""
+NEEDS_NUMBERS = ("fig11", "transfer")

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -121,7 +122,7 @@ def teacher_frames(path: Path, until_s: float | None) -> tuple[np.ndarray, np.nd
 
 
 def fit_to_teacher(spec: RunSpec, controller, description: RigDescription, runs_dir: Path, directory: Path) -> dict:
-    """The supervised bound's training: the AI ``controller``'s network fitted to its teacher's recording.
+    """The SPGD clone's training: the AI ``controller``'s network fitted to its teacher's recording.
 
     The teacher's frames of its iterating phase (before its ``switch_s``) are the data; the fitted
     network is saved as ``network.pt`` in the run's directory. Returns the fit's report
@@ -148,7 +149,7 @@ def as_run_config(spec: RunSpec, plant: dict, settings: dict) -> RunConfig:
         "rig": spec.scenario, "seed": spec.seed,
         "plant": {"scenario": spec.scenario, "preset": spec.preset, "settings": plant},
         "controller": {"name": spec.controller, "exchanges": spec.exchanges, "train_exchanges": train,
-                       "load": NETWORK if spec.teacher else None, "settings": controller},
+                       "load": NETWORK if spec.depends_on else None, "settings": controller},
     }, f"run {spec.name}")
 
 
@@ -246,6 +247,10 @@ def run_spec(
     config_path = write_config(config, directory)
     inner = build_controller(spec.controller, description, settings, seed=spec.seed)
     fitted = fit_to_teacher(spec, inner, description, runs_dir, directory) if spec.teacher else None
+    if spec.network_from is not None:
+        # The trained network of another run (the transfer experiment), copied beside this run's config.
+        shutil.copyfile(Path(runs_dir) / spec.network_from / NETWORK, directory / NETWORK)
+        inner.load_weights(directory / NETWORK)
     controller = ExperimentController(inner)
     run_config = {"spec": spec.to_json(), "controller_settings": settings, "device": device, "threads": threads,
                   "run": config.model_dump(mode="json")}
@@ -294,6 +299,11 @@ def run_spec(
         bar.close()
         recorded = recording.close()
     wall = time.perf_counter() - t0
+    from controller.registry import controller_info
+
+    learned = spec.depends_on is None and controller_info(spec.controller).learns and spec.iterating_steps > 0
+    if learned:
+        inner.save(directory / NETWORK)  # the trained network, beside the run's config (AIController.load)
     trace = builder.build()
     trace.save(directory / TRACE)
     phases = phase_windows(trace, step_s)
@@ -334,6 +344,7 @@ def run_spec(
         summary["files"]["diagnostics"] = DIAGNOSTICS
     if fitted is not None:
         summary["supervised"] = fitted
+    if fitted is not None or learned or spec.network_from is not None:
         summary["files"]["network"] = NETWORK
     write_json(directory / SUMMARY, summary)
     return RunResult(spec, summary, directory)

@@ -50,7 +50,10 @@ class RunSpec:
     """Condition key shared by the runs compared with each other (the sweep's Cn2/wind point)."""
     teacher: str | None = None
     """Name of a run of the same experiment whose recording trains this run's network by supervised backprop
-    before it runs in inference (the supervised bound, controller.ai.supervised); it runs after its teacher."""
+    before it runs in inference (the SPGD clone, controller.ai.supervised); it runs after its teacher."""
+    network_from: str | None = None
+    """Name of a learning run of the same experiment whose trained network (``network.pt``, saved when it ended)
+    this run loads, then runs in pure inference (``train_steps`` 0; the transfer experiment); it runs after it."""
     fit: dict = field(default_factory=dict)
     """Settings of the supervised fit (controller.ai.supervised.supervised_fit keywords) for a run with a teacher."""
     record_every: int = 1
@@ -64,8 +67,19 @@ class RunSpec:
             raise ExperimentError(f"run {self.name}: train_steps {self.train_steps} outside 0..{self.steps}")
         if self.teacher is not None and not controller_info(self.controller).learns:
             raise ExperimentError(f"run {self.name}: only an AI controller can be fitted to a teacher")
+        if self.network_from is not None:
+            if not controller_info(self.controller).learns:
+                raise ExperimentError(f"run {self.name}: only a learning controller can load a trained network")
+            if self.teacher is not None or self.train_steps != 0:
+                raise ExperimentError(f"run {self.name}: a run that loads {self.network_from}'s network runs in "
+                                      f"inference only (train_steps 0, no teacher)")
         if self.record_every < 1:
             raise ExperimentError(f"run {self.name}: record_every must be >= 1, got {self.record_every}")
+
+    @property
+    def depends_on(self) -> str | None:
+        """The run this one needs finished before it starts: its teacher, or the run whose network it loads."""
+        return self.teacher if self.teacher is not None else self.network_from
 
     @property
     def iterating_steps(self) -> int:

@@ -11,7 +11,7 @@ scheduled as independent tasks. The engine is chosen by :func:`choose_engine`:
 
 Either way finished runs (a summary with the same spec, powerbeam.experiments.runner.finished)
 are skipped before anything starts, so an interrupted or partly failed sweep resumes with the
-same command; a run fitted to a teacher's recording (the supervised bound) starts once its teacher has
+same command; a run fitted to a teacher's recording (the SPGD clone) starts once its teacher has
 finished and a worker is free, the runs without a teacher going first (:func:`next_ready`). A run that
 fails for its own reasons is reported by name with its last line and does not stop the others; a run
 whose Ray node dies is retried on another node. Progress is one bar over the sweep on stderr (runs done
@@ -152,26 +152,33 @@ def last_line(exc: BaseException) -> str:
 
 
 def queue_order(pending: list[RunSpec]) -> list[RunSpec]:
-    """The order runs are started in: those without a teacher first, then the runs fitted to a teacher's
-    recording, each group in the experiment's order."""
-    return [p for p in pending if p.teacher is None] + [p for p in pending if p.teacher is not None]
+    """The order runs are started in: those that depend on no other first, then the runs fitted to a teacher's
+    recording or loading another run's network (RunSpec.depends_on), each group in the experiment's order."""
+    return [p for p in pending if p.depends_on is None] + [p for p in pending if p.depends_on is not None]
+
+
+def _unfinished(spec: RunSpec) -> str:
+    if spec.teacher is not None:
+        return f"its teacher run {spec.teacher} did not finish"
+    return f"the run whose network it loads, {spec.network_from}, did not finish"
 
 
 def next_ready(queue: list[RunSpec], results: dict, failures: list[Failure], running: set[str]) -> RunSpec | None:
-    """Take the first run of ``queue`` that can start now (no teacher, or its teacher finished) and return it;
-    None if none can. A queued run whose teacher cannot finish any more (it failed, or is neither finished,
-    queued nor running) fails with that reason and leaves the queue, so a sweep never waits for it."""
+    """Take the first run of ``queue`` that can start now (it depends on no run, or that run finished: its
+    teacher, or the run whose network it loads) and return it; None if none can. A queued run whose dependency
+    cannot finish any more (it failed, or is neither finished, queued nor running) fails with that reason and
+    leaves the queue, so a sweep never waits for it."""
     waiting = {spec.name for spec in queue} | running
     for spec in list(queue):
-        teacher = spec.teacher
+        teacher = spec.depends_on
         if teacher is None or teacher in results:
             queue.remove(spec)
             return spec
         if teacher not in waiting:
             queue.remove(spec)
-            failures.append(Failure(spec.name, f"its teacher run {teacher} did not finish"))
+            failures.append(Failure(spec.name, _unfinished(spec)))
     if not running:  # nothing runs and nothing can start: the rest wait on each other
-        failures.extend(Failure(spec.name, f"its teacher run {spec.teacher} did not finish") for spec in queue)
+        failures.extend(Failure(spec.name, _unfinished(spec)) for spec in queue)
         queue.clear()
     return None
 
