@@ -243,3 +243,25 @@ def test_settings_the_learner_cannot_honour_are_refused() -> None:
             build_controller("ai-gradient", rig.describe(), {**GRADIENT_SETTINGS, **bad}, seed=1)
     with pytest.raises(ControllerConfigError):
         build_controller("ai-onestep", rig.describe(), dict(loop_gain_bound=1.0), seed=1)
+
+
+def test_a_modal_gradient_steps_along_the_modes_only() -> None:
+    """``gradient_basis = "zernike"``: G spans the Q = 14 modes; probes are stored as their mode coefficients
+    du P and every inference step is P G, in the span of the modes (a channel piston outside it never moves)."""
+    train, infer = 30, 20
+    rig = _fast_beam(7)
+    ctl = build_controller("ai-gradient", rig.describe(), dict(
+        GRADIENT_SETTINGS, gradient_basis="zernike", train_exchanges=2 * train), seed=7)
+    frames = []
+    run_inprocess(rig, ctl, 2 * train + infer, on_frame=lambda f, c: frames.append(c.control.copy()))
+    assert ctl.learner.spec.num_outputs == 14 and ctl.gradient_map.shape == (57, 14)
+    modes = ctl.space.mode_map(rig.describe(), 4)
+    np.testing.assert_allclose(ctl.gradient_map, np.linalg.pinv(modes))
+    stored = ctl.replay.perturbations[: ctl.replay.count].double().numpy()
+    assert stored.shape == (train, 14) and np.abs(stored).max() > 0
+    steps = np.diff([ctl.space.from_rig(u) for u in frames[2 * train - 1:]], axis=0)
+    assert np.abs(steps).max() > 0
+    coefficients = np.linalg.lstsq(ctl.gradient_map, steps.T, rcond=None)[0]
+    np.testing.assert_allclose(ctl.gradient_map @ coefficients, steps.T, atol=1e-9 * np.abs(steps).max())
+    with pytest.raises(ControllerConfigError):
+        build_controller("ai", rig.describe(), dict(gradient_basis="zernike"), seed=7)

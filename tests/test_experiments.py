@@ -282,3 +282,52 @@ def test_control_speed_measures_how_far_the_control_moves_in_training(tmp_path) 
                          capture_output=True, text=True, check=True)
     ratios = json.loads(out.stdout)["ai_over_spgd"]["p1"]
     assert ratios == pytest.approx({"lag_2": 0.25, "lag_20": 0.25, "lag_200": 0.25})
+
+
+def test_the_trace_keeps_the_spot_centroid_and_the_numbers_its_jitter() -> None:
+    """A spot drawn at known offsets from the image centre: the trace's centroid is each offset (pixels), and
+    the inference detail's jitter is their RMS distance from their mean; J by quarters and the lowest J too."""
+    from types import SimpleNamespace
+
+    from plant.scenarios import make_rig
+    from powerbeam.experiments.analysis import inference_detail
+    from powerbeam.experiments.trace import TraceBuilder
+
+    description = make_rig("tracking").describe()
+    n, side = 8, 33
+    offsets = [(3.0, -2.0), (-1.0, 4.0), (0.0, 0.0), (2.0, 2.0)] * 2
+    builder = TraceBuilder(description, n)
+    y, x = np.mgrid[0:side, 0:side] - (side - 1) / 2
+    for i, (dx, dy) in enumerate(offsets):
+        image = np.exp(-((x - dx) ** 2 + (y - dy) ** 2) / 4.0).astype(np.float32)
+        frame = SimpleNamespace(sim_time_s=i * 0.1, metric=0.1 * (i + 1), control=np.zeros(2), image=image)
+        builder.add(frame, "train" if i < 4 else "inference")
+    trace = builder.build()
+    np.testing.assert_allclose(trace.centroid, offsets, atol=1e-4)
+    run = SimpleNamespace(trace=lambda: trace, summary={})
+    detail = inference_detail(run, "x")
+    c = np.asarray(offsets[4:])
+    jitter = np.sqrt(np.mean(np.sum((c - c.mean(0)) ** 2, 1)))
+    assert detail["x_inference_centroid_jitter_px"] == pytest.approx(jitter, rel=1e-4)
+    assert [detail[f"x_inference_q{q}"] for q in range(1, 5)] == pytest.approx([0.5, 0.6, 0.7, 0.8])
+    assert detail["x_inference_lowest"] == pytest.approx(0.5)
+
+
+@pytest.mark.long
+def test_the_transfer_experiment_names_its_seeds_and_runs_trained_networks(out: Path) -> None:
+    """Tiny transfer: the numbers name the train seed and each test condition's seed; a test run loads the
+    network its train run saved (the same bytes beside its config) and runs in pure inference (no probe)."""
+    directory = _ensure(out, "transfer")
+    summary = json.loads((directory / "summary.json").read_text())
+    numbers = summary["numbers"]
+    assert numbers["train_seed"] == 1
+    assert numbers["test_seeds"] == {"same": 1, "fresh-a": 1001, "fresh-b": 2001, "cn2": 1001, "wind": 1001}
+    for key in ("gradient", "ai"):
+        trained = (directory / "runs" / f"{key}-train-s1" / "network.pt").read_bytes()
+        for test in ("same", "fresh-a", "cn2"):
+            run = directory / "runs" / f"{key}-{test}-s1"
+            assert (run / "network.pt").read_bytes() == trained
+            assert summary["runs"][f"{key}-{test}-s1"]["exchanges"] == 30  # one APPLY per step: no probes
+            assert f"{key}_{test}" in numbers
+        assert numbers[f"{key}_fresh-a_over_same"] == pytest.approx(
+            numbers[f"{key}_fresh-a"] / numbers[f"{key}_same"] - 1)

@@ -151,6 +151,10 @@ class AIConfig(BaseModel):
     replay_passes: int = Field(1, ge=1, description="minibatches per fit update")
     replay_every: int = Field(16, ge=1, description="training steps (probes) between fit updates")
     replay_warmup: int = Field(256, ge=1, description="probes stored before the first fit update")
+    gradient_basis: Literal["space", "zernike"] = Field(
+        "space", description="what G spans: every coordinate of the control space, or (on the channels) the Q "
+        "Zernike modes of zernike_order, the gradient along the modes the PVA image shows (tilt, focus, ...), "
+        "fitted to the channel probes projected on them (10Q / 6Q wide unless gru_units / dense_units say)")
     gradient_gain: float = Field(
         1.0, gt=0, description="c of the inference step x <- x + c gamma(J) E[du^2](J) G: 1 is the mean of SPGD's "
         "update with the fitted gradient G in place of its one-probe estimate")
@@ -250,6 +254,8 @@ class AIConfig(BaseModel):
             raise ValueError("the gradient learner's output is the gradient itself: output must be absolute")
         if self.algorithm == "gradient" and self.probe_basis == "zernike":
             raise ValueError("probe_basis = zernike with the gradient learner: its step assumes per-coordinate probes")
+        if self.gradient_basis == "zernike" and (self.algorithm != "gradient" or self.space != "channels"):
+            raise ValueError("gradient_basis = zernike is the gradient learner's, on the channels space")
         if isinstance(self.loop_gain_bound, float | int) and self.loop_gain_bound <= 0:
             raise ValueError(f"loop_gain_bound must be > 0, 'auto' or 'off', got {self.loop_gain_bound}")
         if self.loop_gain_bound not in ("auto", "off") and self.algorithm in ("one_step", "ai_spgd"):

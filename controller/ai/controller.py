@@ -48,14 +48,15 @@ def topology_for(config: AIConfig, description: RigDescription, space: ControlSp
     """The network widths of section 2.2 for a rig: K outputs in the controller's space, 10K / 6K by default
     (K counts the Q probe modes with ``probe_basis = "zernike"``: what the network can learn)."""
     d = space.dimension
-    learnable = mode_count(config.zernike_order) if config.probe_basis == "zernike" else d
+    modal = config.probe_basis == "zernike" or config.gradient_basis == "zernike"
+    learnable = mode_count(config.zernike_order) if modal else d
     extra = 1 + d + (d if config.algorithm == "ai_spgd" else 0)
     shape = description.image_shape
     pools = auto_pools(min(shape)) if config.pool_sizes == "auto" else tuple(config.pool_sizes)
     scaled = config.input_scaling == "scaled"
     return TopologySpec(
         image_shape=shape,
-        num_outputs=d,
+        num_outputs=learnable if config.gradient_basis == "zernike" else d,
         num_extra_inputs=extra,
         conv_channels=tuple(config.conv_channels),
         conv_kernels=tuple(config.conv_kernels),
@@ -135,14 +136,21 @@ class AIController(Controller):
             self.spgd.reset(self.space.description)
         self.diagnostics: Diagnostics | None = None
         self.learner.diagnostics = None
-        if c.diagnostics_every > 0:
-            self.diagnostics = Diagnostics(self.learner.network, self.space, description, c.diagnostics_every)
-            self.learner.diagnostics = self.diagnostics
-            self.learner.measure_every = max(1, c.diagnostics_every // (c.update_every or c.window))
         self.replay: ProbeReplay | None = None
         self.fit: GradientFit | None = None
+        self.gradient_map: np.ndarray | None = None
+        """(D, Q): the fitted modal gradient G (Q) as the channel gradient P G (``gradient_basis = "zernike"``)."""
         if c.algorithm == "gradient":
+            if c.gradient_basis == "zernike":
+                # P = pinv(M), M the (Q, D) modes on the channels: du's mode coefficients are du P, and
+                # dJ = G . (du P) = (P G) . du.
+                self.gradient_map = np.linalg.pinv(self._mode_map(description, "gradient_basis"))
             self._build_fit(spec)
+        if c.diagnostics_every > 0:
+            self.diagnostics = Diagnostics(self.learner.network, self.space, description, c.diagnostics_every,
+                                           output_map=None if self.gradient_map is None else self.gradient_map.T)
+            self.learner.diagnostics = self.diagnostics
+            self.learner.measure_every = max(1, c.diagnostics_every // (c.update_every or c.window))
         self.loop_bound: LoopGainBound | None = None
         bound = c.effective_loop_gain_bound()
         if bound is not None:
@@ -166,6 +174,9 @@ class AIController(Controller):
         self.replay = ProbeReplay(c.replay_capacity, spec.image_shape, spec.num_extra_inputs, spec.num_outputs,
                                   spec.gru_units, learner.device, learner.dtype, seed=c.seed)
         probe_scale = c.a_sigma + c.b_sigma
+        if self.gradient_map is not None:
+            # A mode coefficient of a channel probe has the spread sigma ||P[:, m]|| / sqrt(3).
+            probe_scale *= float(np.sqrt(np.mean(np.sum(self.gradient_map**2, axis=0))))
         self.fit = GradientFit(learner.network, self.replay, batch=c.replay_batch, passes=c.replay_passes,
                                warmup=c.replay_warmup, optimizer=c.optimizer, learning_rate=c.learning_rate,
                                momentum=c.momentum, l2_gain=c.l2_gain, probe_scale=probe_scale)
@@ -179,21 +190,27 @@ class AIController(Controller):
         return self.loop_bound.update(learner.image, learner.extra, learner.inference.state, step_of)
 
     def perturbation_tensor(self, du: np.ndarray) -> torch.Tensor:
-        """du on the learner's device, in its preallocated buffer (overwritten by the next call)."""
-        return self.learner.perturbation(du)
+        """du on the learner's device (its mode coefficients du P with ``gradient_basis = "zernike"``), in the
+        learner's preallocated buffer (overwritten by the next call)."""
+        return self.learner.perturbation(du if self.gradient_map is None else du @ self.gradient_map)
+
+    def channel_gradient(self, outputs: np.ndarray) -> np.ndarray:
+        """The network's outputs (..., K_out) as steps of the control coordinates (..., D): themselves, or P o."""
+        return outputs if self.gradient_map is None else outputs @ self.gradient_map.T
 
     def _probe_basis(self, description: RigDescription) -> np.ndarray | None:
         """Modal probes on the channels (``probe_basis = "zernike"``): the Zernike modes R (section 2.6) in the
         channel coordinates x = (u - u_0) / s, one row per mode, so xi = 1 is 1 rad RMS of that mode."""
+        return self._mode_map(description, "probe_basis") if self.config.probe_basis == "zernike" else None
+
+    def _mode_map(self, description: RigDescription, setting: str) -> np.ndarray:
         c = self.config
-        if c.probe_basis != "zernike":
-            return None
         try:
             return self.space.mode_map(description, c.zernike_order, c.tilt_scaling)
         except GeometryError as exc:
             from controller.settings import ControllerConfigError
 
-            raise ControllerConfigError(f"{self.name}: probe_basis = zernike: {exc}") from None
+            raise ControllerConfigError(f"{self.name}: {setting} = zernike: {exc}") from None
 
     def _spgd_gains(self, description: RigDescription) -> tuple[float, float]:
         """(a_gamma, b_gamma) of the SPGD part w in the combined mode: the settings, else SPGD's defaults."""

@@ -71,7 +71,7 @@ class Diagnostics:
 
     def __init__(
         self, network, space: ControlSpace, description: RigDescription, every: int, *,
-        shift_px: int = 2, feature_window: int = 32,
+        shift_px: int = 2, feature_window: int = 32, output_map: np.ndarray | None = None,
     ) -> None:
         self.network = network
         self.every = every
@@ -80,6 +80,8 @@ class Diagnostics:
         self.reference_gain = self._response.reference_gain
         self._increment = network.spec.output == "increment"
         self._k = network.spec.num_outputs
+        self._output_map = output_map
+        """(K_out, D): the network's outputs as changes of the control coordinates (None: they are)."""
         self.feature_window = feature_window
         self.reset()
 
@@ -124,7 +126,8 @@ class Diagnostics:
         self._own[phase].add(own)
         self._ref[phase].add(own_ref)
         self._diff[phase].add(own - own_ref)
-        tilt_gain, image_sensitivity, ratio = self._response.gain(scale * u)
+        steps = u if self._output_map is None else u @ self._output_map
+        tilt_gain, image_sensitivity, ratio = self._response.gain(scale * steps)
         self._features.append(raw[0].to("cpu", torch.float64).numpy())
         if len(self._features) > self.feature_window:
             self._features.pop(0)

@@ -71,8 +71,9 @@ class ProbeRegression:
             if share > 0:
                 # On-policy data (DAgger): the fitted gradient steps too, so the probes sample the states its own
                 # errors lead to, and the fit learns the gradient that corrects them.
-                kappa = ctl.loop_gain(lambda outputs: scale * outputs)
-                return self._apply(self.x + step + share * kappa * scale * ctl.infer(kappa * scale))
+                kappa = ctl.loop_gain(lambda outputs: scale * ctl.channel_gradient(outputs))
+                gradient = ctl.channel_gradient(ctl.infer(kappa * scale))
+                return self._apply(self.x + step + share * kappa * scale * gradient)
             ctl.infer(scale)  # the GRU state follows the run; the control is SPGD's
             return self._apply(self.x + step)
         self.metric = frame.metric
@@ -88,8 +89,8 @@ class ProbeRegression:
             self._awaiting_probe = True
             return Action(ctl.space.to_rig(self.x + du), CommandKind.MEASURE)
         scale = self.step_scale(self.metric)
-        kappa = ctl.loop_gain(lambda outputs: scale * outputs)
-        return self._apply(self.x + kappa * scale * ctl.infer(kappa * scale))
+        kappa = ctl.loop_gain(lambda outputs: scale * ctl.channel_gradient(outputs))
+        return self._apply(self.x + kappa * scale * ctl.channel_gradient(ctl.infer(kappa * scale)))
 
     def step_scale(self, metric: float) -> float:
         """c gamma(J) E[du^2](J) times the network's output scale: the inference step per unit of output."""

@@ -114,8 +114,9 @@ def _diagnostics(run: RunResult, key: str) -> dict:
 
 
 def inference_detail(run: RunResult, key: str) -> dict:
-    """A learning run's pure inference in detail: J by quarters of the window and its lowest value, and the
-    loop-gain bound's largest tilt-gain ratio raw and applied (controller.ai.loopgain) where it had one."""
+    """A learning run's pure inference in detail: J (the PVA's power in the bucket, eq. (J)) by quarters of the
+    window and its lowest value, the RMS jitter of the spot's centroid on the PVA image, and the loop-gain
+    bound's largest tilt-gain ratio raw and applied (controller.ai.loopgain) where it had one."""
     trace = run.trace()
     mask = trace.phase_mask("inference")
     out: dict = {}
@@ -124,6 +125,13 @@ def inference_detail(run: RunResult, key: str) -> dict:
         for i, quarter in enumerate(np.array_split(j, 4)):
             out[f"{key}_inference_q{i + 1}"] = _mean(quarter)
         out[f"{key}_inference_lowest"] = float(j.min())
+        if trace.centroid is not None:
+            centroid = trace.centroid[mask].astype(np.float64)
+            finite = np.isfinite(centroid).all(axis=1)
+            if finite.sum() > 1:
+                # RMS distance of the spot's centroid from its mean (pixels): the jitter the law leaves.
+                c = centroid[finite]
+                out[f"{key}_inference_centroid_jitter_px"] = float(np.sqrt(np.mean(np.sum((c - c.mean(0)) ** 2, 1))))
     loop = (run.summary.get("diagnostics") or {}).get("loop_gain")
     if loop:
         out[f"{key}_loop_gain_max_ratio"] = loop["loop_gain_max_ratio"]

@@ -32,6 +32,9 @@ class Trace:
     image: np.ndarray
     """The PVA image of the last APPLY frame."""
     description: RigDescription
+    centroid: np.ndarray | None = None
+    """(n, 2) intensity centroid (x = columns, y = rows) of each frame's PVA image, in pixels from the image's
+    centre (NaN for a dark frame); None in traces written before it was kept."""
 
     def phase_mask(self, name: str) -> np.ndarray:
         """Frames measured in phase ``name`` (all False if the run never entered it)."""
@@ -54,6 +57,7 @@ class Trace:
             phase_names=np.array(self.phase_names),
             image=self.image,
             description=np.frombuffer(encode_rig_description(self.description), dtype=np.uint8),
+            **({} if self.centroid is None else {"centroid": self.centroid}),
         )
         tmp.replace(path)
 
@@ -68,6 +72,7 @@ class Trace:
                 phase_names=[str(p) for p in data["phase_names"]],
                 image=data["image"],
                 description=decode_rig_description(data["description"].tobytes()),
+                centroid=data["centroid"] if "centroid" in data else None,
             )
 
 
@@ -83,6 +88,8 @@ class TraceBuilder:
         self.phase = np.zeros(steps, dtype=np.uint8)
         self.phase_names: list[str] = []
         self.image: np.ndarray | None = None
+        self.centroid = np.zeros((steps, 2), dtype=np.float32)
+        self._grid: tuple[np.ndarray, np.ndarray] | None = None
         self.count = 0
 
     def add(self, frame: Frame, phase: str) -> None:
@@ -94,6 +101,7 @@ class TraceBuilder:
             self.metric = np.concatenate((self.metric, np.zeros(grow, dtype=np.float32)))
             self.control = np.concatenate((self.control, np.zeros((grow, self.control.shape[1]), np.float32)))
             self.phase = np.concatenate((self.phase, np.zeros(grow, dtype=np.uint8)))
+            self.centroid = np.concatenate((self.centroid, np.zeros((grow, 2), np.float32)))
         if phase not in self.phase_names:
             self.phase_names.append(phase)
         self.time_s[i] = frame.sim_time_s
@@ -101,10 +109,25 @@ class TraceBuilder:
         self.control[i] = frame.control
         self.phase[i] = self.phase_names.index(phase)
         self.image = frame.image
+        self.centroid[i] = self._centroid(frame.image)
         self.count += 1
+
+    def _centroid(self, image: np.ndarray | None) -> tuple[float, float]:
+        """Intensity centroid in pixels from the image's centre (the spot-jitter diagnostic)."""
+        if image is None or image.ndim != 2:
+            return (np.nan, np.nan)
+        if self._grid is None or self._grid[0].size != image.shape[1] or self._grid[1].size != image.shape[0]:
+            self._grid = (np.arange(image.shape[1]) - (image.shape[1] - 1) / 2,
+                          np.arange(image.shape[0]) - (image.shape[0] - 1) / 2)
+        total = float(image.sum(dtype=np.float64))
+        if not total > 0:
+            return (np.nan, np.nan)
+        columns, rows = self._grid
+        return (float(image.sum(axis=0, dtype=np.float64) @ columns) / total,
+                float(image.sum(axis=1, dtype=np.float64) @ rows) / total)
 
     def build(self) -> Trace:
         n = self.count
         image = np.array(self.image, dtype=np.float32) if self.image is not None else np.zeros((1, 1), np.float32)
         return Trace(self.time_s[:n].copy(), self.metric[:n].copy(), self.control[:n].copy(), self.phase[:n].copy(),
-                     list(self.phase_names), image, self.description)
+                     list(self.phase_names), image, self.description, self.centroid[:n].copy())
