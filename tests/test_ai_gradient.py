@@ -265,3 +265,18 @@ def test_a_modal_gradient_steps_along_the_modes_only() -> None:
     np.testing.assert_allclose(ctl.gradient_map @ coefficients, steps.T, atol=1e-9 * np.abs(steps).max())
     with pytest.raises(ControllerConfigError):
         build_controller("ai", rig.describe(), dict(gradient_basis="zernike"), seed=7)
+
+
+def test_the_inference_leak_pulls_towards_the_focus() -> None:
+    """``gradient_leak``: x_{t+1} = (1 - leak) x_t + step; with the step held near zero by a tiny loop-gain bound,
+    each inference step shrinks the coordinates (x = 0 is the focus) by the leak."""
+    train, infer, leak = 30, 10, 0.05
+    rig = _fast_beam(8)
+    ctl = build_controller("ai-gradient", rig.describe(), dict(
+        GRADIENT_SETTINGS, train_exchanges=2 * train, gradient_leak=leak, loop_gain_bound=1e-12, loop_gain_every=1),
+        seed=8)
+    commands = []
+    run_inprocess(rig, ctl, 2 * train + infer, on_frame=lambda f, c: commands.append(c.control.copy()))
+    x = np.asarray([ctl.space.from_rig(u) for u in commands[2 * train - 1:]])
+    assert np.abs(x[0]).max() > 0.1  # SPGD moved away from the focus while it trained
+    np.testing.assert_allclose(x[1:], (1 - leak) * x[:-1], rtol=0, atol=1e-6 * np.abs(x).max())

@@ -155,6 +155,9 @@ class AIConfig(BaseModel):
         "space", description="what G spans: every coordinate of the control space, or (on the channels) the Q "
         "Zernike modes of zernike_order, the gradient along the modes the PVA image shows (tilt, focus, ...), "
         "fitted to the channel probes projected on them (10Q / 6Q wide unless gru_units / dense_units say)")
+    gradient_leak: float = Field(
+        0.0, ge=0, lt=1, description="gradient learner in inference: x <- (1 - leak) x + step, a pull towards x = 0 "
+        "(the offset, the focus) that bounds the drift an inexact G integrates (0: none)")
     gradient_gain: float = Field(
         1.0, gt=0, description="c of the inference step x <- x + c gamma(J) E[du^2](J) G: 1 is the mean of SPGD's "
         "update with the fitted gradient G in place of its one-probe estimate")

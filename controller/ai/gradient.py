@@ -12,9 +12,9 @@ controller.ai.replay): a target that stays valid however often it is replayed.
   SPGD's own update x_{t+1} = x_t + gamma_t dJ_t du_t (section 2.1), so training keeps SPGD's
   compensation and the probes sample the states SPGD visits.
 - Training off (pure inference: no probes, weights frozen, one APPLY per step):
-  x_{t+1} = x_t + kappa c gamma_t E[du^2](J_t) G_t, the mean of SPGD's update
-  gamma E[dJ du] = gamma E[du du^T] grad J (E[du^2] = sigma^2 / 3 for uniform probes, sigma^2 for
-  Bernoulli ones) with the fitted gradient in place of the one-sample estimate; c is
+  x_{t+1} = (1 - leak) x_t + kappa c gamma_t E[du^2](J_t) G_t (``gradient_leak``, 0 by default): the step is
+  the mean of SPGD's update gamma E[dJ du] = gamma E[du du^T] grad J (E[du^2] = sigma^2 / 3 for uniform
+  probes, sigma^2 for Bernoulli ones) with the fitted gradient in place of the one-sample estimate; c is
   ``gradient_gain`` and kappa the loop-gain bound (controller.ai.loopgain).
 """
 
@@ -90,7 +90,9 @@ class ProbeRegression:
             return Action(ctl.space.to_rig(self.x + du), CommandKind.MEASURE)
         scale = self.step_scale(self.metric)
         kappa = ctl.loop_gain(lambda outputs: scale * ctl.channel_gradient(outputs))
-        return self._apply(self.x + kappa * scale * ctl.channel_gradient(ctl.infer(kappa * scale)))
+        step = kappa * scale * ctl.channel_gradient(ctl.infer(kappa * scale))
+        leak = ctl.config.gradient_leak
+        return self._apply((self.x if leak == 0 else (1.0 - leak) * self.x) + step)
 
     def step_scale(self, metric: float) -> float:
         """c gamma(J) E[du^2](J) times the network's output scale: the inference step per unit of output."""

@@ -5,7 +5,8 @@ Presets:
 - ``paper``: the paper's numbers: beam preset ``paper`` (1024 x 1024 over 0.8 m, 256 x 256 PVA
   image), full durations, winds 1..6 m/s in the sweep, more seeds for figure 6;
 - ``fast``: the beam preset ``fast`` (256 x 256, 64 x 64 PVA image), the paper's durations for
-  figures 8-10, a shorter figure 11 sweep on winds {1, 3.5, 6} m/s (docs/results.md says what each gives up);
+  figures 8-10, figure 11 at figure 10's durations on winds {1, 3.5, 6} m/s (docs/results.md says what each
+  gives up);
 - ``tiny``: a few dozen steps of everything (seconds), for the tests.
 
 Settings the paper leaves open are named here (docs/results.md lists them with their reasons).
@@ -90,10 +91,11 @@ MODAL_PROBES = dict(probe_basis="zernike", a_sigma=0.08, b_sigma=0.01)
 """``--probes zernike``: the Q = 14 Zernike modes as probes of the K = 57 channel network, at the Zernike
 network's amplitudes, the network 10Q / 6Q wide (controller.ai.config.AIConfig.probe_basis; chosen on figure 10,
 seeds 101, 102: docs/results.md)."""
-GRADIENT_CHANNELS = dict(IMAGE_CHANNELS, strategy="soft")
+GRADIENT_CHANNELS = dict(IMAGE_CHANNELS, strategy="soft", gradient_basis="zernike", gradient_leak=1e-3)
 """The probe-regression learner on the K = 57 channels: while it trains it is SPGD with these amplitudes and
-SPGD's beam gains (controller.ai.gradient); the fit's settings are its defaults (docs/results.md, tuned on
-seeds >= 100)."""
+SPGD's beam gains (controller.ai.gradient); G on the Q = 14 modes and a leak of 1e-3 per step towards the focus
+in inference, chosen on figure 10's turbulence, seeds 101 and 102 (docs/results.md, "Issue 33": the channel
+gradient without a leak kept 0.114 in inference on seed 101, the modal one with it 0.229 / 0.310 on 101 / 102)."""
 GRADIENT_ZERNIKE = dict(IMAGE_ZERNIKE, a_sigma=0.2, b_sigma=0.03)
 """The probe-regression learner in Zernike space (figures 8, 9): SPGD's Zernike amplitudes and gains while it trains."""
 SPGD_FROM_FOCUS = dict(offset="focus")
@@ -117,8 +119,10 @@ FIG6_SEEDS = {"tiny": (1, 1), "fast": (3, 1), "paper": (8, 3)}
 FIG8_STEPS = {"tiny": (40, 80), "fast": (ms(800), ms(1600)), "paper": (ms(800), ms(1600))}
 FIG9_STEPS = {"tiny": (40, 80), "fast": (ms(1000), ms(1600)), "paper": (ms(1000), ms(1600))}
 FIG10_STEPS = {"tiny": (40, 80), "fast": (ms(1200), ms(1600)), "paper": (ms(1200), ms(1600))}
-FIG11_STEPS = {"tiny": (30, 50), "fast": (ms(200), ms(300)), "paper": (ms(5000), ms(10000))}
-"""Figure 11 (train, total): SPGD runs the training window; the AI trains, then infers to the total."""
+FIG11_STEPS = {"tiny": (30, 50), "fast": (ms(1200), ms(1600)), "paper": (ms(5000), ms(10000))}
+"""Figure 11 (train, total): SPGD runs the training window; the AI trains, then infers to the total. The fast
+preset trains figure 10's 1200 ms and infers 400 ms (issue 33; it was 200 + 100 ms, 1/6 of figure 10's
+training: docs/results.md)."""
 FIG11_CN2 = {"tiny": (5e-16, 1.5e-15), "fast": (5e-16, 1e-15, 1.5e-15), "paper": (5e-16, 1e-15, 1.5e-15)}
 FIG11_WIND = {"tiny": (3.5,), "fast": (1.0, 3.5, 6.0), "paper": (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)}
 
