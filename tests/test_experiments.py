@@ -331,3 +331,17 @@ def test_the_transfer_experiment_names_its_seeds_and_runs_trained_networks(out: 
             assert f"{key}_{test}" in numbers
         assert numbers[f"{key}_fresh-a_over_same"] == pytest.approx(
             numbers[f"{key}_fresh-a"] / numbers[f"{key}_same"] - 1)
+
+
+def test_a_group_runs_one_point_of_a_sweep_into_the_same_folder(tmp_path: Path) -> None:
+    """``--group``: the runs of the named points only (the same specs as in the whole sweep, so the rest resumes
+    into the same folder); an unknown group is one line naming the experiment's groups, and nothing starts."""
+    whole = runs("fig11", "tiny", 1)
+    part = runs("fig11", "tiny", 1, groups=("cn2_5.0e-16-w3.5",))
+    assert part and {s.group for s in part} == {"cn2_5.0e-16-w3.5"}
+    assert part == [s for s in whole if s.group == "cn2_5.0e-16-w3.5"]
+    with pytest.raises(ExperimentError, match="fig11 has no group 'w9'; its groups: cn2_1.5e-15-w3.5, cn2_5.0e-16"):
+        runs("fig11", "tiny", 1, groups=("w9",))
+    result = invoke("fig11", "--preset", "tiny", "--group", "w9", "--out", str(tmp_path), "--no-progress")
+    assert result.exit_code == 1 and "has no group 'w9'" in result.output and "Traceback" not in result.output
+    assert not any(tmp_path.iterdir())

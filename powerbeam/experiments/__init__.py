@@ -1,4 +1,4 @@
-"""The paper's numerical experiments (section 3: figures 6, 8, 9, 10, 11) on the project's own plant and controllers.
+"""The paper's numerical experiments (section 3: figures 6, 8-11) and the transfer test on the project's own plant.
 
 Each run goes through ``powerbeam.loop.run_inprocess`` (lockstep, the frame stream of a
 two-process run) with an MCAP recording; an experiment writes PNG figures in the paper's
@@ -10,14 +10,17 @@ Modules: ``spec`` (a run as data), ``definitions`` (the experiments and their pr
 ``analysis`` (the numbers), ``figures`` (matplotlib), ``experiment`` (one experiment end to end),
 ``estimate`` (run time from measured per-exchange costs), ``cli`` (``powerbeam experiment``).
 
-``EXPERIMENTS``: ``fig6``, ``fig8``, ``fig9``, ``fig10``, ``fig11``; ``PRESETS``: ``tiny`` (tests,
-seconds), ``fast`` (beam preset ``fast``, this 2-core CPU in minutes), ``paper`` (beam preset
-``paper``, the paper's durations and sweep). With the ``image`` conditioning figures 8-11 add the
+``EXPERIMENTS``: ``fig6``, ``fig8``, ``fig9``, ``fig10``, ``fig11``, ``transfer`` (beyond the paper: a trained
+network in pure inference on fresh screens; its test runs load a train run's network, ``network_from``);
+``PRESETS``: ``tiny`` (tests, seconds), ``fast`` (beam preset ``fast``, this 2-core CPU in minutes),
+``paper`` (beam preset ``paper``, the paper's durations and sweep). With the ``image`` conditioning figures 8-11 add the
 focus held (``focus-*``), SPGD from the focus (``spgd-*``) and the SPGD clone (``clone-*``, a
-run with a ``teacher``: the AI network fitted to that SPGD run's recording, then inference only),
+run with a ``teacher``: the AI network fitted to that SPGD run's recording, then inference only), the
+centroid law (``centroid-*``) and the probe-regression learner (``gradient-*``, ``ai-gradient``),
 and figure 11 the combined SPGD + AI (``ai-spgd-*``); ``paper-literal`` is the run list of the
 section 2.2 network as the earlier experiments had it. ``--ai KEY=VALUE`` (``runs(..., ai_settings=)``)
-sets a field of controller.ai.config.AIConfig on every AI run (the pure AI, the combined mode, the clone),
+sets a field of controller.ai.config.AIConfig on every learning run (the pure AI, the combined mode, the
+probe-regression learner, the clone),
 into ``<out>/<preset>-ai-KEY=VALUE/...``. Results and the comparison with the paper: docs/results.md.
 
 Output (``<out>/<preset>-paper-literal/...`` for that conditioning):
@@ -26,9 +29,10 @@ phase, wall times, machine; with several seeds means with ``per_seed`` and ``ran
 ``<figure>.png``, and ``runs/<run>/`` with ``recording.mcap`` (every command, frames every
 ``record_every``-th, the rig description on ``info``, phase switches on ``powerbeam/<rig>/phase``
 as JSON ``{sim_time_s, phase, frame_seq}``; opens with ``powerbeam report``), ``trace.npz`` (per
-APPLY frame: time, J, control, phase), ``summary.json`` (an AI run's diagnostics summary under
+APPLY frame: time, J, control, phase, the spot's centroid), ``summary.json`` (an AI run's diagnostics summary under
 ``diagnostics``, a clone run's fit under ``supervised``), ``diagnostics.json`` (AI runs: the
-sampled series), ``network.pt`` (clone runs: the fitted network, ``AIController.load``) and
+sampled series), ``network.pt`` (every learning run: the trained network at its end; clone runs: the
+fitted one; transfer test runs: the one they loaded; ``AIController.load``) and
 ``config.toml`` (the run as a powerbeam.config.RunConfig: ``powerbeam run --config
 runs/<run>/config.toml`` re-runs it over Zenoh, frame for frame in lockstep; ``config.json`` if a
 setting is None). A run whose ``summary.json`` holds the same spec is finished and skipped on the

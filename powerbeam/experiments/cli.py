@@ -92,6 +92,9 @@ def format_numbers(summary: dict) -> str:
 @click.option("--ai", "ai_items", multiple=True, metavar="KEY=VALUE",
               help="beyond the paper: an AI setting (controller.ai.config.AIConfig; repeatable) for every AI run, "
               "e.g. learning_rate=4e-4 (<out>/<preset>-ai-KEY=VALUE/...)")
+@click.option("--group", "groups", multiple=True, metavar="GROUP",
+              help="run only this group of runs (repeatable): a figure-11 point such as cn2_1.0e-15-w3.5, or a "
+              "transfer condition; the rest of the experiment resumes into the same folder later")
 @click.option("--out", "out", type=click.Path(file_okay=False), default="experiment_results", show_default=True,
               help="results directory (<out>/<preset>/<experiment>/; <out>/<preset>-paper-literal/... for that "
               "conditioning)")
@@ -108,10 +111,10 @@ def format_numbers(summary: dict) -> str:
               help="with --estimate: the sweep's wall time on this many nodes like this one")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="progress bars on stderr")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
-def experiment_command(name, preset, device, seed, seeds, conditioning, train_factor, probes, ai_items, out,
+def experiment_command(name, preset, device, seed, seeds, conditioning, train_factor, probes, ai_items, groups, out,
                        workers, ray_address, only_estimate, nodes, progress, as_json):
-    """Run the paper's experiment NAME (fig6, fig8, fig9, fig10, fig11 or all) and write recordings, figures and
-    summary.json under --out. Finished runs are kept: rerunning resumes where an interrupted run stopped."""
+    """Run the paper's experiment NAME (fig6, fig8, fig9, fig10, fig11, transfer or all) and write recordings,
+    figures and summary.json under --out. Finished runs are kept: rerunning resumes where an interrupted run stopped."""
     try:
         if name not in NAMES:
             raise ExperimentError(f"unknown experiment {name!r}; choose one of {', '.join(NAMES)}")
@@ -133,7 +136,7 @@ def experiment_command(name, preset, device, seed, seeds, conditioning, train_fa
                 check_device(device)
                 result = estimate(one, preset, seed, device, say=say, seeds=seeds, conditioning=conditioning,
                                   train_factor=train_factor, nodes=nodes, per_node=workers, probes=probes,
-                                  ai_settings=ai_settings)
+                                  ai_settings=ai_settings, groups=tuple(groups) or None)
                 write_estimate(experiment_directory(Path(out), one, preset, conditioning, train_factor, probes,
                                                     ai_settings), result)
                 click.echo(json.dumps(result, indent=2) if as_json else
@@ -147,7 +150,7 @@ def experiment_command(name, preset, device, seed, seeds, conditioning, train_fa
 
             summary = run_experiment(one, preset=preset, seed=seed, seeds=seeds, conditioning=conditioning,
                                      train_factor=train_factor, probes=probes, ai_settings=ai_settings,
-                                     out=Path(out), device=device,
+                                     groups=tuple(groups) or None, out=Path(out), device=device,
                                      workers=workers, ray_address=ray_address, progress=progress, say=say)
             click.echo(json.dumps(summary, indent=2) if as_json else format_numbers(summary))
     except _user_errors() as exc:

@@ -390,7 +390,8 @@ def ai_settings_folder(settings: dict | None) -> str:
 
 
 def runs(name: str, preset: str, seed: int, seeds: int = 1, conditioning: str = "image",
-         train_factor: float = 1.0, probes: str = "channels", ai_settings: dict | None = None) -> list[RunSpec]:
+         train_factor: float = 1.0, probes: str = "channels", ai_settings: dict | None = None,
+         groups: tuple[str, ...] | None = None) -> list[RunSpec]:
     """The runs of experiment ``name`` on ``preset`` for seeds ``seed .. seed + seeds - 1``.
 
     ``train_factor`` (beyond the paper) lengthens the training window (AI training, SPGD iterating) by
@@ -399,7 +400,9 @@ def runs(name: str, preset: str, seed: int, seeds: int = 1, conditioning: str = 
     (beyond the paper) gives every AI network on the channels :data:`MODAL_PROBES` (the SPGD clone's
     network too, so it stays the AI's network). ``ai_settings`` (:func:`check_ai_settings`) go over the settings
     of every run of a learning controller (controller.registry's ``learns``: the pure AI, the combined mode, the
-    probe-regression learner and the SPGD clone).
+    probe-regression learner and the SPGD clone). ``groups`` keeps only the runs of those groups (figure 11's
+    points, ``fig11_group``; the transfer's conditions): a part of a sweep, in the same folder, so the rest
+    resumes it later.
     """
     if preset not in PRESETS:
         raise ExperimentError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
@@ -425,6 +428,12 @@ def runs(name: str, preset: str, seed: int, seeds: int = 1, conditioning: str = 
 
         specs = [replace(spec, settings={**spec.settings, **ai_settings}) if controller_info(spec.controller).learns
                  else spec for spec in specs]
+    if groups:
+        known = sorted({spec.group for spec in specs})
+        unknown = [g for g in groups if g not in known]
+        if unknown:
+            raise ExperimentError(f"{name} has no group {unknown[0]!r}; its groups: {', '.join(known)}")
+        specs = [spec for spec in specs if spec.group in groups]
     if train_factor == 1.0:
         return specs
     train = max(spec.train_steps or 0 for spec in specs)

@@ -91,7 +91,8 @@ def default_slots(device: str) -> int:
 
 def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=None, seeds: int = 1,
              conditioning: str = "image", train_factor: float = 1.0, nodes: int = 1,
-             per_node: int | None = None, probes: str = "channels", ai_settings: dict | None = None) -> dict:
+             per_node: int | None = None, probes: str = "channels", ai_settings: dict | None = None,
+             groups: tuple[str, ...] | None = None) -> dict:
     """Estimated wall time of experiment ``name`` on ``preset``: one run after another on this machine, and on
     ``nodes`` nodes like this one running ``per_node`` runs each (default :func:`default_slots`).
 
@@ -105,7 +106,7 @@ def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=Non
         raise ExperimentError(f"--nodes and --workers must be >= 1, got {nodes} and {per_node}")
     per_node = per_node or default_slots(device)
     say = say or (lambda _m: None)
-    specs = runs(name, preset, seed, seeds, conditioning, train_factor, probes, ai_settings)
+    specs = runs(name, preset, seed, seeds, conditioning, train_factor, probes, ai_settings, groups)
     costs: dict[str, dict] = {}
     for spec in specs:
         key = _cost_key(spec)

@@ -62,6 +62,7 @@ def run_experiment(
     train_factor: float = 1.0,
     probes: str = "channels",
     ai_settings: dict | None = None,
+    groups: tuple[str, ...] | None = None,
     out: Path = Path("experiment_results"),
     device: str = "cpu",
     workers: int | None = None,
@@ -72,7 +73,8 @@ def run_experiment(
     """Run (or resume) experiment ``name`` and write its figures and summary; returns the summary.
 
     ``workers`` (None: the experiment's default) and ``ray_address`` (None: ``RAY_ADDRESS``) choose where the
-    runs execute (powerbeam.experiments.sweep.choose_engine). Failed runs raise ExperimentError after the
+    runs execute (powerbeam.experiments.sweep.choose_engine). ``groups`` runs only those groups (a part of a
+    sweep, in the same folder: the rest resumes it; definitions.runs). Failed runs raise ExperimentError after the
     others finished, naming each; the figures and summary are then not written.
     """
     say = say or (lambda _m: None)
@@ -80,7 +82,7 @@ def run_experiment(
     engine = choose_engine(workers, definition.default_workers, ray_address, device)
     # On a cluster the GPUs are the nodes' (each run asks Ray for one), not necessarily this machine's.
     check_device(device, local=engine.address is None)
-    specs = runs(name, preset, seed, seeds, conditioning, train_factor, probes, ai_settings)
+    specs = runs(name, preset, seed, seeds, conditioning, train_factor, probes, ai_settings, groups)
     directory = experiment_directory(out, name, preset, conditioning, train_factor, probes, ai_settings)
     directory.mkdir(parents=True, exist_ok=True)
     where = ("in process" if engine.kind is EngineKind.LOCAL else f"Ray cluster {engine.address}" if engine.address
@@ -105,6 +107,7 @@ def run_experiment(
         "train_factor": train_factor,
         "probes": probes,
         "ai_settings": dict(ai_settings or {}),
+        "groups": sorted({s.group for s in specs}),
         "device": device,
         "workers": engine.workers,
         "engine": sweep.engine["engine"],
