@@ -130,7 +130,7 @@ class AIController(Controller):
             basis=self._probe_basis(description))
         self.spgd: SPGD | None = None
         if c.algorithm == "ai_spgd":
-            a_gamma, b_gamma = self._spgd_gains(description)
+            a_gamma, b_gamma = self.spgd_gains(description)
             self.spgd = SPGD(SPGDConfig(a_sigma=c.a_sigma, b_sigma=c.b_sigma, mu=c.mu, a_gamma=a_gamma,
                                         b_gamma=b_gamma, perturbation=c.perturbation, seed=c.seed))
             self.spgd.reset(self.space.description)
@@ -212,8 +212,9 @@ class AIController(Controller):
 
             raise ControllerConfigError(f"{self.name}: {setting} = zernike: {exc}") from None
 
-    def _spgd_gains(self, description: RigDescription) -> tuple[float, float]:
-        """(a_gamma, b_gamma) of the SPGD part w in the combined mode: the settings, else SPGD's defaults."""
+    def spgd_gains(self, description: RigDescription) -> tuple[float, float]:
+        """(a_gamma, b_gamma) of the SPGD the combined mode runs on w and the gradient learner runs while it trains:
+        the settings spgd_a_gamma / spgd_b_gamma, else SPGD's defaults for the rig and space."""
         from controller.spgd import SCENARIO_DEFAULTS, ZERNIKE_DEFAULTS, SPGDConfig
 
         c = self.config

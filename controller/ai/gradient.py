@@ -41,7 +41,7 @@ class ProbeRegression:
         self._awaiting_probe = False
         self._since_update = 0
         # SPGD's gains (section 2.1; the settings spgd_a_gamma / spgd_b_gamma, else SPGD's defaults for the rig).
-        self.a_gamma, self.b_gamma = ctl._spgd_gains(ctl.description)
+        self.a_gamma, self.b_gamma = ctl.spgd_gains(ctl.description)
 
     def gain(self, metric: float) -> float:
         """SPGD's gamma_t = a_gamma (1 - J_t) + b_gamma."""
