@@ -168,7 +168,8 @@ class AIController(Controller):
         self.exchanges = 0
 
     def _build_fit(self, spec: TopologySpec) -> None:
-        """The probe replay and the least-squares fit of the ``gradient`` algorithm (controller.ai.gradient)."""
+        """The probe replay and the least-squares fit of the ``gradient`` algorithm (controller.ai.gradient), built
+        at every reset: a new run starts with an empty replay and a fresh optimizer state (the weights are kept)."""
         c = self.config
         learner = self.learner
         self.replay = ProbeReplay(c.replay_capacity, spec.image_shape, spec.num_extra_inputs, spec.num_outputs,
