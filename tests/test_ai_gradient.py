@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -280,3 +282,38 @@ def test_the_inference_leak_pulls_towards_the_focus() -> None:
     x = np.asarray([ctl.space.from_rig(u) for u in commands[2 * train - 1:]])
     assert np.abs(x[0]).max() > 0.1  # SPGD moved away from the focus while it trained
     np.testing.assert_allclose(x[1:], (1 - leak) * x[:-1], rtol=0, atol=1e-6 * np.abs(x).max())
+
+
+def _oracle_module():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "gradient_oracle.py"
+    spec = importlib.util.spec_from_file_location("gradient_oracle", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_oracle_gradient_predicts_measured_increments() -> None:
+    """scripts/gradient_oracle.py's true gradient (central differences through the turbulence at one instant)
+    against independent measurements: dJ of random small probes at that instant, J(x + du) - J(x) ~ g . du."""
+    oracle = _oracle_module()
+    rig = make_rig("beam", preset="fast", rig_name="beam", seed=3, overrides=oracle.FIGURE_10)
+    rig.configure()
+    space = ControlSpace(rig.describe(), "channels", "aperture", offset="focus")
+    rng = np.random.default_rng(4)
+    control = space.to_rig(rng.uniform(-0.5, 0.5, space.dimension))
+    t = 0.01
+    g = oracle.true_gradient(rig, space, control, t, h=0.01)
+    probes = rng.uniform(-0.03, 0.03, (40, space.dimension))
+    x = space.from_rig(control)
+    j, _ = rig.measure_batch(np.array([space.to_rig(x + p) for p in [np.zeros_like(x), *probes]]), t)
+    predicted, measured = probes @ g, j[1:] - j[0]
+    assert _correlation(predicted, measured) > 0.95
+    assert np.dot(predicted, measured) / np.dot(predicted, predicted) == pytest.approx(1.0, abs=0.15)  # its size
+    lines: list[str] = []
+    report = oracle.run(5, 20, 12, dict(gru_units=16, dense_units=16, replay_warmup=8, replay_every=4), 4,
+                        say=lines.append)
+    assert len(lines) == 3 and report["inference_steps"] == 12 and len(report["inference_quarters"]) == 4
+    assert all(-1.0 <= json.loads(line)["corr"] <= 1.0 for line in lines)
