@@ -39,6 +39,19 @@ def _best_interleaved(fns: list, repeats: int, sync) -> list[float]:
     return best
 
 
+def _until_positive(measure, attempts: int = 10) -> list[float]:
+    """[floor + copy, propagation + copy, copy] (the best of each so far) from ``measure`` until both differences
+    with the copy are > 0, at most ``attempts`` more times. With few rounds one disturbed copy (a context
+    switch) can take longer than a whole floor, and the difference would be no time at all: measure again and
+    keep the best of every round."""
+    best = measure()
+    for _ in range(attempts):
+        if best[0] > best[2] and best[1] > best[2]:
+            break
+        best = [min(a, b) for a, b in zip(best, measure(), strict=True)]
+    return best
+
+
 PASSES = (("forward", "forward FFT"), ("inverse", "inverse FFT"), ("multiply", "transfer function or absorber"),
           ("absorb_screen", "absorber and screen"), ("multiply_outer", "shifted transfer function"))
 """The passes of a propagation :func:`pass_breakdown` times: (method, what it does)."""
@@ -184,7 +197,8 @@ def bench_case(preset: str, backend: str, repeats: int = 5, frames: int = 20, pa
         propagate()
         bounded_floor()
         copy_only()
-    floor_copy_s, prop_copy_s, copy_s = _best_interleaved([bounded_floor, propagate, copy_only], repeats, sync)
+    floor_copy_s, prop_copy_s, copy_s = _until_positive(
+        lambda: _best_interleaved([bounded_floor, propagate, copy_only], repeats, sync))
     floor_s, prop_s = floor_copy_s - copy_s, prop_copy_s - copy_s
 
     breakdown = pass_breakdown(prop, u0, screens, shifts, max(repeats, 5), sync) if passes else None

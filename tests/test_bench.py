@@ -157,3 +157,16 @@ def test_bench_controller() -> None:
 def test_bench_latency_long() -> None:
     r = bench("latency", "--duration", "10", "--quiet")
     assert r["cases"]["loop_spgd"]["exchanges"] > 1000
+
+
+def test_a_disturbed_copy_is_measured_again_not_reported_as_a_negative_floor() -> None:
+    """One fresh-clone run (--repeats 1, under the suite's load) measured the copy slower than the whole floor:
+    fft_floor_s <= 0. Scripted rounds [floor + copy, propagation + copy, copy]: the first disturbed, the second
+    not; the best of both is kept. A measurement that never settles stops after its attempts."""
+    from plant.bench import _until_positive
+
+    rounds = iter([[5.0, 6.0, 9.0], [5.5, 6.5, 0.1], [4.0, 4.0, 4.0]])
+    assert _until_positive(lambda: next(rounds)) == [5.0, 6.0, 0.1]
+    calls = []
+    assert _until_positive(lambda: calls.append(1) or [1.0, 1.0, 2.0], attempts=3) == [1.0, 1.0, 2.0]
+    assert len(calls) == 4
