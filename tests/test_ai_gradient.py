@@ -317,3 +317,20 @@ def test_the_oracle_gradient_predicts_measured_increments() -> None:
                         say=lines.append)
     assert len(lines) == 3 and report["inference_steps"] == 12 and len(report["inference_quarters"]) == 4
     assert all(-1.0 <= json.loads(line)["corr"] <= 1.0 for line in lines)
+
+
+def test_on_policy_training_adds_the_fitted_step_to_spgd_s() -> None:
+    """``training_gradient_share = 1``: the same probes (two exchanges per step), but each step adds the network's
+    gradient step to SPGD's, so the commands leave SPGD's."""
+    steps = 40
+    runs = {}
+    for share in (0.0, 1.0):
+        rig = _fast_beam(9)
+        ctl = build_controller("ai-gradient", rig.describe(), dict(GRADIENT_SETTINGS, training_gradient_share=share),
+                               seed=9)
+        commands: list[np.ndarray] = []
+        run_inprocess(rig, ctl, 2 * steps, on_frame=lambda f, c, out=commands: out.append(c.control.copy()))
+        runs[share] = np.asarray(commands)
+    assert ctl.status()["replay_probes"] == steps
+    np.testing.assert_array_equal(runs[1.0][0], runs[0.0][0])  # the same start
+    assert np.abs(runs[1.0][-1] - runs[0.0][-1]).max() > 1e-6
