@@ -81,6 +81,17 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 
 @pytest.fixture
+def one_torch_thread():
+    """One torch thread (the AI controller's small ops gain nothing from more), restored afterwards."""
+    import torch  # on use: most tests never load it
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture
 def free_port() -> int:
     """A TCP port on 127.0.0.1, free a moment ago and outside the ephemeral range (powerbeam.launcher.free_ports)."""
     return pick_ports(1)[0]

@@ -30,13 +30,7 @@ SMALL_NET = dict(
 """A tiny network for 16 x 16 images: fast enough to run hundreds of updates in a test."""
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread (the controller's small ops gain nothing from more), restored afterwards."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def frame(metric: float, image: np.ndarray) -> SimpleNamespace:

@@ -39,12 +39,7 @@ RECOVERY_FLOOR = 0.9
 """Correlation of the fitted G with the true gradient on held-out states (the issue's goal; measured 0.98)."""
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _states(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -35,12 +35,7 @@ FRESH_SENSITIVITY_FLOOR = 1e-3
 (seed 3, fast beam), the paper-literal network exactly 0."""
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def spot(cx: float, cy: float, n: int = 32, width: float = 2.0) -> np.ndarray:
