@@ -151,6 +151,10 @@ class Rig(abc.ABC):
         self._require(RigState.ACTIVE, "read")
         return self._guarded(self._on_read)
 
+    def counters(self) -> dict[str, int]:
+        """The rig's own counters (frames lost, writes verified, ...), merged into the plant's status."""
+        return {}
+
     # --- hooks ---------------------------------------------------------------------
 
     def _on_configure(self) -> None:  # noqa: B027 - optional hook

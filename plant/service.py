@@ -127,6 +127,7 @@ class PlantService(Node):
             counters["commands_duplicate"] = self.core.duplicates
             counters["commands_stale"] = self.core.stale
             counters["watchdog_trips"] = self.watchdog_trips
+            counters.update(self.rig.counters())
         gauges["frame_rate_hz"] = self.frame_rate.rate
         return counters, gauges
 

@@ -23,6 +23,7 @@ from powerbeam.bench_cli import bench_group
 from powerbeam.config import RunConfig, apply_overrides, load_run_config, route_settings
 from powerbeam.conformance_cli import conformance_command
 from powerbeam.experiments.cli import experiment_command
+from powerbeam.fakes.cli import fake_group
 from powerbeam.launcher import launch
 from powerbeam.options import (
     config_option,
@@ -54,7 +55,7 @@ def cli() -> None:
 
 cli.add_command(plant_command)
 for command in (record_command, replay_command, report_command, recover_command, bench_group, conformance_command,
-                router_command, security_group, experiment_command):
+                router_command, security_group, experiment_command, fake_group):
     cli.add_command(command)
 
 

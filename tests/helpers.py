@@ -169,16 +169,14 @@ def recorded_phase_means(path: str | Path) -> dict[str, float]:
     return {name: float(np.mean(v, dtype=np.float64)) for name, v in values.items()}
 
 
-class ServedMopa:
-    """The example MOPA driver behind the real PlantService, served in a thread of the test process (so a test
-    can monkeypatch the plant); ``close()`` stops it and re-raises anything the service raised."""
+class ServedRig:
+    """A rig behind the real PlantService, served in a thread of the test process (so a test can monkeypatch
+    the plant); ``close()`` stops it and re-raises anything the service raised."""
 
-    def __init__(self, rig_name: str, port: int, settings: dict | None = None, **config) -> None:
-        from plant.drivers import load_driver
+    def __init__(self, rig, rig_name: str, port: int, **config) -> None:
         from plant.service import PlantService, PlantServiceConfig
 
-        self.rig = load_driver("plant.drivers.example_mopa:ExampleMopaRig", rig_name=rig_name,
-                               settings={"seed": 3, **(settings or {})})
+        self.rig = rig
         self.service = PlantService(self.rig, PlantServiceConfig(
             rig=rig_name, transport=TransportConfig(listen=(loopback(port),)), **config))
         self.errors: list[BaseException] = []
@@ -197,6 +195,16 @@ class ServedMopa:
         self.thread.join(30)
         assert not self.thread.is_alive()
         assert expect_errors or not self.errors, self.errors
+
+
+class ServedMopa(ServedRig):
+    """The example MOPA driver served by :class:`ServedRig`."""
+
+    def __init__(self, rig_name: str, port: int, settings: dict | None = None, **config) -> None:
+        from plant.drivers import load_driver
+
+        super().__init__(load_driver("plant.drivers.example_mopa:ExampleMopaRig", rig_name=rig_name,
+                                     settings={"seed": 3, **(settings or {})}), rig_name, port, **config)
 
 
 # --- rig descriptions shared by several test modules ------------------------------------
