@@ -186,6 +186,23 @@ def controller_bench_command(duration, device, repeats, as_json):
         click.echo(json.dumps(r["ai"], indent=2))
 
 
+@bench_group.command("lab")
+@click.option("--frames", type=click.IntRange(min=10), default=500, show_default=True,
+              help="triggered frames per side")
+@click.option("--writes", type=click.IntRange(min=10), default=1000, show_default=True, help="SCPI writes per side")
+@click.option("--exchanges", type=click.IntRange(min=10), default=1000, show_default=True,
+              help="lockstep SPGD exchanges per rig")
+@click.option("--channels", type=click.IntRange(min=1), default=57, show_default=True, help="K")
+@click.option("--freerun-s", type=click.FloatRange(min=0.5), default=3.0, show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+def lab_bench_command(frames, writes, exchanges, channels, freerun_s, as_json):
+    """The LabRig over its fakes (GigE Vision camera, SCPI instrument) against each stage's floor (same run)."""
+    from powerbeam.lab_bench import bench_lab, format_lab
+
+    r = bench_lab(frames, writes, exchanges, channels, freerun_s)
+    click.echo(json.dumps(r, indent=2) if as_json else format_lab(r))
+
+
 @bench_group.command("watchdog")
 @click.option("--frame-rate", type=click.FloatRange(min=1), default=1000.0, show_default=True,
               help="free-run frame rate, Hz")

@@ -13,6 +13,7 @@ import textwrap
 from contextlib import contextmanager
 from pathlib import Path
 
+import psutil
 import pytest
 
 from powerbeam.fakes.instrument import Event
@@ -33,11 +34,14 @@ needs_aravis = [
 ]
 
 CAMERA = "127.0.0.1"
+GVCP_PORT = 3956
 
 
 @contextmanager
 def fake_camera(lost_ratio: float = 0.0, trigger_hz: float = 2000.0):
     """A fake camera process on 127.0.0.1 until the block ends (or the test kills it: ``.kill()``)."""
+    taken = [c.pid for c in psutil.net_connections(kind="udp4") if c.laddr and c.laddr.port == GVCP_PORT]
+    assert not taken, f"another process (pid {taken}) serves GVCP on port {GVCP_PORT}: stop it, it would answer too"
     proc = subprocess.Popen([sys.executable, "-m", "powerbeam.fakes.camera", "--address", CAMERA,
                              "--lost-ratio", str(lost_ratio), "--trigger-hz", str(trigger_hz)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -136,7 +136,8 @@ class TestOverTheFakes:
                 assert m.metric == pytest.approx(float((m.image[region] * weight).sum()) / 1e6, rel=1e-12)
                 ids.append(fid)
             assert np.all(np.diff(ids) == 1)  # one triggered frame per command
-            assert rig.counters()["camera_frames"] == 30 and rig.counters()["actuator_readbacks"] == 31
+            # One frame more: activation checks that the camera delivers before the laser goes on.
+            assert rig.counters()["camera_frames"] == 31 and rig.counters()["actuator_readbacks"] == 31
             start = len(instrument.snapshot())
             rig.deactivate()
             assert_safe_order(instrument.snapshot(), start)

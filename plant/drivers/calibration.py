@@ -137,8 +137,11 @@ class PvaMetric:
         x = (np.arange(w) - (w - 1) / 2) * pva.pixel_pitch_m
         y = (np.arange(h) - (h - 1) / 2) * pva.pixel_pitch_m
         self.weight = np.exp(-(x[None, :] ** 2 + y[:, None] ** 2) / pva.beta_m**2)
-        self.dark, self.reference = pva.dark, pva.reference
+        self._flat = self.weight.ravel()
+        # sum (I - dark) w = sum I w - dark sum w: one pass over the pixels, not two.
+        self._dark_term = pva.dark * float(self.weight.sum())
+        self.reference = pva.reference
 
     def __call__(self, image: np.ndarray) -> float:
-        region = np.asarray(image[self.rows, self.cols], dtype=np.float64)
-        return float(((region - self.dark) * self.weight).sum() / self.reference)
+        region = np.ravel(image[self.rows, self.cols]).astype(np.float64)
+        return (float(np.dot(region, self._flat)) - self._dark_term) / self.reference

@@ -202,6 +202,26 @@ class GenICamCamera:
         self._thread.start()
         self._call("AcquisitionStart", camera.start_acquisition)
 
+    def check_delivers(self, attempts: int = 3) -> CameraFrame:
+        """One complete frame (triggered, or the stream's next), trying up to ``attempts`` times.
+
+        For start-up only, before anything depends on the frames: the first buffer after the acquisition
+        starts can come back incomplete (seen with Aravis's fake: status timeout), and is counted as such.
+        """
+        error: CameraError | None = None
+        for _ in range(attempts):
+            before = self.delivered
+            if self.settings.acquisition is Acquisition.TRIGGERED:
+                self.trigger()
+            try:
+                return self.next_frame(after=before)
+            except CameraError as exc:
+                error = exc
+                if self._control_lost or self._thread_error is not None:
+                    break
+                self._unreachable = False  # a frame that did not come, not yet a camera that is gone
+        raise CameraError(f"camera {self.address}: no complete frame in {attempts} tries at start ({error})")
+
     def stop(self) -> None:
         """Stop the acquisition and its thread (idempotent)."""
         self._running.clear()

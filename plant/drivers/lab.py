@@ -119,6 +119,7 @@ class LabRig(Rig):
 
     def _on_activate(self) -> None:
         self.camera.start()
+        self.camera.check_delivers()  # a camera that shows nothing must not see the laser switched on
         self._activated_ns = time.time_ns()
         safe = self._description.safe_command
         self._safe = False
