@@ -189,6 +189,17 @@ def freerun(seconds: float, width: int = 256, height: int = 256, rate_hz: float 
 
 def bench_lab(frames: int = 500, writes: int = 1000, exchanges: int = 1000, channels: int = 57,
               freerun_s: float = 3.0, width: int = 256, height: int = 256) -> dict:
+    """Start both fakes and run the four cases (module docstring); a dict of p50/p99s, ratios and rates.
+
+    Args:
+        frames: triggered frames timed on each side.
+        writes: SCPI writes timed on each side (interleaved).
+        exchanges: lockstep SPGD exchanges on each rig.
+        channels: K, the actuator's channels.
+        freerun_s: seconds of free run at 1000 Hz.
+        width: image width, pixels.
+        height: image height, pixels.
+    """
     with ExitStack() as stack, tempfile.TemporaryDirectory() as tmp:
         resource = _fakes(stack, channels)
         out = {"camera": camera_round_trip(frames, width, height), "scpi": scpi_write(resource, channels, writes)}

@@ -40,6 +40,9 @@ SURFACE: dict[str, list[str]] = {
     "powerbeam.experiments.sweep": ["run_all", "choose_engine", "Engine", "SweepResult"],
     "powerbeam.experiments.estimate": ["estimate", "scheduled_wall"],
     "powerbeam.bench": ["bench_latency"],
+    "powerbeam.lab_bench": ["bench_lab"],
+    "powerbeam.fakes.camera": ["pattern", "serve"],
+    "powerbeam.fakes.instrument": ["FakeInstrument", "Fault", "Event"],
     "powerbeam.soak": ["soak"],
     "powerbeam.watchdog_bench": ["bench_watchdog"],
     # protocol
@@ -71,6 +74,13 @@ SURFACE: dict[str, list[str]] = {
     "plant.pva": ["PhotovoltaicArray", "smooth_strehl"],
     "plant.fft": ["get_backend"],
     "plant.drivers": ["load_driver"],
+    "plant.drivers.lab": ["LabRig", "LabConfig"],
+    "plant.drivers.calibration": ["LabCalibration", "ChannelCalibration", "ActuatorCalibration", "PvaCalibration",
+                                  "PvaMetric"],
+    "plant.drivers.genicam": ["GenICamCamera", "CameraSettings", "CameraFrame", "CameraCounters", "PixelFormat",
+                              "Acquisition", "CameraError"],
+    "plant.drivers.scpi": ["ActuatorInstrument", "LaserInstrument", "ScpiInstrument", "ScpiProfile", "load_profile",
+                           "parse_error", "InstrumentError"],
     "plant.core": ["PlantCore", "CommandVerdict"],
     "plant.service": ["PlantService", "PlantServiceConfig", "SafeAction"],
     # controller
