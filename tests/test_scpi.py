@@ -233,3 +233,17 @@ def test_the_fake_watchdog_switches_off_an_idle_output() -> None:
         while fake.output and time.monotonic() < deadline:
             time.sleep(0.02)
         assert not fake.output and fake.snapshot()[-1].kind == "watchdog"
+
+
+def test_without_pyvisa_or_aravis_the_drivers_say_what_to_install(monkeypatch) -> None:
+    """The lean install (scripts/install.sh without --test) has neither: one line naming the command."""
+    import sys
+
+    from plant.drivers.genicam import CameraError, GenICamCamera
+
+    monkeypatch.setitem(sys.modules, "pyvisa", None)
+    monkeypatch.setitem(sys.modules, "gi", None)
+    with pytest.raises(RigError, match=r"need pyvisa and pyvisa-py: run scripts/install.sh --test"):
+        ActuatorInstrument("TCPIP::127.0.0.1::5025::SOCKET").open()
+    with pytest.raises(CameraError, match=r"needs Aravis 0.8 .*run scripts/install.sh --test"):
+        GenICamCamera("127.0.0.1").open()

@@ -16,7 +16,7 @@ features and triggers). Every incomplete buffer is counted by its status and nev
 a gap in the frame ids (a frame whose every packet was lost) is counted as ``lost``.
 
 Settings that matter on loopback and on a real link (../shared/reference/hardware.md, measured here):
-the packet socket is disabled (with it on, 0 frames or ~7x the latency over loopback), a 4 MiB fixed
+the packet socket is disabled over loopback (with it on, 0 frames or ~7x the latency), a 4 MiB fixed
 socket buffer and 8000-byte packets (the 208 KiB default lost packets of 256x256 Mono16 under load).
 """
 
@@ -70,6 +70,8 @@ class CameraSettings(BaseModel):
     packet_size: int = Field(8000, ge=576, le=9000, description="GevSCPSPacketSize, bytes")
     socket_buffer_bytes: int = Field(4 * 1024 * 1024, ge=65536)
     buffers: int = Field(16, ge=2, le=1024, description="buffers pushed to the stream")
+    packet_socket: bool | None = Field(None, description="Aravis's packet socket: None = off on loopback, on "
+                                                          "otherwise (over loopback it gets no frames)")
     frame_timeout_s: float = Field(0.5, gt=0, description="no frame for this long is a CameraError")
 
 
@@ -171,8 +173,13 @@ class GenICamCamera:
             self._call("AcquisitionFrameRate", camera.set_frame_rate, s.frame_rate_hz)
         if camera.is_gv_device():
             self._call("GevSCPSPacketSize", camera.gv_set_packet_size, s.packet_size)
-            # Over loopback the packet socket gets no frames at all (../shared/reference/hardware.md).
-            camera.gv_set_stream_options(aravis.GvStreamOption.PACKET_SOCKET_DISABLED)
+            # Over loopback the packet socket gets no frames at all (../shared/reference/hardware.md);
+            # on a real link it saves the receive thread a copy per packet.
+            packet_socket = s.packet_socket
+            if packet_socket is None:
+                packet_socket = not camera.get_device().get_device_address().get_address().get_is_loopback()
+            if not packet_socket:
+                camera.gv_set_stream_options(aravis.GvStreamOption.PACKET_SOCKET_DISABLED)
         return self.identity
 
     def start(self) -> None:
