@@ -13,7 +13,7 @@ phase screens exp(i phi_j) between steps.
   into equal vacuum sub-steps, each followed by the absorbing window.
 - A super-Gaussian window exp(-(r / (0.47 N delta))^16) after every step absorbs light
   scattered to large angles (hard subaperture edges) before it wraps around the grid.
-- Sub-pixel wind offsets (plant/turbulence.py, :class:`~plant.turbulence.Wind`): the
+- Sub-pixel wind offsets (plant/turbulence/motion.py, :class:`~plant.turbulence.Wind`): the
   screen j is applied at an offset c_j of a fraction of a pixel as
   exp(i phi(x - c_j)) U = T_c [exp(i phi) T_-c U], with T the exact Fourier shift of the
   field. The shifts commute with the vacuum steps, so they cost only a phase ramp

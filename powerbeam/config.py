@@ -1,8 +1,9 @@
 """The typed configuration of a run: :class:`RunConfig`, what ``powerbeam run`` starts, as one frozen model.
 
 A RunConfig is data. ``powerbeam run --config FILE`` reads it from TOML (written by hand) or JSON, the
-command's flags and ``--set`` override it (:func:`apply_overrides`, :func:`route_settings`: the one place
-``--set`` is parsed and routed), the recording's ``run_config`` metadata is its whole dump, and every
+command's flags and ``--set`` override it (:func:`apply_overrides`; :func:`route_settings` routes each
+``--set plant.KEY=VALUE`` / ``controller.KEY=VALUE``, its value parsed by ``plant.scenarios.parse_overrides``),
+the recording's ``run_config`` metadata is its whole dump, and every
 experiment run directory holds the RunConfig that re-runs it over Zenoh (``config.toml``).
 
 The launcher derives each service's own frozen model from it (:meth:`RunConfig.plant_config`,

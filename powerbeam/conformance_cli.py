@@ -1,4 +1,4 @@
-"""``powerbeam conformance``: run the protocol conformance suite against a live plant (protocol/conformance.py)."""
+"""``powerbeam conformance``: run the protocol conformance suite against a live plant (protocol/conformance/)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,11 @@
-"""powerbeam protocol v1: keys, messages, the protobuf codec, and Zenoh session settings.
+"""powerbeam protocol v1, the bottom layer (imports no other package of the project).
+
+What it holds: the key expressions (``keys``), the messages (``messages``) and their protobuf codec
+(``codec``, ``wire``: large frames read without copying their pixels) with typed errors (``errors``);
+the Zenoh session, its QoS and how a loop waits for samples (``session``); the node runtime, status
+and liveliness (``node``, ``status``); latency histograms (``latency``); settings parsing
+(``settings``); atomic files (``files``); client functions (``control``, ``pingpong``, ``router``,
+``security``); and the conformance suite (``conformance``).
 
 The one schema source is ``protocol/powerbeam.proto``; ``powerbeam_pb2.py`` is
 generated from it (``python -m grpc_tools.protoc -Iprotocol --python_out=protocol

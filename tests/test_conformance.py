@@ -1,4 +1,4 @@
-"""The conformance suite (protocol/conformance.py): emulated rigs and the example driver pass, a broken plant fails."""
+"""The conformance suite (protocol/conformance/): emulated rigs and the example driver pass, a broken plant fails."""
 
 from __future__ import annotations
 

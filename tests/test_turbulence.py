@@ -1,4 +1,4 @@
-"""Validation of the phase screens (plant/turbulence.py) against their exact discrete expectation and theory.
+"""Validation of the phase screens (the plant/turbulence package) against their exact discrete expectation and theory.
 
 Tolerances: docs physics reference (shared/reference/physics.md). Fixed seeds throughout.
 """

@@ -210,7 +210,8 @@ class ExampleMopaRig(Rig):
         self._write(self._description.safe_command)
 
     def _on_shutdown(self) -> None:
-        """Close the devices; switch the laser off again, since after a fault deactivate() is skipped."""
+        """Close the devices; switch the laser off once more first: it costs nothing and covers a deactivation
+        that itself failed (after a fault, shutdown() runs _on_deactivate() before this hook)."""
         try:
             self.card.enable_output(False)
         except RuntimeError:

@@ -21,9 +21,6 @@ class ExperimentError(UserError, ValueError):
     """Unknown experiment or preset, or an invalid experiment option (one line, user-facing)."""
 
 
-"""Controllers whose iterations (SPGD) or training steps (AI, eq. (ts)) take an APPLY and a MEASURE."""
-
-
 @dataclass(frozen=True)
 class RunSpec:
     """A run of one controller on one rig for ``steps`` time steps, iterating/training for ``train_steps``."""
