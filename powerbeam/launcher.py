@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import shutil
 import signal
 import socket
 import subprocess
@@ -136,10 +137,26 @@ def launch(config: RunConfig, *, workdir: str | None = None, on_start=None) -> d
 
     Each child gets its service's frozen model as a JSON file in ``workdir`` (``plant.json``,
     ``controller.json``, ``recorder.json``: ``powerbeam plant --config plant.json``), next to its log.
-    Raises :class:`LaunchError` if a child fails or the run exceeds ``config.timeout_s``.
+    Raises :class:`LaunchError` if a child fails or the run exceeds ``config.timeout_s``. Without a
+    ``workdir`` they go to a temporary folder that is removed after a successful run and kept, named in the
+    error, after a failed one (``summary["logs"]`` names ``workdir`` when one was given).
     """
     tmp = Path(workdir or tempfile.mkdtemp(prefix="powerbeam-run-"))
     tmp.mkdir(parents=True, exist_ok=True)
+    try:
+        summary = _launch(config, tmp, on_start)
+    except LaunchError as exc:
+        if workdir is None:
+            raise LaunchError(f"{exc} (logs in {tmp})") from None
+        raise
+    if workdir is None:
+        shutil.rmtree(tmp, ignore_errors=True)
+    else:
+        summary["logs"] = str(tmp)
+    return summary
+
+
+def _launch(config: RunConfig, tmp: Path, on_start) -> dict:
     plant_ep, controller_ep, recorder_ep = (f"tcp/127.0.0.1:{port}" for port in free_ports(3))
     summary_path = tmp / "summary.json"
     recording_path = tmp / "recording.json"
@@ -179,7 +196,7 @@ def launch(config: RunConfig, *, workdir: str | None = None, on_start=None) -> d
                 if child is not controller:
                     child.check_running()
             if time.monotonic() > deadline:
-                raise LaunchError(f"run did not finish within {config.timeout_s:g} s (see logs in {tmp})")
+                raise LaunchError(f"run did not finish within {config.timeout_s:g} s")
             time.sleep(0.05)
     finally:
         # Controller first (it may still be publishing), then the plant, the recorder last (it drains).
@@ -191,5 +208,4 @@ def launch(config: RunConfig, *, workdir: str | None = None, on_start=None) -> d
         if recorder.poll() != 0 or not recording_path.exists():
             raise LaunchError(f"recorder failed (exit {recorder.poll()}): {recorder.last_words() or 'no output'}")
         summary["recording"] = json.loads(recording_path.read_text())
-    summary["logs"] = str(tmp)
     return summary

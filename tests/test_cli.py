@@ -93,10 +93,21 @@ def test_failed_child_is_named_and_others_stopped(tmp_path) -> None:
 
         threading.Thread(target=later, daemon=True).start()
 
-    with pytest.raises(LaunchError, match="plant exited early"):
+    with pytest.raises(LaunchError, match="plant exited early") as err:
         launch(parse_run_config({"timeout_s": 60, "controller": {"exchanges": 10_000_000},
                                  "recorder": {"out": str(tmp_path / "run.mcap")}}), on_start=kill_plant_soon)
     assert not descendants()
+    logs = Path(str(err.value).rsplit("(logs in ", 1)[1].rstrip(")"))  # a failed run keeps its logs, and says where
+    assert (logs / "plant.log").exists() and (logs / "controller.log").exists()
+
+
+def test_a_run_that_succeeds_leaves_no_temporary_folder(tmp_path, monkeypatch) -> None:
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    summary = launch(parse_run_config({"controller": {"exchanges": 20}, "recorder": {"enabled": False}}))
+    assert summary["exchanges"] == 20 and "logs" not in summary
+    assert not list(tmp_path.glob("powerbeam-run-*"))
 
 
 def _default_sigint() -> None:
