@@ -141,3 +141,35 @@ def test_ctrl_c_stops_everything(tmp_path) -> None:
                 p.kill()
             except psutil.NoSuchProcess:
                 pass
+
+
+def _readme_verbs() -> list[list[str]]:
+    """Every command of the README's command table: ``bench latency|plant`` is two, ``control status|train on``
+    two; words stop at the first option or placeholder (FILE, NAME, ...)."""
+    import re
+
+    rows = [line for line in (Path(__file__).parent.parent / "README.md").read_text().splitlines()
+            if line.startswith("| `powerbeam ")]
+    verbs = []
+    for row in rows:
+        pieces = row.split("`")[1].removeprefix("powerbeam ").replace("\\|", "|").split("|")
+        first = pieces[0].split()
+        prefix, alternatives = first[:-1], [first[-1]] + pieces[1:]
+        for alternative in alternatives:
+            words = prefix + alternative.split()
+            end = next((i for i, w in enumerate(words) if w.startswith("-") or re.fullmatch(r"[A-Z_.]+", w)),
+                       len(words))
+            verbs.append(words[:end])
+    return verbs
+
+
+def test_every_command_in_the_readme_exists_and_has_help() -> None:
+    from click.testing import CliRunner
+
+    from powerbeam.cli import cli
+
+    verbs = _readme_verbs()
+    assert len(verbs) >= 25 and ["bench", "lab"] in verbs and ["fake", "camera"] in verbs
+    for verb in verbs:
+        out = CliRunner().invoke(cli, [*verb, "--help"])
+        assert out.exit_code == 0 and "Usage: " in out.output, (verb, out.output)
