@@ -22,8 +22,8 @@ from controller.core import ControllerCore, FrameAccounting
 from controller.registry import ControllerName, build_controller, controller_info, load_saved
 from protocol import keys
 from protocol.codec import (
+    FrameDecoder,
     decode_control_request,
-    decode_frame,
     decode_frame_head,
     decode_rig_description,
     encode_command,
@@ -342,6 +342,7 @@ class ControllerService(Node):
         budget_ns = int(self.budget_us * 1000)
         k = desc.num_channels
         shape = desc.image_shape
+        decode_frame = FrameDecoder()  # this receiver's: it remembers the layout of its plant's frames
         freerun = desc.timing_mode is TimingMode.FREERUN
         watchdog = threading.Thread(target=self._watchdog, name="controller-watchdog", daemon=True)
         watchdog.start()

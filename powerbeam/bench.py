@@ -169,7 +169,7 @@ def hot_exchange(controller: str = "spgd", exchanges: int = 3000, warmup: int = 
     from controller.registry import build_controller
     from plant.core import PlantCore
     from plant.scenarios import make_rig
-    from protocol.codec import decode_command, decode_frame, decode_frame_head
+    from protocol.codec import FrameDecoder, decode_command, decode_frame_head
 
     clock = time.perf_counter_ns
     with make_rig("tracking") as rig:
@@ -178,6 +178,7 @@ def hot_exchange(controller: str = "spgd", exchanges: int = 3000, warmup: int = 
         k, shape = desc.num_channels, desc.image_shape
         core = ControllerCore(build_controller(controller, desc), desc)
         pixels = core.controller.uses_image  # as the service: a frame's head, or its payload
+        decode_frame = FrameDecoder()
         accounting = FrameAccounting()
         sums = np.zeros(6)
         payload = encode_command(core.start())
@@ -319,7 +320,7 @@ def bench_spgd(k: int = 57, image: tuple[int, int] = (256, 256), seconds: float 
     """Cost of one SPGD exchange (``step`` on a frame) for K channels, and of the same with the frame decoded
     from its payload, and from its head (what the controller service decodes for SPGD, docs/protocol.md)."""
     from controller.spgd import SPGD
-    from protocol.codec import decode_frame, decode_frame_head
+    from protocol.codec import FrameDecoder, decode_frame_head
     from protocol.messages import ChannelSpec, ImageSpec, RigDescription, TimingMode
 
     desc = RigDescription(rig="bench", scenario="beam",
@@ -333,6 +334,7 @@ def bench_spgd(k: int = 57, image: tuple[int, int] = (256, 256), seconds: float 
     frame = Frame(seq=1, command_seq=1, sim_time_s=0.0, metric=0.5, image=rng.random(image, dtype=np.float32),
                   control=np.zeros(k), pixel_pitch_m=1e-3)
     payload, head = encode_frame_parts(frame)
+    decode_frame = FrameDecoder()  # as the controller service: one per receiver
 
     def rate(fn) -> float:
         n = 0

@@ -14,7 +14,7 @@ import numpy as np
 
 from controller.core import ControllerCore
 from controller.registry import build_controller
-from protocol.codec import decode_command, decode_frame, decode_rig_description
+from protocol.codec import FrameDecoder, decode_command, decode_rig_description
 from protocol.errors import ProtocolError
 from recorder.reading import RecordingError, RecordingScan
 
@@ -31,6 +31,7 @@ def reevaluate(path: str | Path, controller: str, *, seed: int | None = None, ov
     core: ControllerCore | None = None
     waiting: list[tuple[str, bytes]] = []  # frames and commands seen before the rig description (normally none)
     produced: dict[int, object] = {}
+    decode_frame = FrameDecoder()
     recorded: dict[int, object] = {}
 
     def take(leaf: str, data: bytes) -> None:

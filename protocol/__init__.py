@@ -15,6 +15,7 @@ specification is docs/protocol.md.
 
 from protocol import keys
 from protocol.codec import (
+    FrameDecoder,
     decode_command,
     decode_control_reply,
     decode_control_request,
@@ -58,6 +59,7 @@ from protocol.messages import (
 
 __all__ = [
     "keys",
+    "FrameDecoder",
     "decode_command",
     "decode_control_reply",
     "decode_control_request",

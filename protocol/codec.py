@@ -44,7 +44,7 @@ from protocol.messages import (
     Status,
     TimingMode,
 )
-from protocol.wire import IMAGE_TAG, encode_varint, split_frame
+from protocol.wire import IMAGE_TAG, FrameSplitter, encode_varint, split_frame
 
 _PIXEL = np.dtype("<f4")
 _TIMING_TO_WIRE = {TimingMode.LOCKSTEP: pb.TIMING_MODE_LOCKSTEP, TimingMode.FREERUN: pb.TIMING_MODE_FREERUN}
@@ -186,18 +186,32 @@ def _image_prefix(shape: tuple[int, int], pixel_pitch_m: float) -> bytes:
     return prefix
 
 
+class FrameDecoder:
+    """A receiver's frame decoder: :func:`decode_frame` with the layout of its frames remembered
+    (:class:`protocol.wire.FrameSplitter`), so that each next frame of a plant is split without a walk."""
+
+    def __init__(self) -> None:
+        self.splitter = FrameSplitter()
+
+    def __call__(self, data: bytes, *, channels: int | None = None,
+                 image_shape: tuple[int, int] | None = None) -> Frame:
+        return decode_frame(data, channels=channels, image_shape=image_shape, splitter=self.splitter)
+
+
 def decode_frame(
-    data: bytes, *, channels: int | None = None, image_shape: tuple[int, int] | None = None
+    data: bytes, *, channels: int | None = None, image_shape: tuple[int, int] | None = None,
+    splitter: FrameSplitter | None = None,
 ) -> Frame:
     """Parse and validate a frame; ``channels`` (K) and ``image_shape`` (height, width) when known.
 
     The returned image is a read-only float32 view. For frames of 64 KiB and more it views the pixels in
-    ``data`` itself: protobuf parses the message around them (:func:`protocol.wire.split_frame`), so they
-    are not copied; smaller frames are parsed whole and view protobuf's copy.
+    ``data`` itself: protobuf parses the message around them (:mod:`protocol.wire`), so they are not copied;
+    smaller frames are parsed whole and view protobuf's copy. ``splitter`` remembers a layout between calls
+    (a receiver owns one: :class:`FrameDecoder`); without one each payload is walked.
     """
     if isinstance(data, (bytearray, memoryview)):
         data = bytes(data)  # a view of a buffer its owner may still change is not a frame
-    parts = split_frame(data) if isinstance(data, bytes) else None
+    parts = _split(data, splitter) if isinstance(data, bytes) else None
     if parts is None:  # not the plain layout, or not a frame: protobuf parses it whole and says what is wrong
         msg = _parse(pb.Frame(), data, "Frame")
         img = msg.image if msg.HasField("image") else None
@@ -224,6 +238,10 @@ def decode_frame(
     control = _frame_control(msg, "Frame", channels)
     image = np.frombuffer(buffer, dtype=_PIXEL, count=nbytes // _PIXEL.itemsize, offset=offset)
     return _frame(msg, control, image.reshape(img.height, img.width), img.pixel_pitch_m)
+
+
+def _split(data: bytes, splitter: FrameSplitter | None):
+    return split_frame(data) if splitter is None else splitter.split(data)
 
 
 def _frame(msg: Message, control: np.ndarray, image: np.ndarray | None, pixel_pitch_m: float) -> Frame:

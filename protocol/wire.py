@@ -2,7 +2,7 @@
 
 A frame is a 256 KiB protobuf message of which all but a few hundred bytes are one length-delimited field,
 ``Frame.image.data``. Parsing it with protobuf copies those pixels into a new ``bytes`` object; the
-receiver then views that copy. :func:`split_frame` instead walks the wire format (tags and lengths only,
+receiver then views that copy. :class:`FrameSplitter` instead walks the wire format (tags and lengths only,
 never the pixels) and returns the message without its pixels, parsed by protobuf, and where the
 pixels are, for ``np.frombuffer`` to view in the payload itself. The wire format is unchanged: any
 protobuf encoder's frame is read the same way, and a generic decoder still reads every frame.
@@ -13,7 +13,7 @@ returns ``None`` and the caller lets protobuf parse the whole payload, so its se
 stay the reference.
 
 The frames of one plant repeat their image field byte for byte up to the pixels (the same shape, pitch
-and encoding every frame), and protobuf writes it last. So the split remembers that run of bytes from the
+and encoding every frame), and protobuf writes it last. So a receiver's splitter remembers that run of bytes from the
 last frame it walked (:class:`Layout`), and the next frame is split without walking when its payload ends
 with the same run and its pixels: if the bytes before it parse as a Frame (protobuf says they are whole
 fields, so the run starts a field), the payload is that message with the remembered image field merged
@@ -63,8 +63,6 @@ class Layout(NamedTuple):
     """The head's image field: its tag, length and the Image's fields other than ``data``."""
 
 
-_layout: Layout | None = None
-"""The layout of the last frame split by walking (one object, replaced whole: safe across threads)."""
 
 
 def _varint(data: bytes, pos: int) -> tuple[int, int]:
@@ -124,34 +122,58 @@ def _only_field(data: bytes, start: int, end: int, number: int) -> tuple[int, in
     return found if pos == end else None
 
 
+class FrameSplitter:
+    """Splits frame payloads around their pixels, remembering the :class:`Layout` of the last frame it walked.
+
+    One per receiver (a controller service, a recording's reader): the layout it remembers is that of the
+    frames it reads, and no state is shared between receivers. The layout is one object, replaced whole, so a
+    splitter may be used from several threads.
+    """
+
+    def __init__(self) -> None:
+        self.layout: Layout | None = None
+
+    def split(self, data: bytes) -> FrameParts | None:
+        """The parts of a frame payload in the plain layout, or None (let protobuf parse it whole, and say
+        what is wrong): always None for payloads under :data:`SPLIT_MIN_BYTES`, and for a head protobuf cannot
+        parse."""
+        parts, layout = _split(data, self.layout)
+        if layout is not None:
+            self.layout = layout
+        return parts
+
+
 def split_frame(data: bytes) -> FrameParts | None:
-    """The parts of a frame payload in the plain layout, or None (let protobuf parse it whole, and say what is
-    wrong): always None for payloads under :data:`SPLIT_MIN_BYTES`, and for a head protobuf cannot parse."""
-    global _layout
+    """:meth:`FrameSplitter.split` with nothing remembered (each payload walked)."""
+    return _split(data, None)[0]
+
+
+def _split(data: bytes, layout: Layout | None) -> tuple[FrameParts | None, Layout | None]:
+    """The parts of ``data`` (tried first as ``layout``, then walked) and the layout learned by a walk."""
     if len(data) < SPLIT_MIN_BYTES:
-        return None
-    layout = _layout
+        return None, None
     if layout is not None:
         parts = _split_as(data, layout)
         if parts is not None:
-            return parts
+            return parts, None
     try:
         image = _only_field(data, 0, len(data), _IMAGE)
         if image is None:
-            return None
+            return None, None
         image_tag, image_start, image_end = image
         pixels = _only_field(data, image_start, image_end, _DATA)
     except (IndexError, ValueError):
-        return None
+        return None, None
     if pixels is None:
-        return None
+        return None, None
     data_tag, offset, end = pixels
     image_head = data[image_start:data_tag] + data[end:image_end]
     image_field = IMAGE_TAG + encode_varint(len(image_head)) + image_head
+    learned = None
     if end == image_end == len(data):  # protobuf's own order: the image last, its pixels last in it
-        _layout = Layout(data[image_tag:offset], end - offset, image_field)
+        learned = Layout(data[image_tag:offset], end - offset, image_field)
     message = _parsed(b"".join((data[:image_tag], image_field, data[image_end:])))
-    return None if message is None else FrameParts(message, offset, end - offset)
+    return (None if message is None else FrameParts(message, offset, end - offset)), learned
 
 
 def _parsed(head: bytes) -> Message | None:

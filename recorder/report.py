@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.codec import decode_command, decode_frame, decode_rig_description
+from protocol.codec import FrameDecoder, decode_command, decode_rig_description
 from protocol.errors import ProtocolError
 from protocol.messages import FrameFlag
 from recorder.reading import RecordingScan
@@ -81,6 +81,8 @@ def analyse(scan: RecordingScan) -> RecordingAnalysis:
         if d is None:
             return {}
         return {"channels": d.num_channels, "image_shape": d.image_shape}
+
+    decode_frame = FrameDecoder()
 
     def take(leaf: str, data: bytes) -> None:
         try:

@@ -18,6 +18,8 @@ from protocol import Frame, ProtocolError, codec, decode_frame, encode_frame, wi
 from protocol import powerbeam_pb2 as pb
 from protocol.wire import SPLIT_MIN_BYTES, encode_varint, split_frame
 
+DECODER = codec.FrameDecoder()
+"""The receiver of these tests: its splitter remembers the layout of the last frame it walked."""
 K = 7
 BIG = (128, 160)  # 80 KiB of pixels: split
 SMALL = (16, 12)  # parsed whole
@@ -34,9 +36,9 @@ def _outcome(data: bytes, split: bool):
     """What decoding gives: the frame's fields and pixels, or the error's type and text."""
     try:
         if split:
-            f = decode_frame(data, channels=K, image_shape=BIG)
+            f = DECODER(data, channels=K, image_shape=BIG)
         else:
-            with mock.patch.object(codec, "split_frame", lambda _: None):
+            with mock.patch.object(codec, "_split", lambda *_: None):
                 f = decode_frame(data, channels=K, image_shape=BIG)
     except ProtocolError as exc:
         return type(exc).__name__, str(exc)
@@ -105,7 +107,7 @@ def test_layouts_other_encoders_may_write_read_as_protobuf_reads_them() -> None:
         == seqs["unknown fields in the image"] == seqs["pixels before the image's other fields"]
     assert seqs["image field twice"][-1] == make_frame(seed=4).image.tobytes()
     assert seqs["pixels twice"][-1] == bytes(frame.image.nbytes)
-    wire._layout = None  # the walk leaves both to protobuf (a remembered layout splits the first: below)
+    DECODER.splitter.layout = None  # the walk leaves both to protobuf (a remembered layout splits the first: below)
     assert split_frame(layouts["image field twice"]) is None and split_frame(layouts["pixels twice"]) is None
 
 
@@ -120,9 +122,9 @@ def test_every_cut_of_a_large_frame_is_rejected_alike() -> None:
 
 def _learn(data: bytes) -> bytes:
     """Split ``data`` by walking, so that the split remembers its layout; returns ``data``."""
-    wire._layout = None
+    DECODER.splitter.layout = None
     with mock.patch.object(wire, "_only_field", wraps=wire._only_field) as walk:
-        parts = split_frame(data)
+        parts = DECODER.splitter.split(data)
     assert parts is not None and walk.called  # walked
     return data
 
@@ -133,7 +135,7 @@ def test_the_next_frame_of_a_layout_is_split_without_walking() -> None:
     _learn(encode_frame(make_frame()))
     data = encode_frame(Frame(**{**make_frame(seed=6).__dict__, "seq": 10_000_000, "metric": 0.25}))
     with mock.patch.object(wire, "_only_field", side_effect=AssertionError("walked")):
-        parts = split_frame(data)
+        parts = DECODER.splitter.split(data)
         assert parts is not None and parts.message.seq == 10_000_000
         assert _same(data)[0] == 10_000_000
 
@@ -147,7 +149,7 @@ def test_payloads_that_only_end_like_the_layout_read_as_protobuf_reads_them() ->
     tail = _field(15, 2, image)  # the image field, its pixels last
     data = _learn(head + tail)
     assert data == encode_frame(frame)
-    layout = wire._layout
+    layout = DECODER.splitter.layout
     swallowed = head + _field(20, 2, b"x" * 3 + layout.image_field)[:-len(layout.image_field)]
     cases = {
         # a field 20 whose length covers the remembered image field (not in the payload) and more
@@ -192,3 +194,13 @@ def test_a_buffer_that_is_not_bytes_is_copied_first(kind) -> None:
     before = f.image.copy()
     buffer[-4:] = b"\xff\xff\xff\xff"
     np.testing.assert_array_equal(f.image, before)
+
+
+def test_receivers_share_no_layout() -> None:
+    """Each receiver's decoder remembers its own frames' layout; the module keeps none (no global state)."""
+    first, second = codec.FrameDecoder(), codec.FrameDecoder()
+    first(encode_frame(make_frame()), channels=K, image_shape=BIG)
+    assert first.splitter.layout is not None and second.splitter.layout is None
+    split_frame(encode_frame(make_frame(seed=5)))
+    assert second.splitter.layout is None
+    assert not [name for name, value in vars(wire).items() if isinstance(value, wire.Layout)]

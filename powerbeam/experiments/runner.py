@@ -105,9 +105,10 @@ def teacher_frames(path: Path, until_s: float | None) -> tuple[np.ndarray, np.nd
 
     Probe frames (MEASURE, flag PROBE) are left out: the network is fitted to the control state.
     """
-    from protocol.codec import decode_frame
+    from protocol.codec import FrameDecoder
     from recorder.reading import RecordingError, RecordingScan
 
+    decode_frame = FrameDecoder()
     images, controls, metrics = [], [], []
     for message in RecordingScan(path).messages(["*/frame"]):
         frame = decode_frame(message.data)
