@@ -163,18 +163,24 @@ def recorder_bench_command(duration, compressions, as_json, quiet):
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
 @click.option("--repeats", type=click.IntRange(min=1), default=200, show_default=True,
               help="AI: timed calls per figure (after a tenth as many warm-up calls, at least 10)")
+@click.option("--k", type=click.IntRange(min=1), default=57, show_default=True, help="channels K")
+@click.option("--image", type=(click.IntRange(min=8), click.IntRange(min=8)), default=(256, 256), show_default=True,
+              help="image height and width, pixels")
+@click.option("--preset", "presets", multiple=True, help="AI topology presets (default: paper and compact)")
+@click.option("--threads", type=click.IntRange(min=1), default=None, help="torch threads for the AI (default: torch's)")
 @click.option("--json", "as_json", is_flag=True)
-def controller_bench_command(duration, device, repeats, as_json):
-    """SPGD step cost (K = 57) and, when available, AI inference and training-update cost per preset."""
+def controller_bench_command(duration, device, repeats, k, image, presets, threads, as_json):
+    """SPGD step cost and, when available, AI inference and training-update cost per topology preset."""
     from powerbeam.bench import bench_spgd
 
-    r = {"spgd": bench_spgd(seconds=duration)}
+    r = {"spgd": bench_spgd(k=k, image=tuple(image), seconds=duration)}
     try:
         from controller.ai.bench import bench_ai
     except ImportError:
         bench_ai = None
     if bench_ai is not None:
-        r["ai"] = bench_ai(device=device, repeats=repeats)
+        r["ai"] = bench_ai(tuple(presets) or ("paper", "compact"), device=device, k=k, image=tuple(image),
+                           repeats=repeats, threads=threads)
     if as_json:
         click.echo(json.dumps(r, indent=2))
         return

@@ -5,13 +5,12 @@
 - training update: one weight update over a full N_ws-step window (re-run of the
   training replica, the single backward pass, the optimizer step).
 
-Run ``python -m controller.ai.bench`` for the default report (K = 57, 256 x 256).
+``powerbeam bench controller`` runs it (K = 57, 256 x 256 by default; ``--k``, ``--image``, ``--preset``,
+``--threads``, ``--device``).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import time
 
 import numpy as np
@@ -106,20 +105,3 @@ def bench_ai(
     for preset in presets:
         results[preset] = bench_preset(preset, description, device, repeats, window, threads, overrides)
     return results
-
-
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--k", type=int, default=57)
-    parser.add_argument("--image", type=int, nargs=2, default=(256, 256))
-    parser.add_argument("--repeats", type=int, default=200)
-    parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("--presets", nargs="+", default=["paper", "compact"])
-    args = parser.parse_args()
-    report = bench_ai(tuple(args.presets), args.device, args.k, tuple(args.image), args.repeats, threads=args.threads)
-    print(json.dumps(report, indent=2))
-
-
-if __name__ == "__main__":
-    main()
