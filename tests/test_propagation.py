@@ -56,6 +56,22 @@ def test_vacuum_gaussian_beam_matches_analytic(backend):
     assert math.sqrt(w2) == pytest.approx(0.0870, abs=0.0005)
 
 
+@pytest.mark.parametrize("paraxial", [True, False])
+def test_angular_spectrum_propagates_a_gaussian_beam_as_the_closed_form(paraxial):
+    """One step of 1 km (inside N delta^2 / lambda = 2.35 km): the field, phase included, is the paraxial
+    Gaussian beam's closed form to 1e-4 of its peak, and backward() returns the waist. The non-paraxial
+    kernel differs from the paraxial one by ~z (k_perp / k)^4 k / 8, 1e-7 rad for this beam: the same
+    closed form holds (a kernel of the wrong distance, or sign, misses it by its peak: see the last check)."""
+    n, delta, z, w0 = 256, 0.8 / 256, 1000.0, 0.02
+    asp = AngularSpectrum(n, delta, LAMBDA, z, paraxial=paraxial)
+    out = asp.forward(_gaussian(n, delta, w0))
+    ref = _gaussian_at(n, delta, w0, z)
+    assert np.max(np.abs(out - ref)) / np.abs(ref).max() <= 1e-4
+    waist = asp.backward(ref.astype(np.complex64))
+    assert np.max(np.abs(waist - _gaussian(n, delta, w0))) <= 1e-4
+    assert np.max(np.abs(out - _gaussian_at(n, delta, w0, -z))) / np.abs(ref).max() > 0.1  # the sign matters
+
+
 def test_angular_spectrum_conserves_power_and_inverts():
     n, delta = 128, 0.8 / 256
     rng = np.random.default_rng(1)
