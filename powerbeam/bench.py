@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from powerbeam.launcher import Child, free_port, free_ports, powerbeam_argv
+from powerbeam.processes import ProcessGroup, free_port, free_ports
 from protocol.codec import encode_command, encode_frame_parts
 from protocol.latency import latency_summary
 from protocol.messages import Command, Frame
@@ -54,19 +54,6 @@ def payload_sizes(scenario: str = "tracking", preset: str | None = None) -> tupl
     return len(encode_command(command)), len(encode_frame_parts(frame)[0]), len(head)
 
 
-def _wait(children: list[Child], main: Child, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while main.poll() is None:
-        for c in children:
-            if c is not main and c.poll() is not None:
-                raise RuntimeError(f"{c.name} exited early ({c.poll()}): {c.last_words()}")
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"{main.name} did not finish within {timeout_s:g} s")
-        time.sleep(0.05)
-    if main.poll() != 0:
-        raise RuntimeError(f"{main.name} failed ({main.poll()}): {main.last_words()}")
-
-
 def child_args(wait: WaitConfig, side: int, threads: ZenohThreads = ZenohThreads.SHARED) -> list[str]:
     """Command-line flags of ``wait`` and Zenoh's ``threads`` for a child: the responder (pong, plant: side 0)
     gets the first pinned CPU, the initiator (ping, controller: side 1) the second."""
@@ -80,19 +67,12 @@ def _raw_case(tmp: Path, duration_s: float, sizes: tuple[int, int, int], rig: st
               wait: WaitConfig, threads: ZenohThreads) -> tuple[dict, list[float]]:
     ep = f"tcp/127.0.0.1:{free_port()}"
     out = tmp / "raw.json"
-    pong = Child("pong", powerbeam_argv() + ["bench", "pong", "--rig", rig, "--listen", ep, "--bytes", str(sizes[1]),
-                                     "--head-bytes", str(sizes[2]), *child_args(wait, 0, threads)], tmp / "pong.log")
-    ping = Child("ping", powerbeam_argv() + ["bench", "ping", "--rig", rig, "--connect", ep, "--bytes", str(sizes[0]),
-                                     "--duration", str(duration_s), "--out", str(out), *child_args(wait, 1, threads)],
-                 tmp / "ping.log")
-    children = [pong, ping]
-    try:
-        for c in children:
-            c.start()
-        _wait(children, ping, duration_s + 60)
-    finally:
-        for c in children[::-1]:
-            c.stop()
+    with ProcessGroup(tmp) as group:
+        group.powerbeam("pong", "bench", "pong", "--rig", rig, "--listen", ep, "--bytes", str(sizes[1]),
+                        "--head-bytes", str(sizes[2]), *child_args(wait, 0, threads))
+        ping = group.powerbeam("ping", "bench", "ping", "--rig", rig, "--connect", ep, "--bytes", str(sizes[0]),
+                               "--duration", str(duration_s), "--out", str(out), *child_args(wait, 1, threads))
+        group.wait_for(ping, duration_s + 60)
     data = json.loads(out.read_text())
     return data["summary"], data["rtt_us"]
 
@@ -104,23 +84,16 @@ def _loop_case(tmp: Path, name: str, controller: str, duration_s: float, rig: st
     wait = wait or WaitConfig()
     plant_ep, ctrl_ep = (f"tcp/127.0.0.1:{port}" for port in free_ports(2))
     summary, samples, plant_summary = tmp / f"{name}.json", tmp / f"{name}_rtt.json", tmp / f"{name}_plant.json"
-    plant = Child(f"{name}-plant", powerbeam_argv() + ["plant", "--rig", rig, "--listen", plant_ep, "--mode", mode,
-                                               "--frame-rate", str(frame_rate), "--budget-us", str(budget_us),
-                                               "--summary", str(plant_summary), *child_args(wait, 0, threads)],
-                  tmp / f"{name}_plant.log")
-    ctrl = Child(f"{name}-controller", powerbeam_argv() + [
-        "controller", "--rig", rig, "--listen", ctrl_ep, "--connect", plant_ep, "--controller", controller,
-        "--exchanges", "0", "--duration", str(duration_s), "--warmup", "200", "--budget-us", str(budget_us),
-        "--summary", str(summary), "--samples", str(samples), "--quiet", *child_args(wait, 1, threads)],
-                 tmp / f"{name}_controller.log")
-    children = [plant, ctrl]
-    try:
-        for c in children:
-            c.start()
-        _wait(children, ctrl, duration_s + 60)
-    finally:
-        for c in (ctrl, plant):
-            c.stop()
+    with ProcessGroup(tmp, stop_order=(f"{name}_controller", f"{name}_plant")) as group:
+        group.powerbeam(f"{name}_plant", "plant", "--rig", rig, "--listen", plant_ep, "--mode", mode,
+                        "--frame-rate", str(frame_rate), "--budget-us", str(budget_us),
+                        "--summary", str(plant_summary), *child_args(wait, 0, threads))
+        ctrl = group.powerbeam(
+            f"{name}_controller", "controller", "--rig", rig, "--listen", ctrl_ep, "--connect", plant_ep,
+            "--controller", controller, "--exchanges", "0", "--duration", str(duration_s), "--warmup", "200",
+            "--budget-us", str(budget_us), "--summary", str(summary), "--samples", str(samples), "--quiet",
+            *child_args(wait, 1, threads))
+        group.wait_for(ctrl, duration_s + 60)
     return (json.loads(summary.read_text()), json.loads(samples.read_text())["rtt_us"],
             json.loads(plant_summary.read_text()) if plant_summary.exists() else {})
 

@@ -19,11 +19,8 @@ not on the measuring process's interpreter. Each case times the same span and th
 from __future__ import annotations
 
 import socket
-import subprocess
-import sys
 import tempfile
 import time
-from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -33,8 +30,8 @@ from plant.drivers.genicam import Acquisition, CameraSettings, GenICamCamera, _a
 from plant.drivers.lab import LabConfig, LabRig
 from plant.drivers.scpi import ActuatorInstrument
 from plant.scenarios import make_rig
-from powerbeam.launcher import free_ports
 from powerbeam.loop import run_inprocess
+from powerbeam.processes import ProcessGroup, free_ports
 
 CAMERA = "127.0.0.1"
 
@@ -44,25 +41,13 @@ def _percentiles(seconds: list[float]) -> dict[str, float]:
     return {"p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99)), "n": int(us.size)}
 
 
-@contextmanager
-def _process(argv: list[str]):
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        line = proc.stdout.readline()
-        if not line.startswith("ready"):
-            raise RuntimeError(f"{' '.join(argv)} did not start: {line}{proc.stdout.read()}")
-        yield line.split()[1]
-    finally:
-        proc.terminate()
-        proc.wait(10)
-
-
-def _fakes(stack: ExitStack, channels: int) -> str:
+def _fakes(group: ProcessGroup, channels: int) -> str:
     """Start both fakes; returns the instrument's VISA resource."""
-    stack.enter_context(_process([sys.executable, "-m", "powerbeam.cli", "fake", "camera", "--address", CAMERA]))
-    port = free_ports(1)[0]
-    return stack.enter_context(_process([sys.executable, "-m", "powerbeam.cli", "fake", "instrument",
-                                         "--port", str(port), "--channels", str(channels)]))
+    camera = group.powerbeam("fake-camera", "fake", "camera", "--address", CAMERA)
+    instrument = group.powerbeam("fake-instrument", "fake", "instrument", "--port", str(free_ports(1)[0]),
+                                 "--channels", str(channels))
+    group.wait_ready(camera)
+    return group.wait_ready(instrument)
 
 
 def camera_round_trip(frames: int, width: int, height: int) -> dict:
@@ -200,8 +185,8 @@ def bench_lab(frames: int = 500, writes: int = 1000, exchanges: int = 1000, chan
         width: image width, pixels.
         height: image height, pixels.
     """
-    with ExitStack() as stack, tempfile.TemporaryDirectory() as tmp:
-        resource = _fakes(stack, channels)
+    with tempfile.TemporaryDirectory() as tmp, ProcessGroup(Path(tmp) / "fakes") as group:
+        resource = _fakes(group, channels)
         out = {"camera": camera_round_trip(frames, width, height), "scpi": scpi_write(resource, channels, writes)}
         out["lockstep"] = lockstep_rates(resource, channels, exchanges, width, height, Path(tmp))
         floor_s = (out["camera"]["floor"]["p50_us"] + out["scpi"]["floor"]["p50_us"] * 2) / 1e6

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from powerbeam.launcher import Child, LaunchError, free_ports, powerbeam_argv
+from powerbeam.processes import ProcessGroup, free_ports
 from protocol import FrameFlag, decode_frame, keys
 from protocol.session import TransportConfig
 
@@ -52,53 +52,38 @@ class _Observer:
         self.session.close()
 
 
-def _wait(condition: Callable[[], bool], timeout_s: float, what: str, children: list[Child]) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        for child in children:
-            child.check_running()
-        if time.monotonic() > deadline:
-            raise LaunchError(f"{what} within {timeout_s:g} s")
-        time.sleep(0.01)
-
-
 def _trial(tmp: Path, index: int, frame_rate_hz: float, watchdog_ms: float, run_s: float) -> dict:
     rig = f"wd{index}"
     plant_ep, ctrl_ep = (f"tcp/127.0.0.1:{port}" for port in free_ports(2))
     common = ["--rig", rig]
-    plant = Child("plant", powerbeam_argv() + ["plant", *common, "--listen", plant_ep, "--mode", "freerun",
-                                       "--frame-rate", str(frame_rate_hz), "--watchdog-ms", str(watchdog_ms)],
-                  tmp / f"plant{index}.log")
-    controller = Child("controller", powerbeam_argv() + ["controller", *common, "--listen", ctrl_ep,
-                                                         "--connect", plant_ep, "--controller", "spgd",
-                                                         "--exchanges", "0", "--quiet"],
-                       tmp / f"controller{index}.log")
     observer = None
-    try:
-        plant.start()
-        observer = _Observer(rig, plant_ep)
-        controller.start()
+    with ProcessGroup(tmp / f"trial{index}", stop_order=("controller", "plant")) as group:
+        try:
+            group.powerbeam("plant", "plant", *common, "--listen", plant_ep, "--mode", "freerun",
+                                    "--frame-rate", str(frame_rate_hz), "--watchdog-ms", str(watchdog_ms))
+            observer = _Observer(rig, plant_ep)
+            controller = group.powerbeam("controller", "controller", *common, "--listen", ctrl_ep,
+                                         "--connect", plant_ep, "--controller", "spgd", "--exchanges", "0", "--quiet")
 
-        def looping() -> bool:
-            recent = observer.snapshot()[-20:]
-            return len(recent) == 20 and not any(s[1] & FrameFlag.SAFE_STATE for s in recent)
+            def looping() -> bool:
+                recent = observer.snapshot()[-20:]
+                return len(recent) == 20 and not any(s[1] & FrameFlag.SAFE_STATE for s in recent)
 
-        _wait(looping, 30, "the loop did not start (frames stayed in the safe state)", [plant, controller])
-        time.sleep(run_s)
-        t_kill = time.monotonic()
-        controller.process.send_signal(signal.SIGKILL)
-        controller.process.wait()
+            group.wait_until(looping, 30, "the loop did not start (frames stayed in the safe state)")
+            time.sleep(run_s)
+            t_kill = time.monotonic()
+            controller.process.send_signal(signal.SIGKILL)
+            controller.process.wait()
+            group.children.remove(controller)  # gone on purpose: the wait below watches the plant alone
 
-        def safe_after_kill() -> bool:
-            return any(s[0] > t_kill and s[1] & FrameFlag.SAFE_STATE for s in observer.snapshot())
+            def safe_after_kill() -> bool:
+                return any(s[0] > t_kill and s[1] & FrameFlag.SAFE_STATE for s in observer.snapshot())
 
-        _wait(safe_after_kill, max(2.0, 100 * watchdog_ms / 1e3), "no SAFE_STATE frame after the kill", [plant])
-        stamps = observer.snapshot()
-    finally:
-        if observer is not None:
-            observer.close()
-        for child in (controller, plant):
-            child.stop()
+            group.wait_until(safe_after_kill, max(2.0, 100 * watchdog_ms / 1e3), "no SAFE_STATE frame after the kill")
+            stamps = observer.snapshot()
+        finally:
+            if observer is not None:
+                observer.close()
     first_safe = next(s for s in stamps if s[0] > t_kill and s[1] & FrameFlag.SAFE_STATE)
     last_command = max(s[2] for s in stamps if s[3] < first_safe[3])
     applied = min(s[3] for s in stamps if s[2] == last_command)  # the frame that applied it

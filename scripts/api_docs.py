@@ -32,6 +32,7 @@ SURFACE: dict[str, list[str]] = {
     "powerbeam.config": ["RunConfig", "RunPlant", "RunController", "RunRecorder", "PlantConfig", "load_run_config",
                          "parse_run_config", "write_run_config", "apply_overrides", "route_settings", "ConfigError"],
     "powerbeam.launcher": ["launch", "LaunchError"],
+    "powerbeam.processes": ["ProcessGroup", "Child", "free_ports", "powerbeam_argv"],
     "powerbeam.loop": ["run_inprocess", "LoopResult"],
     "powerbeam.reevaluate": ["reevaluate"],
     "powerbeam.experiments": ["runs", "RunSpec", "ExperimentError"],

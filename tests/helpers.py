@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import sys
 import threading
 import time
 from pathlib import Path
@@ -12,12 +11,13 @@ import numpy as np
 import psutil
 import zenoh
 
-from powerbeam.launcher import Child
+from powerbeam.processes import Child, powerbeam_argv
 from protocol import keys
 from protocol.messages import ChannelSpec, Geometry, ImageSpec, RigDescription, TimingMode
 from protocol.session import TransportConfig, loopback
 
-ENTRY = [sys.executable, "-m", "powerbeam.cli"]
+ENTRY = powerbeam_argv()
+"""How every test starts ``powerbeam``: this interpreter, the installed package (powerbeam.processes)."""
 
 
 def service(name: str, tmp: Path, *args: str) -> Child:

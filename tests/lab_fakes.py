@@ -7,8 +7,7 @@ group ``gige``: pytest-xdist runs them one after another on one worker.
 
 from __future__ import annotations
 
-import subprocess
-import sys
+import tempfile
 import textwrap
 from contextlib import contextmanager
 from pathlib import Path
@@ -17,6 +16,7 @@ import psutil
 import pytest
 
 from powerbeam.fakes.instrument import Event
+from powerbeam.processes import ProcessGroup
 
 try:
     import gi
@@ -39,23 +39,14 @@ GVCP_PORT = 3956
 
 @contextmanager
 def fake_camera(lost_ratio: float = 0.0, trigger_hz: float = 2000.0):
-    """A fake camera process on 127.0.0.1 until the block ends (or the test kills it: ``.kill()``)."""
+    """A fake camera process on 127.0.0.1 until the block ends (or the test kills it: ``.process.kill()``)."""
     taken = [c.pid for c in psutil.net_connections(kind="udp4") if c.laddr and c.laddr.port == GVCP_PORT]
     assert not taken, f"another process (pid {taken}) serves GVCP on port {GVCP_PORT}: stop it, it would answer too"
-    proc = subprocess.Popen([sys.executable, "-m", "powerbeam.fakes.camera", "--address", CAMERA,
-                             "--lost-ratio", str(lost_ratio), "--trigger-hz", str(trigger_hz)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        line = proc.stdout.readline()
-        assert line.startswith("ready"), f"fake camera did not start: {line}{proc.stdout.read()}"
-        yield proc
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
+    with tempfile.TemporaryDirectory() as tmp, ProcessGroup(tmp) as group:
+        camera = group.powerbeam("fake-camera", "fake", "camera", "--address", CAMERA, "--lost-ratio",
+                                 str(lost_ratio), "--trigger-hz", str(trigger_hz))
+        group.wait_ready(camera)
+        yield camera
 
 
 CHANNELS = 4

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -18,11 +17,11 @@ from powerbeam.launcher import launch
 from powerbeam.loop import run_inprocess
 from protocol.control import ask
 from protocol.session import TransportConfig, loopback
+from tests.helpers import ENTRY as POWERBEAM
 from tests.helpers import descendants, service
 
 pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
 
-POWERBEAM = [sys.executable, "-m", "powerbeam.cli"]
 
 
 def test_ai_train_save_then_load_and_infer_over_zenoh(tmp_path) -> None:

@@ -5,15 +5,14 @@ from __future__ import annotations
 import json
 import math
 import subprocess
-import sys
 
 import pytest
 
+from tests.helpers import ENTRY as POWERBEAM
 from tests.helpers import descendants
 
 pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
 
-POWERBEAM = [sys.executable, "-m", "powerbeam.cli"]
 FIGURES = ("rtt_p50_us", "rtt_p90_us", "rtt_p99_us", "rtt_p999_us", "rtt_max_us", "jitter_us", "exchanges_per_s")
 
 

@@ -15,11 +15,11 @@ import pytest
 
 from powerbeam.config import parse_run_config
 from powerbeam.launcher import LaunchError, launch
+from tests.helpers import ENTRY as POWERBEAM
 from tests.helpers import assert_one_line, descendants, recorded_phase_means
 
 pytestmark = pytest.mark.hil  # services as processes / Zenoh sessions (`-m "not hil"` skips)
 
-POWERBEAM = [sys.executable, "-m", "powerbeam.cli"]
 
 
 def powerbeam(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:

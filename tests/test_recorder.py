@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -24,9 +23,8 @@ from recorder.recover import recover
 from recorder.report import report
 from recorder.service import fresh_path
 from recorder.writer import RecordingWriter, WriterConfig
+from tests.helpers import ENTRY as POWERBEAM
 from tests.helpers import Tap, descendants, service, wait_exit
-
-POWERBEAM = [sys.executable, "-m", "powerbeam.cli"]
 
 
 @pytest.fixture(scope="module")

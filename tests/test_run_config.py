@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -28,8 +27,7 @@ from powerbeam.loop import run_inprocess
 from protocol.codec import decode_frame
 from protocol.messages import CommandKind
 from recorder.reading import RecordingScan
-
-POWERBEAM = [sys.executable, "-m", "powerbeam.cli"]
+from tests.helpers import ENTRY as POWERBEAM
 
 
 def example() -> RunConfig:
