@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import tempfile
 import textwrap
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -46,7 +47,14 @@ def fake_camera(lost_ratio: float = 0.0, trigger_hz: float = 2000.0):
         camera = group.powerbeam("fake-camera", "fake", "camera", "--address", CAMERA, "--lost-ratio",
                                  str(lost_ratio), "--trigger-hz", str(trigger_hz))
         group.wait_ready(camera)
-        yield camera
+        try:
+            yield camera
+        finally:
+            # A camera given up on is released in a daemon thread (GenICamCamera._release_later): let it finish
+            # on this fake, or its AcquisitionStop would reach the next test's fake on the same address.
+            for thread in threading.enumerate():
+                if thread.name.startswith("release-"):
+                    thread.join(15)
 
 
 CHANNELS = 4

@@ -12,7 +12,7 @@ import zenoh
 from click.testing import CliRunner
 
 from plant.core import PlantCore
-from powerbeam.conformance_cli import conformance_command
+from powerbeam.cli.conformance import conformance_command
 from protocol import codec, keys
 from protocol.codec import encode_frame, encode_rig_description, encode_status
 from protocol.conformance import format_results, run_conformance

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from powerbeam.cli.experiment import experiment_command
 from powerbeam.experiments import EXPERIMENTS, ExperimentError, RunSpec, runs
-from powerbeam.experiments.cli import experiment_command
 from powerbeam.experiments.experiment import experiment_directory
 from powerbeam.experiments.trace import Trace
 from protocol.codec import decode_command, decode_frame, decode_rig_description

@@ -3,6 +3,10 @@ real GVCP/GVSP, every frame checked pixel by pixel against the fake's pattern.""
 
 from __future__ import annotations
 
+import re
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -53,26 +57,35 @@ def test_the_pattern_helper_is_the_fakes_documented_ramp() -> None:
     assert pattern(3, 2, 5, exposure_us=9999).max() == 0  # below 10 ms the fake's frames are black
 
 
+def _open_error(address: str, **settings) -> str:
+    """The CameraError of opening ``address``, in a fresh process: after a failed open, Aravis 0.8 keeps
+    process-wide state that stops the stream of the next camera opened in the same process after ~80 frames
+    (seen here; a plant whose camera fails to open exits, so only a test process opens another after it)."""
+    code = ("import sys; from plant.drivers.genicam import CameraError, CameraSettings, GenICamCamera\n"
+            f"camera = GenICamCamera({address!r}, CameraSettings(**{settings!r}))\n"
+            "try:\n    camera.open()\nexcept CameraError as exc:\n    print(exc); sys.exit(3)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 3, out.stdout + out.stderr
+    return out.stdout.strip()
+
+
 def test_a_pixel_format_the_camera_lacks_is_a_clear_error() -> None:
     with fake_camera():
-        camera = GenICamCamera(CAMERA, CameraSettings(pixel_format=PixelFormat.MONO12))
-        with pytest.raises(CameraError, match="pixel format Mono12 not offered .*Mono16") as err:
-            camera.open()
-        assert "\n" not in str(err.value)
-        camera.close()
+        message = _open_error(CAMERA, pixel_format="Mono12")
+    assert re.search("pixel format Mono12 not offered .*Mono16", message) and "\n" not in message
 
 
 def test_no_camera_at_the_address_is_one_line() -> None:
-    with pytest.raises(CameraError, match="cannot open") as err:
-        GenICamCamera(CAMERA).open()
-    assert "\n" not in str(err.value)
+    message = _open_error(CAMERA)
+    assert "cannot open" in message and "\n" not in message
 
 
 def test_freerun_returns_each_frame_once() -> None:
     with fake_camera():
         camera = _camera(width=64, height=64, acquisition=Acquisition.FREERUN, frame_rate_hz=500)
         try:
-            frames = [camera.next_frame() for _ in range(100)]
+            camera.check_delivers()  # the stream is up (its first buffer can come back incomplete)
+            frames = [camera.next_frame(timeout_s=2) for _ in range(100)]
         finally:
             camera.close()
     ids = [f.frame_id for f in frames]
@@ -83,7 +96,7 @@ def test_freerun_returns_each_frame_once() -> None:
     assert c.completed >= 100 and c.lost == 0 and not c.incomplete
     # Every frame was taken or counted as not taken (a few may arrive between the last take and the close).
     assert c.overwritten >= (ids[-1] - ids[0] + 1) - 100
-    assert 0 <= c.completed - c.overwritten - 100 <= 3
+    assert 0 <= c.completed - c.overwritten - 101 <= 3  # 101 taken: check_delivers' frame too
 
 
 def test_lost_packets_are_counted_and_never_published() -> None:

@@ -16,7 +16,7 @@ from click.testing import CliRunner
 from plant.drivers import load_driver
 from plant.drivers.calibration import LabCalibration, PvaCalibration, PvaMetric
 from plant.rig import RigError, RigState
-from powerbeam.conformance_cli import conformance_command
+from powerbeam.cli.conformance import conformance_command
 from powerbeam.fakes.camera import pattern
 from powerbeam.fakes.instrument import FakeInstrument, Fault
 from protocol.codec import decode_frame

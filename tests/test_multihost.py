@@ -196,7 +196,7 @@ def test_link_cut_puts_the_plant_in_its_safe_state_and_the_loop_resumes(tmp_path
 def test_loop_through_a_router(tmp_path, free_ports) -> None:
     """Plant and controller as Zenoh clients of ``powerbeam router``: every message goes through it."""
     router_port, plant_port = free_ports(2)
-    router = Child("router", [sys.executable, "-m", "powerbeam.router_cli", "--listen", loopback(router_port)],
+    router = Child("router", [sys.executable, "-m", "powerbeam.cli", "router", "--listen", loopback(router_port)],
                    tmp_path / "router.log")
     router.start()
     wait_listening(router, router_port)

@@ -21,8 +21,8 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from powerbeam.cli.security import security_group
 from powerbeam.launcher import Child
-from powerbeam.security_cli import security_group
 from protocol import keys
 from protocol import security as sec
 from protocol.codec import decode_frame, encode_command
@@ -297,7 +297,7 @@ def test_a_router_with_the_same_block_enforces_the_roles(tmp_path, free_ports) -
     configs = {who: str(sec.write_config(tmp_path / f"{who}.json5", acl, ca.tls(who)))
                for who in ("gateway", "plant", "controller")}
     router_ep = tls_endpoint(router_port)
-    router = Child("router", [sys.executable, "-m", "powerbeam.router_cli", "--zenoh-config", configs["gateway"],
+    router = Child("router", [sys.executable, "-m", "powerbeam.cli", "router", "--zenoh-config", configs["gateway"],
                               "--listen", router_ep], tmp_path / "router.log")
     router.start()
     wait_listening(router, router_port)

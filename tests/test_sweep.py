@@ -129,7 +129,7 @@ def test_estimate_for_nodes(tmp_path: Path) -> None:
     costs."""
     from click.testing import CliRunner
 
-    from powerbeam.experiments.cli import experiment_command
+    from powerbeam.cli.experiment import experiment_command
 
     result = CliRunner().invoke(experiment_command, ["fig6", "--preset", "tiny", "--estimate", "--nodes", "3",
                                                      "--workers", "2", "--out", str(tmp_path), "--json",
@@ -183,7 +183,7 @@ def test_a_cluster_address_that_refuses_is_one_line(tmp_path: Path) -> None:
     pytest.importorskip("ray")
     from click.testing import CliRunner
 
-    from powerbeam.experiments.cli import experiment_command
+    from powerbeam.cli.experiment import experiment_command
 
     port = free_port()  # a port nothing listens on
     result = CliRunner().invoke(experiment_command, ["fig6", "--preset", "tiny", "--ray-address", f"127.0.0.1:{port}",

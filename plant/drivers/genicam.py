@@ -127,6 +127,7 @@ class GenICamCamera:
         self.counters = CameraCounters()
         self.identity = ""
         self._camera = None
+        self._lost_handler: int | None = None
         self._stream = None
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
@@ -152,7 +153,10 @@ class GenICamCamera:
             raise CameraError(f"camera {self.address}: cannot open: {exc.message}") from None
         self._camera = camera
         self.identity = f"{camera.get_vendor_name()} {camera.get_model_name()} {camera.get_device_serial_number()}"
-        camera.get_device().connect("control-lost", self._on_control_lost)
+        # The handler is disconnected in close(): connected, it makes a cycle (camera -> device -> handler -> this)
+        # that the garbage collector frees at some later time, and a device finalized then writes to whatever
+        # camera answers at its address by then.
+        self._lost_handler = camera.get_device().connect("control-lost", self._on_control_lost)
         self._call("AcquisitionStop", camera.stop_acquisition)
         self._call("OffsetX/OffsetY/Width/Height", camera.set_region, s.offset_x, s.offset_y, s.width, s.height)
         region = tuple(self._call("Width/Height", camera.get_region))
@@ -245,6 +249,9 @@ class GenICamCamera:
         self._stream = None
 
     def close(self) -> None:
+        if self._camera is not None and self._lost_handler is not None:
+            self._camera.get_device().disconnect(self._lost_handler)
+            self._lost_handler = None
         self.stop()
         if self._unreachable:
             self._release_later()
@@ -300,7 +307,9 @@ class GenICamCamera:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     self._unreachable = True  # stop() must not wait on it
-                    raise CameraError(f"camera {self.address}: no frame within {timeout * 1e3:.0f} ms")
+                    c = self.counters
+                    raise CameraError(f"camera {self.address}: no frame within {timeout * 1e3:.0f} ms ({c.completed} "
+                                      f"complete so far, {sum(c.incomplete.values())} incomplete, {c.lost} lost)")
                 self._ready.wait(min(left, 0.05))
             self.counters.overwritten += self._delivered - floor - 1
             self._taken = self._delivered

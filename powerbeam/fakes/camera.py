@@ -2,8 +2,8 @@
 
 It serves real GVCP (UDP 3956) and GVSP on ``address`` (an address of one of this host's interfaces,
 127.0.0.1 for loopback), so the driver (plant/drivers/genicam.py) talks to it exactly as to a camera.
-Run it as ``powerbeam fake camera`` or ``python -m powerbeam.fakes.camera``; it prints ``ready <address>``
-once it serves and runs until SIGTERM / Ctrl-C.
+Run it as ``powerbeam fake camera`` (powerbeam/cli/fake.py); it prints ``ready <address>`` once it serves and
+runs until SIGTERM / Ctrl-C.
 
 Its software-trigger poll rate is raised (``--trigger-hz``; Aravis's default 25 Hz makes a triggered
 frame wait 19 ms p50). Its pixels are a deterministic function of x, y and the frame id
@@ -17,13 +17,17 @@ from __future__ import annotations
 
 import math
 import signal
-import sys
 import threading
 
-import click
 import numpy as np
 
+from protocol.errors import UserError
+
 SERIAL = "PB-FAKE-0"
+
+
+class FakeError(UserError, RuntimeError):
+    """A fake cannot start (its library is missing, its address is not this host's)."""
 
 
 def pattern(width: int, height: int, frame_id: int, pixel_format: str = "Mono16", exposure_us: float = 1e4,
@@ -55,12 +59,12 @@ def serve(address: str, trigger_hz: float, lost_ratio: float, serial: str = SERI
         gi.require_version("Aravis", "0.8")
         from gi.repository import Aravis
     except (ImportError, ValueError) as exc:
-        raise click.ClickException(f"the fake camera needs Aravis 0.8 and PyGObject ({exc}): "
-                                   f"run scripts/install.sh --test") from None
+        raise FakeError(f"the fake camera needs Aravis 0.8 and PyGObject ({exc}): run scripts/install.sh --test") \
+            from None
     fake = Aravis.GvFakeCamera.new(address, serial)
     if not fake.is_running():
-        raise click.ClickException(f"the fake camera cannot serve on {address!r}: not an address of this host, "
-                                   f"or UDP 3956 there is taken")
+        raise FakeError(f"the fake camera cannot serve on {address!r}: not an address of this host, or UDP 3956 "
+                        f"there is taken")
     fake.get_fake_camera().set_trigger_frequency(trigger_hz)
     fake.set_property("gvsp-lost-ratio", lost_ratio)
     stop = threading.Event()
@@ -69,18 +73,3 @@ def serve(address: str, trigger_hz: float, lost_ratio: float, serial: str = SERI
     print(f"ready {address}", flush=True)
     stop.wait()
     del fake
-
-
-@click.command("camera")
-@click.option("--address", default="127.0.0.1", show_default=True, help="an address of this host to serve on")
-@click.option("--trigger-hz", default=2000.0, show_default=True, help="software-trigger poll rate")
-@click.option("--lost-ratio", default=0.0, show_default=True, type=click.FloatRange(0, 1),
-              help="fraction of GVSP packets dropped")
-@click.option("--serial", default=SERIAL, show_default=True)
-def camera_command(address: str, trigger_hz: float, lost_ratio: float, serial: str) -> None:
-    """Serve a fake GigE Vision camera (Aravis's GvFakeCamera) until Ctrl-C."""
-    serve(address, trigger_hz, lost_ratio, serial)
-
-
-if __name__ == "__main__":
-    sys.exit(camera_command())

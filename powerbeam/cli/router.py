@@ -36,7 +36,3 @@ def router_command(listen, connect, zenoh_config):
     run_router(TransportConfig(mode="router", listen=tuple(listen), connect=tuple(connect), config_file=zenoh_config),
                stop, on_ready=ready)
     click.echo("powerbeam router: stopped", err=True)
-
-
-if __name__ == "__main__":
-    router_command()

@@ -7,7 +7,7 @@ import json
 
 import click
 
-from powerbeam.options import make_transport, transport_options
+from powerbeam.cli.options import Link, transport_options
 from protocol.conformance import format_results, run_conformance
 
 
@@ -20,17 +20,16 @@ from protocol.conformance import format_results, run_conformance
 @click.option("--watchdog-ms", type=click.FloatRange(min=0, min_open=True), default=None,
               help="the plant's watchdog (default: 1000 in lockstep, 5 frame periods in free-run)")
 @click.option("--json", "as_json", is_flag=True, help="print the results as JSON")
-def conformance_command(rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads,
-                        parent_pid, timeout, quiet_ms, watchdog_ms,
-                        as_json):
+def conformance_command(link: Link, timeout: float, quiet_ms: float, watchdog_ms: float | None,
+                        as_json: bool) -> None:
     """Check a live plant against docs/protocol.md; exit 1 if any check fails.
 
     The suite acts as a controller: the plant must be idle (no other controller),
     and where access control is on, use the controller's identity. It ends by
     sending the safe command.
     """
-    transport = make_transport(listen, connect, zenoh_config, zenoh_mode, zenoh_threads)
-    results = run_conformance(rig, transport, timeout_s=timeout,
+    rig = link.rig
+    results = run_conformance(rig, link.transport, timeout_s=timeout,
                               quiet_s=quiet_ms / 1e3, watchdog_s=watchdog_ms / 1e3 if watchdog_ms else None)
     if as_json:
         click.echo(json.dumps([dataclasses.asdict(r) for r in results], indent=2))
@@ -39,6 +38,3 @@ def conformance_command(rig, listen, connect, zenoh_config, zenoh_mode, zenoh_th
     if not all(r.passed for r in results):
         raise SystemExit(1)
 
-
-if __name__ == "__main__":
-    conformance_command()

@@ -1,6 +1,6 @@
 """``powerbeam experiment NAME``: the paper's figures 6, 8-11 (section 3) run in process, recorded and plotted.
 
-Registered in powerbeam/cli.py with ``cli.add_command(experiment_command)``. User errors
+Registered in powerbeam/cli/__init__.py. User errors
 (unknown experiment or preset, no CUDA, bad settings) print one line and exit 1.
 """
 

@@ -52,7 +52,3 @@ def acl_command(rig, ca, cert, key, no_mtls, out, **members):
         click.echo(f"wrote {sec.write_config(out, *settings)}", err=True)
     else:
         click.echo(json.dumps(sec.nested(sec.merge({"listen/endpoints": []}, *settings)), indent=2))
-
-
-if __name__ == "__main__":
-    security_group()

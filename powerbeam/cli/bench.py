@@ -6,8 +6,8 @@ import json
 
 import click
 
-from powerbeam.options import make_transport, make_wait, transport_options, wait_options, zenoh_threads_option
-from protocol.session import ZenohThreads
+from powerbeam.cli.options import Link, make_wait, transport_options, wait_options, zenoh_threads_option
+from protocol.session import WaitConfig, ZenohThreads
 
 
 def _progress(quiet: bool):
@@ -38,14 +38,14 @@ def bench_group() -> None:
               help="also print where each lockstep exchange's time goes (controller, plant and transport stages)")
 @click.option("--json", "as_json", is_flag=True)
 @click.option("--quiet", is_flag=True, help="no progress messages")
-def latency_command(duration, rounds, budget_us, freerun_rate, plot_path, spin_us, pin, zenoh_threads, breakdown,
-                    as_json, quiet):
+def latency_command(plot_path: str | None, spin_us: float, pin: bool, zenoh_threads: str, breakdown: bool,
+                    as_json: bool, quiet: bool, **case) -> None:
     """Raw Zenoh ping-pong vs the plant<->controller loop (none, SPGD), plus free-run command age."""
     from powerbeam.bench import bench_latency, plot_latency
 
     wait = make_wait(spin_us, (0, 1) if pin else ())
-    result = bench_latency(duration, budget_us, freerun_rate, progress=_progress(quiet),
-                           keep_samples=plot_path is not None, rounds=rounds, wait=wait,
+    result = bench_latency(case["duration"], case["budget_us"], case["freerun_rate"], progress=_progress(quiet),
+                           keep_samples=plot_path is not None, rounds=case["rounds"], wait=wait,
                            threads=ZenohThreads(zenoh_threads))
     if plot_path:
         plot_latency(result, plot_path)
@@ -230,13 +230,11 @@ def watchdog_bench_command(frame_rate, watchdog_ms, trials, as_json, quiet):
 @wait_options
 @click.option("--bytes", "reply_bytes", type=int, required=True)
 @click.option("--head-bytes", type=int, default=0, help="attach this many bytes to each reply, as a frame's head")
-def pong_command(rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads, parent_pid, spin_us, cpus, reply_bytes,
-                 head_bytes):
+def pong_command(link: Link, wait: WaitConfig, reply_bytes: int, head_bytes: int) -> None:
     """Raw ping-pong responder (used by bench latency)."""
     from protocol.pingpong import run_pong
 
-    transport = make_transport(listen, connect, zenoh_config, zenoh_mode, zenoh_threads)
-    run_pong(rig, transport, reply_bytes, make_wait(spin_us, cpus), head_bytes=head_bytes)
+    run_pong(link.rig, link.transport, reply_bytes, wait, head_bytes=head_bytes)
 
 
 @bench_group.command("ping", hidden=True)
@@ -245,12 +243,8 @@ def pong_command(rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads, 
 @click.option("--bytes", "ping_bytes", type=int, required=True)
 @click.option("--duration", type=float, required=True)
 @click.option("--out", type=click.Path(dir_okay=False), required=True)
-def ping_command(rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads,
-                 parent_pid, spin_us, cpus, ping_bytes, duration,
-                 out):
+def ping_command(link: Link, wait: WaitConfig, ping_bytes: int, duration: float, out: str) -> None:
     """Raw ping-pong initiator (used by bench latency)."""
     from protocol.pingpong import run_ping
 
-    transport = make_transport(listen, connect, zenoh_config, zenoh_mode, zenoh_threads)
-    run_ping(rig, transport, ping_bytes, duration, out=out,
-             wait=make_wait(spin_us, cpus))
+    run_ping(link.rig, link.transport, ping_bytes, duration, out=out, wait=wait)

@@ -1,4 +1,5 @@
-"""``powerbeam fake camera|instrument``: the lab's fakes as services, to try the LabRig without hardware."""
+"""``powerbeam fake camera|instrument``: the lab's fakes (powerbeam/fakes/) as services, to try the LabRig without
+hardware."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import threading
 
 import click
 
-from powerbeam.fakes.camera import camera_command
+from powerbeam.fakes.camera import SERIAL, serve
 from powerbeam.fakes.instrument import FakeInstrument
 
 
@@ -40,4 +41,13 @@ def instrument_command(host: str, port: int, channels: int, volts: tuple[float, 
     fake.stop()
 
 
-fake_group.add_command(camera_command)
+
+@fake_group.command("camera")
+@click.option("--address", default="127.0.0.1", show_default=True, help="an address of this host to serve on")
+@click.option("--trigger-hz", default=2000.0, show_default=True, help="software-trigger poll rate")
+@click.option("--lost-ratio", default=0.0, show_default=True, type=click.FloatRange(0, 1),
+              help="fraction of GVSP packets dropped")
+@click.option("--serial", default=SERIAL, show_default=True)
+def camera_command(address: str, trigger_hz: float, lost_ratio: float, serial: str) -> None:
+    """Serve a fake GigE Vision camera (Aravis's GvFakeCamera) until Ctrl-C."""
+    serve(address, trigger_hz, lost_ratio, serial)

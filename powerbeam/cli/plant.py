@@ -6,16 +6,16 @@ import click
 
 from plant.scenarios import SCENARIOS, Scenario, parse_overrides
 from plant.service import PlantService, PlantServiceConfig, SafeAction
-from powerbeam.config import PlantConfig
-from powerbeam.options import (
+from powerbeam.cli.options import (
+    Link,
     config_option,
-    make_transport,
-    make_wait,
     service_model,
     transport_options,
     wait_options,
 )
+from powerbeam.config import PlantConfig
 from protocol.messages import TimingMode
+from protocol.session import WaitConfig
 
 
 @click.command("plant")
@@ -43,21 +43,17 @@ from protocol.messages import TimingMode
               help="run a hardware driver (a plant.rig.Rig subclass) instead of an emulated scenario; "
                    "--set KEY=VALUE go to its constructor (docs/hardware.md)")
 @click.pass_context
-def plant_command(ctx, rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads,
-                  parent_pid, scenario, preset, seed, mode,
-                  frame_rate, node, settings, budget_us, summary_path, watchdog_ms, safe_action, spin_us, cpus,
-                  config_path, driver):
+def plant_command(ctx: click.Context, link: Link, wait: WaitConfig, config_path: str | None, **flags) -> None:
     """Run an emulated rig (tracking or beam) or a hardware driver as a plant service until stopped (Ctrl-C)."""
     if config_path:
         config = service_model(ctx, PlantConfig, config_path)
     else:
-        config = PlantConfig(
-            scenario=Scenario(scenario), preset=preset, seed=seed, settings=parse_overrides(settings), driver=driver,
-            service=PlantServiceConfig(rig=rig, node=node, mode=TimingMode(mode), frame_rate_hz=frame_rate,
-                                       budget_us=budget_us, summary_path=summary_path,
-                                       safe_action=SafeAction(safe_action),
-                                       watchdog_s=watchdog_ms / 1e3 if watchdog_ms else None,
-                                       transport=make_transport(listen, connect, zenoh_config, zenoh_mode,
-                                                                zenoh_threads),
-                                       wait=make_wait(spin_us, cpus)))
-    PlantService(config.build_rig(), config.service).serve(parent_pid)
+        f = flags
+        service = PlantServiceConfig(rig=link.rig, node=f["node"], mode=TimingMode(f["mode"]),
+                                     frame_rate_hz=f["frame_rate"], budget_us=f["budget_us"],
+                                     summary_path=f["summary_path"], safe_action=SafeAction(f["safe_action"]),
+                                     watchdog_s=f["watchdog_ms"] / 1e3 if f["watchdog_ms"] else None,
+                                     transport=link.transport, wait=wait)
+        config = PlantConfig(scenario=Scenario(f["scenario"]), preset=f["preset"], seed=f["seed"],
+                             settings=parse_overrides(f["settings"]), driver=f["driver"], service=service)
+    PlantService(config.build_rig(), config.service).serve(link.parent_pid)

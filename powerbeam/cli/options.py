@@ -1,7 +1,14 @@
-"""Click options and helpers shared by the CLI verbs: transport, ``--config FILE`` of a service."""
+"""Click options and helpers shared by the CLI verbs: the link (rig, transport, parent), waiting, ``--config``.
+
+``@transport_options(...)`` adds ``--rig``, ``--listen``, ``--connect``, ``--zenoh-config``, ``--zenoh-mode``,
+``--zenoh-threads`` and the hidden ``--parent-pid`` and hands the verb one :class:`Link`; ``@wait_options``
+adds ``--spin-us`` and ``--cpu`` and hands it one :class:`~protocol.session.WaitConfig` as ``wait``.
+"""
 
 from __future__ import annotations
 
+import functools
+from dataclasses import dataclass
 from pathlib import Path
 
 import click
@@ -16,22 +23,37 @@ PRESENTATION = ("config_path", "parent_pid", "quiet", "as_json")
 """Options that may go with ``--config``: they choose how a service prints, not what it does."""
 
 
+@dataclass(frozen=True)
+class Link:
+    """Where a verb is on the network: the rig's name, its Zenoh transport, the parent process it watches."""
+
+    rig: str
+    transport: TransportConfig
+    parent_pid: int | None = None
+
+
 def transport_options(default_listen: tuple[str, ...] = (), default_connect: tuple[str, ...] = ()):
-    """Click options shared by every service: Zenoh endpoints, mode, config file."""
+    """Click options shared by every networked verb; the verb receives them as one ``link: Link``."""
 
     def decorate(fn):
-        fn = click.option("--parent-pid", type=int, default=None, hidden=True)(fn)
-        fn = zenoh_threads_option("this process")(fn)
-        fn = click.option("--zenoh-mode", type=click.Choice(["peer", "client", "router"]), default="peer",
-                          show_default=True, help="Zenoh session mode")(fn)
-        fn = click.option("--zenoh-config", type=click.Path(exists=True, dir_okay=False), default=None,
-                          help="Zenoh JSON5 config file (endpoints, TLS, access control); flags below override it")(fn)
-        fn = click.option("--connect", "connect", multiple=True, default=default_connect, show_default=True,
-                          help="endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable)")(fn)
-        fn = click.option("--listen", "listen", multiple=True, default=default_listen, show_default=True,
-                          help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")(fn)
-        fn = click.option("--rig", default="sim", show_default=True, help="rig name: keys are powerbeam/<rig>/...")(fn)
-        return fn
+        @functools.wraps(fn)
+        def verb(*args, rig, listen, connect, zenoh_config, zenoh_mode, zenoh_threads, parent_pid, **kwargs):
+            link = Link(rig, make_transport(listen, connect, zenoh_config, zenoh_mode, zenoh_threads), parent_pid)
+            return fn(*args, link=link, **kwargs)
+
+        verb = click.option("--parent-pid", type=int, default=None, hidden=True)(verb)
+        verb = zenoh_threads_option("this process")(verb)
+        verb = click.option("--zenoh-mode", type=click.Choice(["peer", "client", "router"]), default="peer",
+                            show_default=True, help="Zenoh session mode")(verb)
+        verb = click.option("--zenoh-config", type=click.Path(exists=True, dir_okay=False), default=None,
+                            help="Zenoh JSON5 config file (endpoints, TLS, access control); flags below override "
+                                 "it")(verb)
+        verb = click.option("--connect", "connect", multiple=True, default=default_connect, show_default=True,
+                            help="endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable)")(verb)
+        verb = click.option("--listen", "listen", multiple=True, default=default_listen, show_default=True,
+                            help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")(verb)
+        return click.option("--rig", default="sim", show_default=True,
+                            help="rig name: keys are powerbeam/<rig>/...")(verb)
 
     return decorate
 
@@ -50,11 +72,17 @@ def make_transport(listen, connect, zenoh_config, zenoh_mode, zenoh_threads=Zeno
 
 
 def wait_options(fn):
-    """``--spin-us US`` and ``--cpu N`` (protocol.session.WaitConfig): how a loop waits for its samples."""
-    fn = click.option("--cpu", "cpus", type=click.IntRange(min=0), multiple=True,
-                      help="pin the process to this CPU (repeatable; default: the OS decides)")(fn)
+    """``--spin-us US`` and ``--cpu N`` (protocol.session.WaitConfig: how a loop waits for its samples); the verb
+    receives them as one ``wait: WaitConfig``."""
+
+    @functools.wraps(fn)
+    def verb(*args, spin_us, cpus, **kwargs):
+        return fn(*args, wait=make_wait(spin_us, cpus), **kwargs)
+
+    verb = click.option("--cpu", "cpus", type=click.IntRange(min=0), multiple=True,
+                        help="pin the process to this CPU (repeatable; default: the OS decides)")(verb)
     return click.option("--spin-us", type=click.FloatRange(min=0), default=0.0, show_default=True,
-                        help="spin on try_recv for up to this many microseconds before blocking (0: block)")(fn)
+                        help="spin on try_recv for up to this many microseconds before blocking (0: block)")(verb)
 
 
 def make_wait(spin_us: float, cpus) -> WaitConfig:
