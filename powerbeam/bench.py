@@ -183,6 +183,16 @@ LOOP_CASES = {"loop_null": "none", "loop_spgd": "spgd"}
 """The lockstep loop cases of :func:`bench_latency` and the controller each runs."""
 
 
+def _add_per_exchange(case: dict, rows: list[dict], controller: str) -> None:
+    """A loop case's per-exchange work, the median over the rounds: controller (frame in -> command out) and the
+    plant's own (command in -> frame encoded); where the time goes; the same exchange hot in one process."""
+    for key in ("compute_p50_us", "compute_p99_us", "plant_compute_p50_us", "plant_compute_p99_us"):
+        values = [row[key] for row in rows if row.get(key) is not None]
+        case[key] = float(np.median(values)) if values else None
+    case["breakdown"] = breakdown(rows, case["rtt_mean_us"])
+    case["hot"] = hot_exchange(controller)
+
+
 def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_rate_hz: float = 500.0,
                   rig: str = "bench", progress: Callable[[str], None] | None = None,
                   keep_samples: bool = False, rounds: int = 3, wait: WaitConfig | None = None,
@@ -220,13 +230,7 @@ def bench_latency(duration_s: float = 10.0, budget_us: float = 500.0, freerun_ra
             cases[name] = _pooled(pieces)
             samples[name] = [x for _, s in pieces for x in s]
         for name, rows in extra.items():
-            # Per-exchange work, the median over the rounds: controller (frame in -> command out) and the
-            # plant's own (command in -> frame encoded).
-            for key in ("compute_p50_us", "compute_p99_us", "plant_compute_p50_us", "plant_compute_p99_us"):
-                values = [row[key] for row in rows if row.get(key) is not None]
-                cases[name][key] = float(np.median(values)) if values else None
-            cases[name]["breakdown"] = breakdown(rows, cases[name]["rtt_mean_us"])
-            cases[name]["hot"] = hot_exchange(LOOP_CASES[name])
+            _add_per_exchange(cases[name], rows, LOOP_CASES[name])
         (tmp / "freerun").mkdir()
         say(f"freerun: plant at {freerun_rate_hz:g} Hz, SPGD, {duration_s:g} s")
         summary, samples["freerun"], plant = _loop_case(tmp / "freerun", "freerun", "spgd", duration_s, rig, budget_us,

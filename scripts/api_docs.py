@@ -36,6 +36,7 @@ SURFACE: dict[str, list[str]] = {
     "powerbeam.loop": ["run_inprocess", "LoopResult"],
     "powerbeam.reevaluate": ["reevaluate"],
     "powerbeam.experiments": ["runs", "RunSpec", "ExperimentError"],
+    "powerbeam.experiments.variant": ["Variant"],
     "powerbeam.experiments.experiment": ["run_experiment"],
     "powerbeam.experiments.runner": ["run_spec", "RunResult"],
     "powerbeam.experiments.sweep": ["run_all", "choose_engine", "Engine", "SweepResult"],

@@ -73,3 +73,18 @@ def test_gpu_check_short_fig8_runs_on_the_cpu(tmp_path) -> None:
     result = module.short_fig8(12, tmp_path, devices=("cpu", "cpu"))
     assert result["ok"], result
     assert result["exchanges"] == 12 and result["speedup_cuda_vs_cpu"] > 0
+
+
+def test_the_application_layer_keeps_its_size_limits(tmp_path) -> None:
+    """scripts/check_size.py: no function over 80 lines, no signature over 10 parameters in powerbeam/ (issue 35);
+    planted below: a wide signature and a long function fail it."""
+    import subprocess
+    import sys
+
+    script = ROOT / "scripts" / "check_size.py"
+    ok = subprocess.run([sys.executable, str(script), str(ROOT / "powerbeam")], capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stdout
+    (tmp_path / "bad.py").write_text("def wide(a, b, c, d, e, f, g, h, i, j, k):\n    pass\n\n\ndef long():\n"
+                                     + "    x = 1\n" * 80)
+    bad = subprocess.run([sys.executable, str(script), str(tmp_path)], capture_output=True, text=True)
+    assert bad.returncode == 1 and "wide: 11 parameters" in bad.stdout and "long: 81 lines" in bad.stdout

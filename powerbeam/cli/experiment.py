@@ -6,6 +6,7 @@ Registered in powerbeam/cli/__init__.py. User errors
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -13,6 +14,7 @@ import click
 
 from powerbeam.experiments.definitions import CONDITIONINGS, EXPERIMENTS, PRESETS, PROBES
 from powerbeam.experiments.spec import ExperimentError
+from powerbeam.experiments.variant import Variant
 
 NAMES = (*EXPERIMENTS, "all")
 
@@ -74,27 +76,52 @@ def format_numbers(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def variant_options(fn):
+    """The options that make a :class:`~powerbeam.experiments.variant.Variant`; the verb receives one ``variant``."""
+
+    @functools.wraps(fn)
+    def verb(*args, preset, seed, seeds, conditioning, train_factor, probes, ai_items, groups, **kwargs):
+        from plant.scenarios import parse_overrides
+
+        try:
+            ai_settings = parse_overrides(ai_items)  # their names and values: checked by definitions.runs
+        except _user_errors() as exc:
+            raise click.ClickException(str(exc)) from None
+        variant = Variant(preset=preset, seed=seed, seeds=seeds, conditioning=conditioning, train_factor=train_factor,
+                          probes=probes, ai_settings=ai_settings, groups=tuple(groups) or None)
+        return fn(*args, variant=variant, **kwargs)
+
+    options = [
+        click.option("--preset", default="fast", show_default=True, help=f"{' | '.join(PRESETS)}"),
+        click.option("--seed", type=int, default=1, show_default=True,
+                     help="first seed (screens, perturbations, weights)"),
+        click.option("--seeds", type=int, default=1, show_default=True,
+                     help="seeds --seed .. --seed + N - 1 (figures 8-11; the numbers are means with ranges)"),
+        click.option("--conditioning", type=click.Choice(list(CONDITIONINGS)), default="image", show_default=True,
+                     help="image: the AI conditioning that keeps the image path open, with focus, SPGD and "
+                     "SPGD-clone references; paper-literal: the section 2.2 network as the earlier runs had it"),
+        click.option("--train-factor", type=float, default=1.0, show_default=True,
+                     help="beyond the paper: lengthen every training window by this factor (inference windows "
+                     "unchanged)"),
+        click.option("--probes", type=click.Choice(list(PROBES)), default="channels", show_default=True,
+                     help="beyond the paper: zernike probes the AI on the channels (figures 10, 11) in the 14 "
+                     "Zernike modes, its network 10Q / 6Q wide (<out>/<preset>-zernike-probes/...)"),
+        click.option("--ai", "ai_items", multiple=True, metavar="KEY=VALUE",
+                     help="beyond the paper: an AI setting (controller.ai.config.AIConfig; repeatable) for every "
+                     "AI run, e.g. learning_rate=4e-4 (<out>/<preset>-ai-KEY=VALUE/...)"),
+        click.option("--group", "groups", multiple=True, metavar="GROUP",
+                     help="run only this group of runs (repeatable): a figure-11 point such as cn2_1.0e-15-w3.5, "
+                     "or a transfer condition; the rest of the experiment resumes into the same folder later"),
+    ]
+    for option in reversed(options):  # click lists options in the order their decorators are written
+        verb = option(verb)
+    return verb
+
+
 @click.command("experiment")
 @click.argument("name", metavar="NAME")
-@click.option("--preset", default="fast", show_default=True, help=f"{' | '.join(PRESETS)}")
+@variant_options
 @click.option("--device", default="cpu", show_default=True, help="cpu | cuda (plant FFTs and AI network)")
-@click.option("--seed", type=int, default=1, show_default=True, help="first seed (screens, perturbations, weights)")
-@click.option("--seeds", type=int, default=1, show_default=True,
-              help="seeds --seed .. --seed + N - 1 (figures 8-11; the numbers are means with ranges)")
-@click.option("--conditioning", type=click.Choice(list(CONDITIONINGS)), default="image", show_default=True,
-              help="image: the AI conditioning that keeps the image path open, with focus, SPGD and SPGD-clone "
-              "references; paper-literal: the section 2.2 network as the earlier runs had it")
-@click.option("--train-factor", type=float, default=1.0, show_default=True,
-              help="beyond the paper: lengthen every training window by this factor (inference windows unchanged)")
-@click.option("--probes", type=click.Choice(list(PROBES)), default="channels", show_default=True,
-              help="beyond the paper: zernike probes the AI on the channels (figures 10, 11) in the 14 Zernike modes, "
-              "its network 10Q / 6Q wide (<out>/<preset>-zernike-probes/...)")
-@click.option("--ai", "ai_items", multiple=True, metavar="KEY=VALUE",
-              help="beyond the paper: an AI setting (controller.ai.config.AIConfig; repeatable) for every AI run, "
-              "e.g. learning_rate=4e-4 (<out>/<preset>-ai-KEY=VALUE/...)")
-@click.option("--group", "groups", multiple=True, metavar="GROUP",
-              help="run only this group of runs (repeatable): a figure-11 point such as cn2_1.0e-15-w3.5, or a "
-              "transfer condition; the rest of the experiment resumes into the same folder later")
 @click.option("--out", "out", type=click.Path(file_okay=False), default="experiment_results", show_default=True,
               help="results directory (<out>/<preset>/<experiment>/; <out>/<preset>-paper-literal/... for that "
               "conditioning)")
@@ -111,47 +138,40 @@ def format_numbers(summary: dict) -> str:
               help="with --estimate: the sweep's wall time on this many nodes like this one")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="progress bars on stderr")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
-def experiment_command(name, preset, device, seed, seeds, conditioning, train_factor, probes, ai_items, groups, out,
-                       workers, ray_address, only_estimate, nodes, progress, as_json):
+def experiment_command(name: str, variant: Variant, device: str, out: str, workers: int | None,
+                       ray_address: str | None, only_estimate: bool, nodes: int, progress: bool, as_json: bool) -> None:
     """Run the paper's experiment NAME (fig6, fig8, fig9, fig10, fig11, transfer or all) and write recordings,
     figures and summary.json under --out. Finished runs are kept: rerunning resumes where an interrupted run stopped."""
     try:
         if name not in NAMES:
             raise ExperimentError(f"unknown experiment {name!r}; choose one of {', '.join(NAMES)}")
-        if preset not in PRESETS:
-            raise ExperimentError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        if variant.preset not in PRESETS:
+            raise ExperimentError(f"unknown preset {variant.preset!r}; choose one of {', '.join(PRESETS)}")
         if nodes != 1 and not only_estimate:
             raise ExperimentError("--nodes goes with --estimate (a sweep runs on the nodes of its Ray cluster: "
                                   "--ray-address)")
-        from plant.scenarios import parse_overrides
-
-        ai_settings = parse_overrides(ai_items)  # checked by definitions.runs before any run starts
         names = list(EXPERIMENTS) if name == "all" else [name]
         say = (lambda m: click.echo(m, err=True)) if progress else None
         for one in names:
             if only_estimate:
                 from powerbeam.experiments.estimate import estimate, write_estimate
-                from powerbeam.experiments.experiment import check_device, experiment_directory
+                from powerbeam.experiments.experiment import check_device
 
                 check_device(device)
-                result = estimate(one, preset, seed, device, say=say, seeds=seeds, conditioning=conditioning,
-                                  train_factor=train_factor, nodes=nodes, per_node=workers, probes=probes,
-                                  ai_settings=ai_settings, groups=tuple(groups) or None)
-                write_estimate(experiment_directory(Path(out), one, preset, conditioning, train_factor, probes,
-                                                    ai_settings), result)
+                result = estimate(one, variant, device, say=say, nodes=nodes, per_node=workers)
+                write_estimate(variant.directory(Path(out), one), result)
                 click.echo(json.dumps(result, indent=2) if as_json else
-                           f"{one} ({preset}): {result['runs']} runs, {result['exchanges']} exchanges, estimated "
-                           f"{result['total_s']:.0f} s = {result['total_h']:.2f} h = {result['total_days']:.2f} days "
-                           f"one run after another on this machine; {result['wall_s']:.0f} s = "
+                           f"{one} ({variant.preset}): {result['runs']} runs, {result['exchanges']} exchanges, "
+                           f"estimated {result['total_s']:.0f} s = {result['total_h']:.2f} h = "
+                           f"{result['total_days']:.2f} days one run after another on this machine; "
+                           f"{result['wall_s']:.0f} s = "
                            f"{result['wall_h']:.2f} h = {result['wall_days']:.2f} days on {nodes} node(s) x "
                            f"{result['runs_per_node']} runs at once")
                 continue
             from powerbeam.experiments.experiment import run_experiment
 
-            summary = run_experiment(one, preset=preset, seed=seed, seeds=seeds, conditioning=conditioning,
-                                     train_factor=train_factor, probes=probes, ai_settings=ai_settings,
-                                     groups=tuple(groups) or None, out=Path(out), device=device,
-                                     workers=workers, ray_address=ray_address, progress=progress, say=say)
+            summary = run_experiment(one, variant, out=Path(out), device=device, workers=workers,
+                                     ray_address=ray_address, progress=progress, say=say)
             click.echo(json.dumps(summary, indent=2) if as_json else format_numbers(summary))
     except _user_errors() as exc:
         raise click.ClickException(str(exc)) from None

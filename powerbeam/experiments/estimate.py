@@ -17,10 +17,10 @@ import time
 from pathlib import Path
 
 from controller.registry import controller_info
-from powerbeam.experiments.definitions import runs
 from powerbeam.experiments.runner import machine, plant_settings, resolve_settings
 from powerbeam.experiments.spec import RunSpec
 from powerbeam.experiments.sweep import next_ready, queue_order
+from powerbeam.experiments.variant import Variant
 from protocol.files import write_json
 
 WARMUP = 8
@@ -89,11 +89,9 @@ def default_slots(device: str) -> int:
     return 1 if device == "cuda" else (os.cpu_count() or 1)
 
 
-def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=None, seeds: int = 1,
-             conditioning: str = "image", train_factor: float = 1.0, nodes: int = 1,
-             per_node: int | None = None, probes: str = "channels", ai_settings: dict | None = None,
-             groups: tuple[str, ...] | None = None) -> dict:
-    """Estimated wall time of experiment ``name`` on ``preset``: one run after another on this machine, and on
+def estimate(name: str, variant: Variant, device: str = "cpu", say=None, nodes: int = 1,
+             per_node: int | None = None) -> dict:
+    """Estimated wall time of experiment ``name`` in ``variant``: one run after another on this machine, and on
     ``nodes`` nodes like this one running ``per_node`` runs each (default :func:`default_slots`).
 
     The SPGD clone's fit (controller.ai.supervised; about a minute per 10^4 frames on fast) is
@@ -106,7 +104,7 @@ def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=Non
         raise ExperimentError(f"--nodes and --workers must be >= 1, got {nodes} and {per_node}")
     per_node = per_node or default_slots(device)
     say = say or (lambda _m: None)
-    specs = runs(name, preset, seed, seeds, conditioning, train_factor, probes, ai_settings, groups)
+    specs = variant.runs(name)
     costs: dict[str, dict] = {}
     for spec in specs:
         key = _cost_key(spec)
@@ -127,8 +125,8 @@ def estimate(name: str, preset: str, seed: int = 1, device: str = "cpu", say=Non
     slots = nodes * per_node
     wall = scheduled_wall(queue_order(specs), per_run, slots)
     return {
-        "experiment": name, "preset": preset, "device": device, "conditioning": conditioning,
-        "ai_settings": dict(ai_settings or {}),
+        "experiment": name, "preset": variant.preset, "device": device, "conditioning": variant.conditioning,
+        "ai_settings": dict(variant.ai_settings),
         "seeds": sorted({s.seed for s in specs}), "clone_fits_excluded": sum(s.teacher is not None for s in specs),
         "runs": len(specs), "exchanges": sum(s.exchanges for s in specs),
         "costs": list(costs.values()), "per_run_s": per_run,

@@ -15,11 +15,12 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from powerbeam.experiments.analysis import ANALYSES
-from powerbeam.experiments.definitions import ai_settings_folder, experiment, runs
+from powerbeam.experiments.definitions import experiment
 from powerbeam.experiments.figures import FIGURES, NEEDS_NUMBERS
 from powerbeam.experiments.runner import machine
 from powerbeam.experiments.spec import ExperimentError
 from powerbeam.experiments.sweep import EngineKind, choose_engine, run_all
+from powerbeam.experiments.variant import Variant
 from protocol.files import write_json
 
 SUMMARY = "summary.json"
@@ -41,28 +42,15 @@ def check_device(device: str, local: bool = True) -> None:
 
 def experiment_directory(out: Path, name: str, preset: str, conditioning: str = "image",
                          train_factor: float = 1.0, probes: str = "channels", ai_settings: dict | None = None) -> Path:
-    """``<out>/<preset>/<experiment>``; ``<preset>-paper-literal`` for that conditioning, ``<preset>-train<F>x``
-    for a longer training, ``<preset>-zernike-probes`` for modal probes on the channels, ``<preset>-ai-KEY=VALUE``
-    for AI settings (definitions.ai_settings_folder)."""
-    folder = preset if conditioning == "image" else f"{preset}-{conditioning}"
-    if train_factor != 1.0:
-        folder += f"-train{train_factor:g}x"
-    if probes != "channels":
-        folder += f"-{probes}-probes"
-    return Path(out) / (folder + ai_settings_folder(ai_settings)) / name
+    """:meth:`Variant.directory <powerbeam.experiments.variant.Variant.directory>` of these settings."""
+    return Variant(preset=preset, conditioning=conditioning, train_factor=train_factor, probes=probes,
+                   ai_settings=dict(ai_settings or {})).directory(out, name)
 
 
 def run_experiment(
     name: str,
+    variant: Variant | None = None,
     *,
-    preset: str = "fast",
-    seed: int = 1,
-    seeds: int = 1,
-    conditioning: str = "image",
-    train_factor: float = 1.0,
-    probes: str = "channels",
-    ai_settings: dict | None = None,
-    groups: tuple[str, ...] | None = None,
     out: Path = Path("experiment_results"),
     device: str = "cpu",
     workers: int | None = None,
@@ -73,17 +61,20 @@ def run_experiment(
     """Run (or resume) experiment ``name`` and write its figures and summary; returns the summary.
 
     ``workers`` (None: the experiment's default) and ``ray_address`` (None: ``RAY_ADDRESS``) choose where the
-    runs execute (powerbeam.experiments.sweep.choose_engine). ``groups`` runs only those groups (a part of a
-    sweep, in the same folder: the rest resumes it; definitions.runs). Failed runs raise ExperimentError after the
+    runs execute (powerbeam.experiments.sweep.choose_engine). The ``variant`` (default: the fast preset, seed 1)
+    names the runs and the folder; its ``groups`` run only those groups (a part of a sweep, in the same folder:
+    the rest resumes it; definitions.runs). Failed runs raise ExperimentError after the
     others finished, naming each; the figures and summary are then not written.
     """
     say = say or (lambda _m: None)
+    variant = variant or Variant()
+    preset = variant.preset
     definition = experiment(name)
     engine = choose_engine(workers, definition.default_workers, ray_address, device)
     # On a cluster the GPUs are the nodes' (each run asks Ray for one), not necessarily this machine's.
     check_device(device, local=engine.address is None)
-    specs = runs(name, preset, seed, seeds, conditioning, train_factor, probes, ai_settings, groups)
-    directory = experiment_directory(out, name, preset, conditioning, train_factor, probes, ai_settings)
+    specs = variant.runs(name)
+    directory = variant.directory(out, name)
     directory.mkdir(parents=True, exist_ok=True)
     where = ("in process" if engine.kind is EngineKind.LOCAL else f"Ray cluster {engine.address}" if engine.address
              else f"local Ray, {engine.workers} workers")
@@ -100,13 +91,8 @@ def run_experiment(
     summary = {
         "experiment": name,
         "title": definition.title,
-        "preset": preset,
-        "seed": seed,
+        **variant.summary(),
         "seeds": sorted({s.seed for s in specs}),
-        "conditioning": conditioning,
-        "train_factor": train_factor,
-        "probes": probes,
-        "ai_settings": dict(ai_settings or {}),
         "groups": sorted({s.group for s in specs}),
         "device": device,
         "workers": engine.workers,
@@ -115,27 +101,7 @@ def run_experiment(
         "paper": definition.paper,
         "numbers": numbers,
         "figures": figures,
-        "runs": {
-            run: {
-                "label": r.spec.label,
-                "controller": r.spec.controller,
-                "seed": r.spec.seed,
-                "group": r.spec.group,
-                "directory": str(r.directory.relative_to(directory)),
-                "teacher": r.spec.teacher,
-                "network_from": r.spec.network_from,
-                "skipped": r.skipped,
-                "exchanges": r.summary["exchanges"],
-                "simulated_s": r.summary["simulated_s"],
-                "mean_metric": r.summary["mean_metric"],
-                "phases": r.summary["phases"],
-                "wall_s": r.summary["wall_s"],
-                "seconds_per_exchange": r.summary["seconds_per_exchange"],
-                "recording_messages": r.summary["recording"]["messages"],
-                "recording_dropped": r.summary["recording"]["dropped"],
-            }
-            for run, r in results.items()
-        },
+        "runs": {run: _run_entry(r, directory) for run, r in results.items()},
         "runs_wall_s": sum(r.summary["wall_s"] for r in results.values()),
         "elapsed_s": elapsed,
         "resumed_runs": sum(r.skipped for r in results.values()),
@@ -144,3 +110,25 @@ def run_experiment(
     }
     write_json(directory / SUMMARY, summary)
     return summary
+
+
+def _run_entry(r, directory: Path) -> dict:
+    """One run's line in the experiment summary."""
+    return {
+        "label": r.spec.label,
+        "controller": r.spec.controller,
+        "seed": r.spec.seed,
+        "group": r.spec.group,
+        "directory": str(r.directory.relative_to(directory)),
+        "teacher": r.spec.teacher,
+        "network_from": r.spec.network_from,
+        "skipped": r.skipped,
+        "exchanges": r.summary["exchanges"],
+        "simulated_s": r.summary["simulated_s"],
+        "mean_metric": r.summary["mean_metric"],
+        "phases": r.summary["phases"],
+        "wall_s": r.summary["wall_s"],
+        "seconds_per_exchange": r.summary["seconds_per_exchange"],
+        "recording_messages": r.summary["recording"]["messages"],
+        "recording_dropped": r.summary["recording"]["dropped"],
+    }

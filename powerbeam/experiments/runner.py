@@ -206,6 +206,76 @@ def _time_text(t: float, step: float) -> str:
     return f"t={t:.1f} s" if step >= 0.01 else f"t={t * 1e3:.1f} ms"
 
 
+@dataclass
+class _Run:
+    """What one run built before its loop, and what its results are made of."""
+
+    spec: RunSpec
+    directory: Path
+    device: str
+    threads: int | None
+    rig: object
+    description: RigDescription
+    settings: dict
+    config_path: Path
+    inner: object
+    controller: ExperimentController
+    fitted: dict | None
+
+
+class _FrameObserver:
+    """Each exchange of a run: the recording (every ``record_every``-th frame, phase switches, all commands), the
+    trace, and the progress (a sweep's bar through ``on_progress``, else this run's own)."""
+
+    def __init__(self, run: _Run, recording: RunRecording, builder: TraceBuilder, bar,
+                 on_progress: Callable[[str, int, int, str], None] | None) -> None:
+        self.spec, self.controller = run.spec, run.controller
+        self.recording, self.builder, self.bar, self.on_progress = recording, builder, bar, on_progress
+        self.step_s = run.description.time_step_s
+        self.phase = self.controller.phase
+        self.recorded: str | None = None
+        self.since = 0
+        self.first = True
+
+    def __call__(self, frame, command) -> None:
+        spec, recording = self.spec, self.recording
+        if self.first:
+            first = self.controller.first_action
+            recording.command(Command(seq=1, frame_seq=0, control=first.control, kind=first.kind,
+                                      publish_time_ns=self.controller.first_action_ns))
+            self.first = False
+        phase = self.phase
+        switched = phase != self.recorded
+        if frame.seq % spec.record_every == 0 or frame.seq == 1 or switched or frame.seq == spec.exchanges:
+            recording.frame(frame)
+        recording.command(command)
+        if not frame.flags & FrameFlag.PROBE:
+            self.builder.add(frame, phase)
+        if switched:
+            recording.phase(frame.sim_time_s, phase, frame.seq)
+            self.recorded = phase
+        # The phase a frame belongs to is the controller's phase when it arrives (as ControllerCore counts it).
+        self.phase = self.controller.phase
+        self.since += 1
+        if self.since >= PROGRESS_EVERY:
+            self._progress(frame)
+
+    def _progress(self, frame) -> None:
+        self.bar.update(self.since)
+        self.since = 0
+        builder = self.builder
+        recent = builder.metric[max(builder.count - PROGRESS_EVERY, 0):builder.count]
+        text = f"{_time_text(frame.sim_time_s, self.step_s)} J={float(np.mean(recent)):.3f} {self.phase}"
+        if self.on_progress is not None:
+            self.on_progress(self.spec.name, frame.seq, self.spec.exchanges, text)
+        else:
+            self.bar.set_postfix_str(text, refresh=False)
+
+    def close(self) -> None:
+        self.bar.update(self.since)
+        self.bar.close()
+
+
 def run_spec(
     spec: RunSpec,
     runs_dir: Path,
@@ -223,14 +293,40 @@ def run_spec(
     """
     from tqdm import tqdm
 
-    from controller.registry import build_controller
-    from plant.scenarios import make_rig
     from powerbeam.loop import run_inprocess
 
     directory = Path(runs_dir) / spec.name
     done = finished(directory, spec)
     if done is not None:
         return RunResult(spec, done, directory, skipped=True)
+    run, config = _prepare(spec, Path(runs_dir), directory, device, threads)
+    run_config = {"spec": spec.to_json(), "controller_settings": run.settings, "device": device, "threads": threads,
+                  "run": config.model_dump(mode="json")}
+    recording = RunRecording(directory / RECORDING, run.description, run_config)
+    builder = TraceBuilder(run.description, spec.steps)
+    bar = tqdm(total=spec.exchanges, unit="exch", desc=f"{spec.experiment}/{spec.name}", leave=True,
+               dynamic_ncols=True, mininterval=1.0, disable=not progress or on_progress is not None)
+    observer = _FrameObserver(run, recording, builder, bar, on_progress)
+    started = datetime.now(UTC).isoformat(timespec="seconds")
+    t0 = time.perf_counter()
+    try:
+        loop = run_inprocess(run.rig, run.controller, spec.exchanges, on_frame=observer)
+    finally:
+        observer.close()
+        recorded = recording.close()
+    wall = time.perf_counter() - t0
+    summary = _results(run, builder.build(), loop.summary, recorded, {"wall_s": wall, "started": started})
+    write_json(directory / SUMMARY, summary)
+    return RunResult(spec, summary, directory)
+
+
+def _prepare(spec: RunSpec, runs_dir: Path, directory: Path, device: str,
+             threads: int | None) -> tuple[_Run, RunConfig]:
+    """The run's folder emptied, its rig, controller (fitted to its teacher, or given another run's network) and
+    config (written there)."""
+    from controller.registry import build_controller
+    from plant.scenarios import make_rig
+
     directory.mkdir(parents=True, exist_ok=True)
     for stale in (SUMMARY, TRACE, RECORDING, DIAGNOSTICS, NETWORK, *CONFIGS):
         (directory / stale).unlink(missing_ok=True)
@@ -250,65 +346,22 @@ def run_spec(
     fitted = fit_to_teacher(spec, inner, description, runs_dir, directory) if spec.teacher else None
     if spec.network_from is not None:
         # The trained network of another run (the transfer experiment), copied beside this run's config.
-        shutil.copyfile(Path(runs_dir) / spec.network_from / NETWORK, directory / NETWORK)
+        shutil.copyfile(runs_dir / spec.network_from / NETWORK, directory / NETWORK)
         inner.load_weights(directory / NETWORK)
-    controller = ExperimentController(inner)
-    run_config = {"spec": spec.to_json(), "controller_settings": settings, "device": device, "threads": threads,
-                  "run": config.model_dump(mode="json")}
-    recording = RunRecording(directory / RECORDING, description, run_config)
-    builder = TraceBuilder(description, spec.steps)
-    step_s = description.time_step_s
-    bar = tqdm(total=spec.exchanges, unit="exch", desc=f"{spec.experiment}/{spec.name}", leave=True,
-               dynamic_ncols=True, mininterval=1.0, disable=not progress or on_progress is not None)
-    state = {"phase": controller.phase, "recorded": None, "since": 0, "first": True}
+    run = _Run(spec, directory, device, threads, rig, description, settings, config_path, inner,
+               ExperimentController(inner), fitted)
+    return run, config
 
-    def on_frame(frame, command) -> None:
-        if state["first"]:
-            first = controller.first_action
-            recording.command(Command(seq=1, frame_seq=0, control=first.control, kind=first.kind,
-                                      publish_time_ns=controller.first_action_ns))
-            state["first"] = False
-        phase = state["phase"]
-        switched = phase != state["recorded"]
-        if frame.seq % spec.record_every == 0 or frame.seq == 1 or switched or frame.seq == spec.exchanges:
-            recording.frame(frame)
-        recording.command(command)
-        if not frame.flags & FrameFlag.PROBE:
-            builder.add(frame, phase)
-        if switched:
-            recording.phase(frame.sim_time_s, phase, frame.seq)
-            state["recorded"] = phase
-        # The phase a frame belongs to is the controller's phase when it arrives (as ControllerCore counts it).
-        state["phase"] = controller.phase
-        state["since"] += 1
-        if state["since"] >= PROGRESS_EVERY:
-            bar.update(state["since"])
-            state["since"] = 0
-            recent = builder.metric[max(builder.count - PROGRESS_EVERY, 0):builder.count]
-            text = f"{_time_text(frame.sim_time_s, step_s)} J={float(np.mean(recent)):.3f} {state['phase']}"
-            if on_progress is not None:
-                on_progress(spec.name, frame.seq, spec.exchanges, text)
-            else:
-                bar.set_postfix_str(text, refresh=False)
 
-    started = datetime.now(UTC).isoformat(timespec="seconds")
-    t0 = time.perf_counter()
-    try:
-        loop = run_inprocess(rig, controller, spec.exchanges, on_frame=on_frame)
-    finally:
-        bar.update(state["since"])
-        bar.close()
-        recorded = recording.close()
-    wall = time.perf_counter() - t0
-    from controller.registry import controller_info
-
+def _results(run: _Run, trace: Trace, loop: dict, recorded: dict, timing: dict) -> dict:
+    """The run's files beside its recording (network, trace, diagnostics) and its summary."""
+    spec, directory, inner, step_s = run.spec, run.directory, run.inner, run.description.time_step_s
     learned = spec.depends_on is None and controller_info(spec.controller).learns and spec.iterating_steps > 0
     if learned:
         inner.save(directory / NETWORK)  # the trained network, beside the run's config (AIController.load)
-    trace = builder.build()
     trace.save(directory / TRACE)
     phases = phase_windows(trace, step_s)
-    status = {k: float(v) for k, v in controller.status().items()}
+    status = {k: float(v) for k, v in run.controller.status().items()}
     report = getattr(inner, "diagnostics_report", lambda: None)()
     if report is not None:
         write_json(directory / DIAGNOSTICS, report)
@@ -316,8 +369,8 @@ def run_spec(
         status["parameters"] = float(inner.parameter_count())
     summary = {
         "spec": spec.to_json(),
-        "controller_settings": settings,
-        "exchanges": loop.summary["exchanges"],
+        "controller_settings": run.settings,
+        "exchanges": loop["exchanges"],
         "steps": int(trace.metric.size),
         "time_step_s": step_s,
         "simulated_s": float(trace.time_s[-1] + step_s) if trace.metric.size else 0.0,
@@ -325,27 +378,26 @@ def run_spec(
         "final_metric": float(trace.metric[-1]) if trace.metric.size else float("nan"),
         "phases": phases,
         "switch_s": phases[1]["start_s"] if len(phases) > 1 else None,
-        "updates": loop.summary["updates"],
+        "updates": loop["updates"],
         "controller_status": status,
-        "wall_s": wall,
-        "loop_wall_s": loop.summary["wall_s"],
-        "exchanges_per_s": loop.summary["exchanges_per_s"],
-        "seconds_per_exchange": loop.summary["wall_s"] / max(loop.summary["exchanges"], 1),
-        "device": device,
-        "fft_threads": getattr(getattr(rig, "config", None), "fft_threads", None),
+        "wall_s": timing["wall_s"],
+        "loop_wall_s": loop["wall_s"],
+        "exchanges_per_s": loop["exchanges_per_s"],
+        "seconds_per_exchange": loop["wall_s"] / max(loop["exchanges"], 1),
+        "device": run.device,
+        "fft_threads": getattr(getattr(run.rig, "config", None), "fft_threads", None),
         "machine": machine(),
-        "started": started,
+        "started": timing["started"],
         "recording": {"file": RECORDING, "messages": recorded["messages"], "bytes": recorded["bytes"],
                       "dropped": recorded["dropped"], "errors": recorded["errors"],
                       "frames_every": spec.record_every},
-        "files": {"recording": RECORDING, "trace": TRACE, "config": config_path.name},
+        "files": {"recording": RECORDING, "trace": TRACE, "config": run.config_path.name},
     }
     if report is not None:
         summary["diagnostics"] = report["summary"]
         summary["files"]["diagnostics"] = DIAGNOSTICS
-    if fitted is not None:
-        summary["supervised"] = fitted
-    if fitted is not None or learned or spec.network_from is not None:
+    if run.fitted is not None:
+        summary["supervised"] = run.fitted
+    if run.fitted is not None or learned or spec.network_from is not None:
         summary["files"]["network"] = NETWORK
-    write_json(directory / SUMMARY, summary)
-    return RunResult(spec, summary, directory)
+    return summary
