@@ -14,12 +14,14 @@ from __future__ import annotations
 import dataclasses
 import enum
 import time
+from typing import Any
 
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
 from plant.core import CommandVerdict, PlantCore
 from plant.rig import Rig
+from plant.scenarios import Scenario
 from protocol import keys
 from protocol.codec import decode_command, encode_frame_parts, encode_rig_description
 from protocol.errors import ProtocolError
@@ -314,3 +316,34 @@ class PlantService(Node):
                 self.stop_event.wait(delay)
             else:
                 next_tick = time.perf_counter()  # late: do not try to catch up with a burst
+
+
+class PlantConfig(BaseModel):
+    """What ``powerbeam plant --config`` runs: a rig (an emulated scenario or a driver) and its service."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    scenario: Scenario = Scenario.TRACKING
+    """The emulated rig (plant.scenarios.SCENARIOS); ignored with a ``driver``."""
+    preset: str | None = None
+    """The scenario's preset (beam: ``fast`` | ``paper``)."""
+    seed: int = Field(0, ge=0)
+    """Seed of the emulated rig (turbulence screens, trajectory)."""
+    settings: dict[str, Any] = Field(default_factory=dict)
+    """Scenario settings over the preset (plant.beam.BeamConfig / plant.tracking.TrackingConfig fields), or
+    the driver's constructor keywords."""
+    driver: str | None = None
+    """``module:Class`` of a hardware driver (a plant.rig.Rig subclass) instead of the scenario."""
+    service: PlantServiceConfig = Field(default_factory=PlantServiceConfig)
+    """How the plant service runs the rig (rig name, timing mode, watchdog, transport)."""
+
+    def build_rig(self) -> Rig:
+        """The (unconfigured) rig; ScenarioError / RigError (one line) on bad settings."""
+        if self.driver:
+            from plant.drivers import load_driver
+
+            return load_driver(self.driver, rig_name=self.service.rig, settings=dict(self.settings))
+        from plant.scenarios import make_rig
+
+        return make_rig(self.scenario.value, preset=self.preset, overrides=dict(self.settings),
+                        rig_name=self.service.rig, seed=self.seed)

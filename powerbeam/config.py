@@ -23,9 +23,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from controller.registry import ControllerName
 from controller.service import ControllerServiceConfig
-from plant.rig import Rig
 from plant.scenarios import Scenario
-from plant.service import PlantServiceConfig, SafeAction
+from plant.service import PlantConfig, PlantServiceConfig, SafeAction
 from protocol.errors import UserError
 from protocol.files import write_json, write_text
 from protocol.messages import TimingMode
@@ -41,35 +40,6 @@ class ConfigError(UserError, ValueError):
 
 class _Frozen(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
-
-
-class PlantConfig(_Frozen):
-    """What ``powerbeam plant --config`` runs: a rig (an emulated scenario or a driver) and its service."""
-
-    scenario: Scenario = Scenario.TRACKING
-    """The emulated rig (plant.scenarios.SCENARIOS); ignored with a ``driver``."""
-    preset: str | None = None
-    """The scenario's preset (beam: ``fast`` | ``paper``)."""
-    seed: int = Field(0, ge=0)
-    """Seed of the emulated rig (turbulence screens, trajectory)."""
-    settings: dict[str, Any] = Field(default_factory=dict)
-    """Scenario settings over the preset (plant.beam.BeamConfig / plant.tracking.TrackingConfig fields), or
-    the driver's constructor keywords."""
-    driver: str | None = None
-    """``module:Class`` of a hardware driver (a plant.rig.Rig subclass) instead of the scenario."""
-    service: PlantServiceConfig = Field(default_factory=PlantServiceConfig)
-    """How the plant service runs the rig (rig name, timing mode, watchdog, transport)."""
-
-    def build_rig(self) -> Rig:
-        """The (unconfigured) rig; ScenarioError / RigError (one line) on bad settings."""
-        if self.driver:
-            from plant.drivers import load_driver
-
-            return load_driver(self.driver, rig_name=self.service.rig, settings=dict(self.settings))
-        from plant.scenarios import make_rig
-
-        return make_rig(self.scenario.value, preset=self.preset, overrides=dict(self.settings),
-                        rig_name=self.service.rig, seed=self.seed)
 
 
 class RunPlant(_Frozen):

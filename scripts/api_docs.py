@@ -29,7 +29,7 @@ OUT = ROOT / "docs" / "api.md"
 
 SURFACE: dict[str, list[str]] = {
     # application
-    "powerbeam.config": ["RunConfig", "RunPlant", "RunController", "RunRecorder", "PlantConfig", "load_run_config",
+    "powerbeam.config": ["RunConfig", "RunPlant", "RunController", "RunRecorder", "load_run_config",
                          "parse_run_config", "write_run_config", "apply_overrides", "route_settings", "ConfigError"],
     "powerbeam.launcher": ["launch", "LaunchError"],
     "powerbeam.processes": ["ProcessGroup", "Child", "free_ports", "powerbeam_argv"],
@@ -84,7 +84,7 @@ SURFACE: dict[str, list[str]] = {
     "plant.drivers.scpi": ["ActuatorInstrument", "LaserInstrument", "ScpiInstrument", "ScpiProfile", "load_profile",
                            "parse_error", "InstrumentError"],
     "plant.core": ["PlantCore", "CommandVerdict"],
-    "plant.service": ["PlantService", "PlantServiceConfig", "SafeAction"],
+    "plant.service": ["PlantService", "PlantServiceConfig", "PlantConfig", "SafeAction"],
     # controller
     "controller.base": ["Controller", "Action", "NullController"],
     "controller.registry": ["build_controller", "controller_info", "ControllerInfo", "ControllerName"],

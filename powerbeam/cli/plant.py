@@ -5,7 +5,7 @@ from __future__ import annotations
 import click
 
 from plant.scenarios import SCENARIOS, Scenario, parse_overrides
-from plant.service import PlantService, PlantServiceConfig, SafeAction
+from plant.service import PlantConfig, PlantService, PlantServiceConfig, SafeAction
 from powerbeam.cli.options import (
     Link,
     config_option,
@@ -13,7 +13,6 @@ from powerbeam.cli.options import (
     transport_options,
     wait_options,
 )
-from powerbeam.config import PlantConfig
 from protocol.messages import TimingMode
 from protocol.session import WaitConfig
 
@@ -38,7 +37,7 @@ from protocol.session import WaitConfig
 @click.option("--safe-action", type=click.Choice(["safe", "hold"]), default="safe", show_default=True,
               help="safe state: apply the rig's safe command, or hold the last valid one")
 @wait_options
-@config_option("plant (powerbeam.config.PlantConfig)")
+@config_option("plant (plant.service.PlantConfig)")
 @click.option("--driver", default=None, metavar="MODULE:CLASS",
               help="run a hardware driver (a plant.rig.Rig subclass) instead of an emulated scenario; "
                    "--set KEY=VALUE go to its constructor (docs/hardware.md)")
