@@ -82,20 +82,26 @@ def test_next_ready_starts_a_bound_as_soon_as_its_teacher_has_finished() -> None
 
     a, b, bound_a, bound_b = spec("a"), spec("b"), spec("bound-a", "a"), spec("bound-b", "b")
     queue = queue_order([bound_a, a, bound_b, b])
-    assert [s.name for s in queue] == ["a", "b", "bound-a", "bound-b"]
+    assert [s.name for s in queue] == ["a", "bound-a", "b", "bound-b"]  # each right after its teacher
     failures: list = []
     assert next_ready(queue, {}, failures, set()) is a
-    assert next_ready(queue, {}, failures, {"a"}) is b
+    assert next_ready(queue, {}, failures, {"a"}) is b  # bound-a waits for a
     assert next_ready(queue, {}, failures, {"a", "b"}) is None  # both bounds wait: their teachers run
     assert next_ready(queue, {"b": object()}, failures, {"a"}) is bound_b  # a still runs: b's bound starts
     assert [s.name for s in queue] == ["bound-a"] and not failures
+    # One worker, independent runs still queued: the bound starts as soon as its teacher has finished.
+    c, d = spec("c"), spec("d")
+    one_worker = queue_order([a, c, bound_a, d])
+    first = next_ready(one_worker, {}, [], set())
+    assert first is a and next_ready(one_worker, {"a": object()}, [], set()) is bound_a
     assert next_ready(queue, {"b": object()}, failures, set()) is None  # a failed (not finished, not running)
     assert not queue and [f.name for f in failures] == ["bound-a"] and "its teacher run a " in failures[0].message
     # A transfer test run waits for the run whose trained network it loads.
     transfer = runs("transfer", "tiny", 1)
     queue = queue_order(list(transfer))
-    trained = {s.name for s in transfer if s.network_from is None}
-    assert {s.name for s in queue[: len(trained)]} == trained
+    position = {s.name: i for i, s in enumerate(queue)}
+    assert sorted(position) == sorted(s.name for s in transfer)
+    assert all(position[s.network_from] < position[s.name] for s in transfer if s.network_from is not None)
     test = next(s for s in transfer if s.network_from == "gradient-train-s1")
     failures = []
     assert next_ready([test], {}, failures, {"gradient-train-s1"}) is None and not failures

@@ -152,9 +152,27 @@ def last_line(exc: BaseException) -> str:
 
 
 def queue_order(pending: list[RunSpec]) -> list[RunSpec]:
-    """The order runs are started in: those that depend on no other first, then the runs fitted to a teacher's
-    recording or loading another run's network (RunSpec.depends_on), each group in the experiment's order."""
-    return [p for p in pending if p.depends_on is None] + [p for p in pending if p.depends_on is not None]
+    """The order runs are offered in: the experiment's, each run that depends on another (RunSpec.depends_on: a
+    clone fitted to its teacher's recording, a test loading a trained network) moved to just after that run.
+
+    :func:`next_ready` takes the first run that can start, so a dependent run starts as soon as its dependency
+    has finished, not after every independent run of the sweep."""
+    names = {p.name for p in pending}
+    dependents: dict[str, list[RunSpec]] = {}
+    for p in pending:
+        if p.depends_on in names:
+            dependents.setdefault(p.depends_on, []).append(p)
+    order: list[RunSpec] = []
+
+    def place(spec: RunSpec) -> None:
+        order.append(spec)
+        for dependent in dependents.get(spec.name, []):
+            place(dependent)
+
+    for p in pending:
+        if p.depends_on not in names:
+            place(p)
+    return order + [p for p in pending if p not in order]  # runs that wait on each other: next_ready fails them
 
 
 def _unfinished(spec: RunSpec) -> str:
