@@ -16,6 +16,7 @@ import pytest
 from click.testing import CliRunner
 
 from powerbeam.cli.experiment import experiment_command
+from powerbeam.config import parse_run_config
 from powerbeam.experiments import EXPERIMENTS, ExperimentError, RunSpec, runs
 from powerbeam.experiments.experiment import experiment_directory
 from powerbeam.experiments.trace import Trace
@@ -44,7 +45,7 @@ def _ensure(out: Path, name: str) -> Path:
     return directory
 
 
-def _check_recording(run_dir: Path, run: dict) -> None:
+def _check_recording(run_dir: Path, run: dict, spec) -> None:
     scan = RecordingScan(run_dir / "recording.mcap")
     counts: dict[str, int] = {}
     description = None
@@ -66,8 +67,12 @@ def _check_recording(run_dir: Path, run: dict) -> None:
     assert counts["frame"] == run["exchanges"]
     assert counts["command"] == run["exchanges"] + 1
     assert phases == [p["name"] for p in run["phases"]]
-    assert {"software", "run_config", "rig_description", "recorder_summary"} <= set(scan.metadata)
+    assert {"software", "run_config", "experiment", "rig_description", "recorder_summary"} <= set(scan.metadata)
     assert json.loads(scan.metadata["recorder_summary"]["dropped"]) == 0
+    # One run_config shape in every recording: the RunConfig that re-runs it (as `powerbeam run` records it).
+    config = parse_run_config(scan.run_config())
+    assert config.seed == spec.seed and config.controller.name.value == spec.controller
+    assert json.loads(scan.metadata["experiment"]["spec"]) == spec.to_json()
 
 
 @pytest.mark.long
@@ -91,7 +96,7 @@ def test_tiny_experiment_writes_recordings_figures_and_summary(out: Path, name: 
     for spec in specs:
         run = summary["runs"][spec.name]
         assert run["exchanges"] == spec.exchanges and not run["skipped"]
-        _check_recording(directory / run["directory"], run)
+        _check_recording(directory / run["directory"], run, spec)
         trace = Trace.load(directory / run["directory"] / "trace.npz")
         assert trace.metric.size == spec.steps and np.all((trace.metric >= 0) & (trace.metric <= 1.0 + 1e-6))
         if spec.train_steps is not None and spec.controller != "none":

@@ -4,8 +4,9 @@ Channels (docs/api.md, "Recording layout"): ``powerbeam/<rig>/info`` (the rig
 description, once), ``/frame`` and ``/command`` (the protobuf bytes the services
 would have sent), ``/phase`` (JSON ``{sim_time_s, phase}`` at every switch of the
 controller's phase, which ``powerbeam report`` draws as the training/inference
-mark), and the recorder's PVA previews. Metadata: ``software``, ``run_config``
-(the run spec), ``rig_description``, and ``recorder_summary`` at close.
+mark), and the recorder's PVA previews. Metadata: ``software``, ``run_config`` (the RunConfig that re-runs
+the run over Zenoh, the shape every ``powerbeam run`` recording has), ``experiment`` (the run's spec, resolved
+controller settings, device and threads), ``rig_description``, and ``recorder_summary`` at close.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ PHASE = ChannelKind(
 class RunRecording:
     """Writes one run's frames, commands, rig description and phase switches to ``path``."""
 
-    def __init__(self, path: Path, description: RigDescription, run_config: dict) -> None:
+    def __init__(self, path: Path, description: RigDescription, run_config: dict, experiment: dict) -> None:
         from recorder.service import describe_for_metadata
 
         self.rig = description.rig
@@ -52,7 +53,10 @@ class RunRecording:
         self.phase_topic = f"{keys.prefix(self.rig)}/phase"
         metadata = {
             "software": software_versions(),
+            # The same shape as a `powerbeam run` recording's (its RunConfig), so every reader reads both alike;
+            # what only an experiment run has (its spec, resolved settings, device) goes beside it.
             "run_config": metadata_strings(run_config),
+            "experiment": metadata_strings(experiment),
             "rig_description": describe_for_metadata(description),
         }
         # Block, never drop: an experiment's recording must be complete (the loop waits for the disk instead).

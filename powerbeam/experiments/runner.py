@@ -300,9 +300,8 @@ def run_spec(
     if done is not None:
         return RunResult(spec, done, directory, skipped=True)
     run, config = _prepare(spec, Path(runs_dir), directory, device, threads)
-    run_config = {"spec": spec.to_json(), "controller_settings": run.settings, "device": device, "threads": threads,
-                  "run": config.model_dump(mode="json")}
-    recording = RunRecording(directory / RECORDING, run.description, run_config)
+    experiment = {"spec": spec.to_json(), "controller_settings": run.settings, "device": device, "threads": threads}
+    recording = RunRecording(directory / RECORDING, run.description, config.model_dump(mode="json"), experiment)
     builder = TraceBuilder(run.description, spec.steps)
     bar = tqdm(total=spec.exchanges, unit="exch", desc=f"{spec.experiment}/{spec.name}", leave=True,
                dynamic_ncols=True, mininterval=1.0, disable=not progress or on_progress is not None)
