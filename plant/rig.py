@@ -23,7 +23,8 @@ FAULT         ``describe()``, ``shutdown()`` (still runs the deactivate hook: la
 FINALIZED     ``shutdown()`` again is a no-op; every lifecycle and control call raises
 ============  ===========================================================================
 
-``deactivate()`` outside ACTIVE is a no-op. A hook that raises puts the rig in FAULT;
+``deactivate()`` outside ACTIVE is a no-op. A hook that raises puts the rig in FAULT and runs the
+``_on_fault()`` hook at once (for hardware: the safe sequence);
 the error propagates as :class:`RigError` (never swallowed) and the service reports
 it and goes to its fault state. The service shell (plant/service.py) does not know
 whether it drives an emulator or hardware. Nothing is opened or allocated before
@@ -169,6 +170,10 @@ class Rig(abc.ABC):
     def _on_shutdown(self) -> None:  # noqa: B027
         pass
 
+    def _on_fault(self) -> None:  # noqa: B027
+        """Runs at once when a hook raised, before its error propagates: for hardware, the safe sequence (laser
+        off first), not left for shutdown(). It must not raise: the hook's error is the one reported."""
+
     @abc.abstractmethod
     def _on_apply(self, control: np.ndarray, kind: CommandKind) -> None: ...
 
@@ -184,11 +189,11 @@ class Rig(abc.ABC):
     def _guarded(self, fn, *args):
         try:
             return fn(*args)
-        except RigError:
-            self._state = RigState.FAULT
-            raise
         except Exception as exc:
             self._state = RigState.FAULT
+            self._on_fault()
+            if isinstance(exc, RigError):
+                raise
             raise RigError(f"{type(self).__name__}: {type(exc).__name__}: {exc}") from exc
 
 

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from controller.registry import build_controller
-from plant.drivers.genicam import Acquisition, CameraSettings, GenICamCamera, _aravis
+from plant.drivers.genicam import Acquisition, CameraSettings, GenICamCamera
 from plant.drivers.lab import LabConfig, LabRig
 from plant.drivers.scpi import ActuatorInstrument
 from plant.scenarios import make_rig
@@ -52,19 +52,12 @@ def _fakes(group: ProcessGroup, channels: int) -> str:
 
 def camera_round_trip(frames: int, width: int, height: int) -> dict:
     """Triggered frames: the driver against Aravis popping its own stream."""
-    aravis, _ = _aravis()
     settings = CameraSettings(width=width, height=height)
-    # Floor: the same camera settings and stream options, no acquisition thread.
+    # Floor: the same camera settings and stream, no acquisition thread: this thread pops it.
     raw = GenICamCamera(CAMERA, settings)
     raw.open()
     cam = raw._camera
-    stream = cam.create_stream(None, None)
-    stream.set_property("socket-buffer", aravis.GvStreamSocketBuffer.FIXED)
-    stream.set_property("socket-buffer-size", settings.socket_buffer_bytes)
-    stream.set_property("packet-resend", aravis.GvStreamPacketResend.NEVER)
-    payload = cam.get_payload()
-    for _ in range(settings.buffers):
-        stream.push_buffer(aravis.Buffer.new_allocate(payload))
+    stream = raw.new_stream()
     cam.start_acquisition()
     cam.software_trigger()  # the first buffer after a start can come back incomplete: not part of the timing
     stream.push_buffer(stream.timeout_pop_buffer(1_000_000))

@@ -21,13 +21,15 @@ calibration file"):
 from __future__ import annotations
 
 import tomllib
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from plant.drivers.genicam import CameraSettings
 from plant.rig import RigError
+from protocol.settings import validate_settings
 
 
 class _Table(BaseModel):
@@ -80,11 +82,12 @@ class ActuatorCalibration(_Table):
     def to_control(self, volts: np.ndarray) -> np.ndarray:
         return (volts - self._offset) / self._gain
 
-    @property
+    # Built once: to_volts runs on every command.
+    @cached_property
     def _gain(self) -> np.ndarray:
         return np.array([c.gain_v_per_unit for c in self.channels])
 
-    @property
+    @cached_property
     def _offset(self) -> np.ndarray:
         return np.array([c.offset_v for c in self.channels])
 
@@ -120,12 +123,7 @@ class LabCalibration(_Table):
             data = tomllib.loads(Path(path).read_text())
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise RigError(f"calibration file {path}: {exc}") from None
-        try:
-            return cls.model_validate({**data, "source": str(path)})
-        except ValidationError as exc:
-            first = exc.errors()[0]
-            where = ".".join(str(p) for p in first["loc"])
-            raise RigError(f"calibration file {path}: {where}: {first['msg']}") from None
+        return validate_settings(cls, {**data, "source": str(path)}, f"calibration file {path}", RigError)
 
 
 class PvaMetric:

@@ -127,6 +127,7 @@ class GenICamCamera:
         self.counters = CameraCounters()
         self.identity = ""
         self._camera = None
+        self._glib_error: type[Exception] | tuple = ()  # GLib.Error once open() has imported Aravis; () catches none
         self._lost_handler: int | None = None
         self._stream = None
         self._thread: threading.Thread | None = None
@@ -146,6 +147,7 @@ class GenICamCamera:
     def open(self) -> str:
         """Connect and write every setting, reading each back; returns "vendor model serial"."""
         aravis, glib = _aravis()
+        self._glib_error = glib.Error  # kept: _call() runs on every trigger, the import check once
         s = self.settings
         try:
             camera = aravis.Camera.new(self.address)
@@ -186,9 +188,11 @@ class GenICamCamera:
                 camera.gv_set_stream_options(aravis.GvStreamOption.PACKET_SOCKET_DISABLED)
         return self.identity
 
-    def start(self) -> None:
-        """Create the stream, push the buffer pool, start the acquisition thread and the acquisition."""
-        aravis, glib = _aravis()
+    def new_stream(self):
+        """A stream of the open camera with the socket settings above and the pool of ``buffers`` pushed.
+
+        :meth:`start` pops it in its acquisition thread; ``powerbeam bench lab``'s floor pops one itself."""
+        aravis, _ = _aravis()
         camera, s = self._camera, self.settings
         if camera is None:
             raise CameraError(f"camera {self.address}: not open")
@@ -204,7 +208,13 @@ class GenICamCamera:
                               f"{s.pixel_format.value} image ({expected})")
         for _ in range(s.buffers):
             stream.push_buffer(aravis.Buffer.new_allocate(payload))
-        self._stream = stream
+        return stream
+
+    def start(self) -> None:
+        """Create the stream and its buffer pool, start the acquisition thread and the acquisition."""
+        aravis, _ = _aravis()
+        self._stream = self.new_stream()
+        camera = self._camera
         self.counters = CameraCounters()
         self._latest, self._delivered, self._taken, self._last_id = None, 0, 0, None
         self._running.set()
@@ -368,10 +378,9 @@ class GenICamCamera:
             raise CameraError(f"camera {self.address}: acquisition thread failed: {self._thread_error!r}")
 
     def _call(self, feature: str, fn, *args):
-        _, glib = _aravis()
         try:
             return fn(*args)
-        except glib.Error as exc:
+        except self._glib_error as exc:
             if "timeout" in exc.message.lower():
                 self._unreachable = True
             raise CameraError(f"camera {self.address}: {feature}: {exc.message}") from None

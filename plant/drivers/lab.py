@@ -122,20 +122,20 @@ class LabRig(Rig):
         self.camera.check_delivers()  # a camera that shows nothing must not see the laser switched on
         self._activated_ns = time.time_ns()
         safe = self._description.safe_command
-        self._safe = False
-        try:
-            self._write(safe, verify=True)
-            self.actuator.set_output(True)
-            if self.laser is not None:
-                self.laser.set_emission(True)
-        except Exception:
-            self._safe_sequence(fault=True)
-            raise
+        self._safe = False  # from here on a fault runs the safe sequence (_on_fault)
+        self._write(safe, verify=True)
+        self.actuator.set_output(True)
+        if self.laser is not None:
+            self.laser.set_emission(True)
 
     def _on_deactivate(self) -> None:
         if not self._safe:
             self._safe_sequence(fault=False)
         self.camera.stop()
+
+    def _on_fault(self) -> None:
+        if not self._safe:  # nothing is driven before activate(), nor after a safe sequence
+            self._safe_sequence(fault=True)
 
     def _on_shutdown(self) -> None:
         for device in (self.laser, self.actuator, self.camera):
@@ -159,12 +159,9 @@ class LabRig(Rig):
         desc = self._description
         if np.any(control < desc.lower_limits) or np.any(control > desc.upper_limits):
             raise RigError("control outside the actuator limits reached the driver; refusing to write it")
-        self._guard(self._write, control, self._writes % self.calibration.actuator.verify_every == 0)
+        self._write(control, self._writes % self.calibration.actuator.verify_every == 0)
 
     def _on_read(self) -> Measurement:
-        return self._guard(self._measure)
-
-    def _measure(self) -> Measurement:
         camera = self.camera
         wait = self._written_at + self.config.settle_s - time.monotonic()
         if wait > 0:
@@ -198,13 +195,6 @@ class LabRig(Rig):
                     f"{actuator.resource}: read-back of {cal.channels[worst].name} is {back[worst]:.6f} V, "
                     f"{volts[worst]:.6f} V written (tolerance {cal.tolerance_v:g} V)")
             self._applied = cal.to_control(back)
-
-    def _guard(self, fn, *args):
-        try:
-            return fn(*args)
-        except Exception:
-            self._safe_sequence(fault=True)
-            raise
 
     def _safe_sequence(self, fault: bool) -> None:
         """Emission off, the safe command, output off: each step tried even if one before it failed.

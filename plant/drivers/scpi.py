@@ -31,9 +31,10 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
 from plant.rig import RigError
+from protocol.settings import validate_settings
 
 INSTALL_HINT = "scripts/install.sh --test (or pip install -e '.[hardware]')"
 _ERROR_REPLY = re.compile(r'^\s*([+-]?\d+)\s*(?:,\s*"?(.*?)"?)?\s*$')
@@ -114,12 +115,7 @@ def load_profile(path: str | Path | None = None, overrides: dict | None = None) 
             raise RigError(f"SCPI profile {path}: {exc}") from None
         source = str(path)
     data = _merge(data, overrides or {})
-    try:
-        return ScpiProfile.model_validate({**data, "source": source})
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"])
-        raise RigError(f"SCPI profile {source}: {where}: {first['msg']}") from None
+    return validate_settings(ScpiProfile, {**data, "source": source}, f"SCPI profile {source}", RigError)
 
 
 def parse_error(reply: str) -> tuple[int, str]:
