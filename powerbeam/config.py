@@ -7,9 +7,9 @@ the recording's ``run_config`` metadata is its whole dump, and every
 experiment run directory holds the RunConfig that re-runs it over Zenoh (``config.toml``).
 
 The launcher derives each service's own frozen model from it (:meth:`RunConfig.plant_config`,
-:meth:`~RunConfig.controller_config`, :meth:`~RunConfig.recorder_config`) and hands it to the child process
-as a JSON file: ``powerbeam plant --config plant.json``. What the launcher owns (endpoints, summary paths,
-the parent pid) is added there and is not part of a RunConfig.
+:meth:`~RunConfig.controller_config`, :meth:`~RunConfig.recorder_config`, :meth:`~RunConfig.view_config`) and hands
+it to the child process as a JSON file: ``powerbeam plant --config plant.json``. What the launcher owns
+(endpoints, summary paths, the parent pid) is added there and is not part of a RunConfig.
 """
 
 from __future__ import annotations
@@ -19,12 +19,13 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from controller.registry import ControllerName
 from controller.service import ControllerServiceConfig
 from plant.scenarios import Scenario
 from plant.service import PlantConfig, PlantServiceConfig, SafeAction
+from powerbeam.view import ViewConfig, parse_address
 from protocol.errors import UserError
 from protocol.files import write_json, write_text
 from protocol.messages import TimingMode
@@ -102,6 +103,23 @@ class RunRecorder(_Frozen):
     """Start a new file after this many MB."""
 
 
+class RunView(_Frozen):
+    """The live view of a run (``powerbeam run --view``: a Foxglove WebSocket bridge, powerbeam.view)."""
+
+    enabled: bool = False
+    """Start the view beside plant, controller and recorder."""
+    listen: str = "127.0.0.1:8765"
+    """WebSocket address HOST:PORT (loopback: the WebSocket has no authentication, docs/security.md)."""
+    image_rate_hz: float = Field(30.0, gt=0)
+    """At most this many PVA images per second."""
+
+    @field_validator("listen")
+    @classmethod
+    def _address(cls, value: str) -> str:
+        parse_address(value)
+        return value
+
+
 class RunConfig(_Frozen):
     """What ``powerbeam run`` starts: plant, controller and recorder on one rig, with one seed."""
 
@@ -121,6 +139,8 @@ class RunConfig(_Frozen):
     """The controller (``[controller]``)."""
     recorder: RunRecorder = Field(default_factory=RunRecorder)
     """The recorder (``[recorder]``)."""
+    view: RunView = Field(default_factory=RunView)
+    """The live view (``[view]``)."""
 
     def plant_config(self, transport: TransportConfig, summary_path: str | None = None) -> PlantConfig:
         """The plant service's model."""
@@ -154,6 +174,12 @@ class RunConfig(_Frozen):
             writer=WriterConfig(compression=r.compression,
                                 rotate_bytes=int(r.rotate_mb * 1e6) if r.rotate_mb else None),
             run_config=self.model_dump(mode="json"))
+
+    def view_config(self, transport: TransportConfig, summary_path: str | None = None) -> ViewConfig:
+        """The view bridge's model."""
+        host, port = parse_address(self.view.listen)
+        return ViewConfig(rig=self.rig, host=host, port=port, image_rate_hz=self.view.image_rate_hz,
+                          summary_path=summary_path, transport=transport)
 
     def check(self) -> None:
         """Build the rig and the controller once (cheap: the rig's expensive set-up is in configure()),

@@ -83,6 +83,8 @@ class Child:
     argv: list[str]
     log_path: Path
     process: subprocess.Popen | None = None
+    optional: bool = False
+    """A child whose exit does not stop the group (the live view: the loop goes on without it)."""
 
     def start(self) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -151,20 +153,21 @@ class ProcessGroup:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    def start(self, name: str, argv: list[str]) -> Child:
-        """Start ``argv`` as child ``name``, its output in ``<workdir>/<name>.log``."""
-        child = Child(name, list(argv), self.workdir / f"{name}.log")
+    def start(self, name: str, argv: list[str], optional: bool = False) -> Child:
+        """Start ``argv`` as child ``name``, its output in ``<workdir>/<name>.log``; an ``optional`` child may
+        exit while the others go on."""
+        child = Child(name, list(argv), self.workdir / f"{name}.log", optional=optional)
         self.children.append(child)
         child.start()
         return child
 
-    def powerbeam(self, name: str, *args: str) -> Child:
+    def powerbeam(self, name: str, *args: str, optional: bool = False) -> Child:
         """Start ``powerbeam ARGS`` (this interpreter, the installed package) as child ``name``."""
-        return self.start(name, powerbeam_argv() + list(args))
+        return self.start(name, powerbeam_argv() + list(args), optional)
 
     def check_running(self, *, but: Child | None = None) -> None:
         for child in self.children:
-            if child is not but:
+            if child is not but and not child.optional:
                 child.check_running()
 
     def wait_for(self, main: Child, timeout_s: float) -> None:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
+import numpy as np
 from google.protobuf.message import DecodeError
 from mcap_protobuf.schema import build_file_descriptor_set
 
@@ -77,6 +78,28 @@ def _raw_image_kind() -> ChannelKind:
 
 
 RAW_IMAGE = _raw_image_kind()
+
+PREVIEW = "preview/pva"
+"""The key leaf of the PVA previews, next to ``frame``: ``powerbeam/<rig>/preview/pva``."""
+
+
+def preview_topic(frame_topic: str) -> str:
+    """The preview channel beside a frame channel (``powerbeam/<rig>/frame`` -> ``powerbeam/<rig>/preview/pva``)."""
+    return frame_topic.rsplit("/", 1)[0] + "/" + PREVIEW
+
+
+def preview_image(frame: pb.Frame, timestamp_ns: int) -> bytes:
+    """A frame's PVA image as a serialized ``foxglove.RawImage``: ``32FC1`` normalised to the frame's peak,
+    because Foxglove shows 32FC1 as 0..1 (an all-zero frame stays zero), stamped ``timestamp_ns``."""
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+    pixels = np.frombuffer(frame.image.data, dtype="<f4")
+    peak = float(pixels.max()) if pixels.size else 0.0
+    shown = (pixels / peak).astype("<f4") if peak > 0 else pixels
+    img = RawImage(width=frame.image.width, height=frame.image.height, encoding="32FC1",
+                   step=frame.image.width * 4, frame_id="pva", data=shown.tobytes())
+    img.timestamp.FromNanoseconds(timestamp_ns)
+    return img.SerializeToString()
 
 
 def kind_of(key: str) -> ChannelKind:

@@ -24,11 +24,20 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 from mcap.writer import CompressionType, Writer
 from pydantic import BaseModel, ConfigDict, Field
 
-from recorder.channels import FRAME, LIVELINESS, RAW_IMAGE, ChannelKind, header_of, kind_of
+from protocol import powerbeam_pb2 as pb
+from recorder.channels import (
+    FRAME,
+    LIVELINESS,
+    RAW_IMAGE,
+    ChannelKind,
+    header_of,
+    kind_of,
+    preview_image,
+    preview_topic,
+)
 
 log = logging.getLogger("powerbeam.recorder")
 
@@ -222,22 +231,11 @@ class RecordingWriter:
                 self._write_preview(item, publish)
 
     def _write_preview(self, item: _Item, publish: int) -> None:
-        from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
-
-        from protocol import powerbeam_pb2 as pb
-
         frame = pb.Frame()
         frame.ParseFromString(item.data)
-        pixels = np.frombuffer(frame.image.data, dtype="<f4")
-        peak = float(pixels.max()) if pixels.size else 0.0
-        # Foxglove shows 32FC1 as 0..1: the preview is normalised to the frame's peak.
-        shown = (pixels / peak).astype("<f4") if peak > 0 else pixels
-        img = RawImage(width=frame.image.width, height=frame.image.height, encoding="32FC1",
-                       step=frame.image.width * 4, frame_id="pva", data=shown.tobytes())
-        img.timestamp.FromNanoseconds(publish)
-        topic = item.topic.rsplit("/", 1)[0] + "/preview/pva"
-        self._writer.add_message(self._channel(topic, RAW_IMAGE), item.log_time, img.SerializeToString(), publish,
-                                 frame.seq & 0xFFFFFFFF)
+        topic = preview_topic(item.topic)
+        self._writer.add_message(self._channel(topic, RAW_IMAGE), item.log_time, preview_image(frame, publish),
+                                 publish, frame.seq & 0xFFFFFFFF)
         self.counts[topic].messages += 1
 
     def _work(self) -> None:

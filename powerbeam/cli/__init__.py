@@ -2,8 +2,8 @@
 
 Each verb is a click command in its own module here (``run.py``, ``controller.py``, ``plant.py``, ``record.py``,
 ``replay.py``, ``report.py``, ``recover.py``, ``status.py``, ``control.py``, ``bench.py``, ``soak.py``,
-``conformance.py``, ``router.py``, ``security.py``, ``experiment.py``, ``fake.py``); the options they share are
-in ``options.py``. User errors print one line and exit non-zero; tracebacks are for bugs only.
+``conformance.py``, ``router.py``, ``security.py``, ``experiment.py``, ``fake.py``, ``view.py``); the options they
+share are in ``options.py``. User errors print one line and exit non-zero; tracebacks are for bugs only.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from powerbeam.cli.run import run_command
 from powerbeam.cli.security import security_group
 from powerbeam.cli.soak import soak_command
 from powerbeam.cli.status import status_command
+from powerbeam.cli.view import view_command
 from protocol.errors import UserError
 
 
@@ -44,7 +45,7 @@ def cli() -> None:
 
 for _command in (plant_command, controller_command, status_command, soak_command, control_command, run_command,
                  record_command, replay_command, report_command, recover_command, bench_group, conformance_command,
-                 router_command, security_group, experiment_command, fake_group):
+                 router_command, security_group, experiment_command, fake_group, view_command):
     cli.add_command(_command)
 
 

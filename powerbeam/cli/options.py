@@ -32,8 +32,11 @@ class Link:
     parent_pid: int | None = None
 
 
-def transport_options(default_listen: tuple[str, ...] = (), default_connect: tuple[str, ...] = ()):
-    """Click options shared by every networked verb; the verb receives them as one ``link: Link``."""
+def transport_options(default_listen: tuple[str, ...] = (), default_connect: tuple[str, ...] = (),
+                      listen_flag: str = "--listen"):
+    """Click options shared by every networked verb; the verb receives them as one ``link: Link``.
+
+    ``listen_flag`` names the Zenoh listen option (``powerbeam view`` keeps ``--listen`` for its WebSocket)."""
 
     def decorate(fn):
         @functools.wraps(fn)
@@ -50,7 +53,7 @@ def transport_options(default_listen: tuple[str, ...] = (), default_connect: tup
                                  "it")(verb)
         verb = click.option("--connect", "connect", multiple=True, default=default_connect, show_default=True,
                             help="endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable)")(verb)
-        verb = click.option("--listen", "listen", multiple=True, default=default_listen, show_default=True,
+        verb = click.option(listen_flag, "listen", multiple=True, default=default_listen, show_default=True,
                             help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")(verb)
         return click.option("--rig", default="sim", show_default=True,
                             help="rig name: keys are powerbeam/<rig>/...")(verb)

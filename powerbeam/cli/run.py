@@ -14,6 +14,7 @@ from powerbeam.cli.options import train_exchanges_option, zenoh_threads_option
 from powerbeam.cli.summary import format_summary
 from powerbeam.config import RunConfig, apply_overrides, load_run_config, route_settings
 from powerbeam.launcher import launch
+from powerbeam.view import exposure_warning, parse_address
 
 RUN_FLAGS = {
     "scenario": "plant.scenario", "preset": "plant.preset", "mode": "plant.mode", "frame_rate": "plant.frame_rate_hz",
@@ -23,6 +24,7 @@ RUN_FLAGS = {
     "seed": "seed", "rig": "rig", "zenoh_config": "zenoh_config",
     "zenoh_threads": "zenoh_threads", "timeout": "timeout_s",
     "out": "recorder.out", "compression": "recorder.compression",
+    "view": "view.enabled", "view_listen": "view.listen", "view_image_rate": "view.image_rate_hz",
 }
 """``powerbeam run`` flag -> the RunConfig field it sets (given on the command line, it overrides --config)."""
 
@@ -56,6 +58,11 @@ RUN_FLAGS = {
 @click.option("--no-record", is_flag=True, help="do not start the recorder")
 @click.option("--compression", type=click.Choice(["none", "lz4", "zstd"]), default="none", show_default=True,
               help="recording compression (none keeps up with the fastest loop)")
+@click.option("--view", is_flag=True, help="serve the run live to Foxglove (powerbeam view beside the others)")
+@click.option("--view-listen", default="127.0.0.1:8765", show_default=True, metavar="HOST:PORT",
+              help="the live view's WebSocket address (ws://HOST:PORT in Foxglove)")
+@click.option("--view-image-rate", type=click.FloatRange(min=0, min_open=True), default=30.0, show_default=True,
+              help="the live view's PVA images per second, at most")
 @train_exchanges_option
 @click.option("--load", "load_path", type=click.Path(dir_okay=False, exists=True), default=None,
               help="AI controllers: start from a saved network")
@@ -76,5 +83,11 @@ def run_command(ctx: click.Context, config_path: str | None, settings: tuple[str
             given[key] = str(Path(given[key]).resolve())
     config = apply_overrides(config, given, route_settings(settings))
     config.check()
-    summary = launch(config)
+    if config.view.enabled:
+        warning = exposure_warning(parse_address(config.view.listen)[0])
+        if warning:
+            click.echo(warning, err=True)
+    summary = launch(config, on_start=lambda _children: click.echo(
+        f"live view: ws://{config.view.listen} (Foxglove: Open connection > Foxglove WebSocket)", err=True)
+        if config.view.enabled else None)
     click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))

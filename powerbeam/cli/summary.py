@@ -50,4 +50,9 @@ def format_summary(s: dict) -> str:
         if rec["dropped"]:
             lines.append(f"  WARNING      recorder dropped {rec['dropped']} messages: " + ", ".join(
                 f"{t} {c['dropped']}" for t, c in rec["channels"].items() if c["dropped"]))
+    view = s.get("view")
+    if view:
+        lines.append(f"  WARNING      live view failed ({view['failed']}); the loop went on without it"
+                     if "failed" in view else f"  live view    {view['url']}: {view.get('frames', 0)} frames taken, "
+                          f"{view.get('images', 0)} images sent, {view['cpu_s']:.2f} s CPU")
     return "\n".join(lines)

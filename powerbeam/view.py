@@ -1,0 +1,274 @@
+"""``powerbeam view``: a rig's live traffic served to Foxglove over its WebSocket protocol (``foxglove-sdk``).
+
+The bridge is a Zenoh node beside the loop, like the recorder, and it never costs the loop anything but
+one more subscriber: each key it reads lands in a bounded Zenoh ``RingChannel`` (newest wins, so Zenoh's
+receive thread never waits for Python and the queue never grows), one thread per key drains it, and the
+foxglove-sdk server (its Rust core) keeps a bounded backlog per client whose oldest messages it drops, so a
+slow or stalled client is skipped, never felt upstream.
+
+Channels and schemas are the recorder's (recorder.channels), so ``docs/foxglove/powerbeam-layout.json``
+works live unchanged:
+
+- ``powerbeam/<rig>/frame`` (``powerbeam.v1.Frame``): every frame the bridge takes, its pixels removed
+  (header, metric J, applied controls: what the plots need, at the loop's rate);
+- ``powerbeam/<rig>/preview/pva`` (``foxglove.RawImage``, 32FC1 normalised to the frame's peak): the newest
+  frame's image at most ``image_rate_hz`` times per second (by receive time), built only when due;
+- ``powerbeam/<rig>/command``, ``status/<node>`` (protobuf bytes as sent) and ``alive`` (JSON liveliness).
+
+Nothing is parsed or encoded for a channel no client subscribes to. Log times are the bridge's receive
+times, as the recorder's are.
+"""
+
+from __future__ import annotations
+
+import collections
+import ipaddress
+import json
+import os
+import resource
+import threading
+import time
+from collections.abc import Callable
+
+import foxglove
+import zenoh
+from pydantic import BaseModel, ConfigDict, Field
+
+from protocol import keys
+from protocol import powerbeam_pb2 as pb
+from protocol.errors import UserError
+from protocol.files import write_json
+from protocol.node import Node, NodeState
+from protocol.session import TransportConfig
+from recorder.channels import COMMAND, FRAME, LIVELINESS, RAW_IMAGE, STATUS, ChannelKind, preview_image, preview_topic
+
+RINGS = {"frame": 4, "command": 64, "status": 64}
+"""Samples each key's Zenoh ring keeps before the oldest is overwritten (frames: about 1 MiB of tracking frames)."""
+
+
+STOP_WAIT_S = 2.0
+"""How long the server's stop waits for the clients' close handshakes."""
+
+
+class ViewError(UserError, ValueError):
+    """The bridge cannot serve (a bad or busy address): one line for the user."""
+
+
+class ViewConfig(BaseModel):
+    """What ``powerbeam view`` serves and where (frozen; ``powerbeam view --config`` reads it as JSON)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    rig: str = keys.DEFAULT_RIG
+    """The rig whose keys are served."""
+    node: str = "view"
+    """Node name (liveliness and status keys)."""
+    host: str = "127.0.0.1"
+    """WebSocket address. Loopback by default: the Foxglove WebSocket has no authentication (docs/security.md)."""
+    port: int = Field(8765, ge=0, le=65535)
+    """WebSocket port (0: any free one, named in the ready line)."""
+    image_rate_hz: float = Field(30.0, gt=0)
+    """At most this many PVA images per second (newest frame wins)."""
+    backlog: int = Field(1024, ge=1)
+    """Messages buffered per client before its oldest are dropped (foxglove-sdk's ``message_backlog_size``):
+    what bounds the memory a stalled client holds. Frames without pixels are ~100 bytes, so at the loop's
+    rate the backlog is mostly frames: 1024 messages at 1000 frames/s and 30 images/s hold ~30 tracking
+    images (~8 MiB); at ``image_rate_hz`` near the frame rate, lower it (64 images = 16 MiB)."""
+    summary_path: str | None = None
+    """Write the bridge's summary here as JSON on exit."""
+    status_period_s: float = Field(1.0, gt=0)
+    """Seconds between status messages."""
+    transport: TransportConfig = Field(default_factory=TransportConfig)
+    """Zenoh endpoints and mode (Zenoh's access control applies to the bridge as to any client)."""
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (``[::1]:PORT`` for IPv6) as (host, port); a :class:`ViewError` saying why not."""
+    host, sep, port = text.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port.isdigit() or int(port) > 65535:
+        raise ViewError(f"view address {text!r} is not HOST:PORT (e.g. 127.0.0.1:8765)")
+    return host, int(port)
+
+
+def exposure_warning(host: str) -> str | None:
+    """The warning for an address other than loopback: anyone who reaches it sees the rig's data."""
+    try:
+        if ipaddress.ip_address(host).is_loopback:
+            return None
+    except ValueError:
+        if host == "localhost":
+            return None
+    return (f"warning: the live view listens on {host}, not loopback: the Foxglove WebSocket has no "
+            "authentication, anyone who reaches that address sees the rig's frames, commands and status "
+            "(docs/security.md)")
+
+
+class _Subscriptions:
+    """foxglove-sdk's server listener: counts the clients' channel subscriptions (a status gauge)."""
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def on_subscribe(self, client, channel) -> None:
+        self.count += 1
+
+    def on_unsubscribe(self, client, channel) -> None:
+        self.count -= 1
+
+
+class ViewBridge(Node):
+    """Serves a rig's frames, previews, commands, status and liveliness to Foxglove clients until stopped."""
+
+    def __init__(self, config: ViewConfig, on_ready: Callable[[str], None] | None = None) -> None:
+        super().__init__(config.rig, config.node, "view", config.transport, config.status_period_s)
+        self.config = config
+        self.on_ready = on_ready
+        self.context = foxglove.Context()
+        self.url = ""
+        self.counts: collections.Counter[str] = collections.Counter()
+        self._channels: dict[str, foxglove.Channel] = {}
+        self._channel_lock = threading.Lock()
+        self._image_period_ns = int(1e9 / config.image_rate_hz)
+        self._last_image_ns = 0
+        self._subscriptions = _Subscriptions()
+        self._cpu_at_ready = 0.0
+        self._ready_at = 0.0
+
+    def status_snapshot(self) -> tuple[dict[str, int], dict[str, float]]:
+        return dict(self.counts), {"subscriptions": float(self._subscriptions.count)}
+
+    def channel(self, topic: str, kind: ChannelKind) -> foxglove.Channel:
+        """The server's channel for ``topic``, advertised to clients the first time it is asked for."""
+        found = self._channels.get(topic)
+        if found is None:
+            with self._channel_lock:
+                found = self._channels.get(topic)
+                if found is None:
+                    schema = foxglove.Schema(name=kind.name, encoding=kind.schema_encoding, data=kind.schema_data)
+                    found = foxglove.Channel(topic, schema=schema, message_encoding=kind.message_encoding,
+                                             context=self.context)
+                    self._channels[topic] = found
+        return found
+
+    # --- what each key becomes --------------------------------------------------------------
+
+    def take_frame(self, topic: str, payload: zenoh.ZBytes, now_ns: int) -> None:
+        """One frame: its header, J and controls on the frame channel; its image when a preview is due (the
+        payload is not even copied out of Zenoh when no client wants either)."""
+        self.counts["frames"] += 1
+        frames = self.channel(topic, FRAME)
+        previews = self.channel(preview_topic(topic), RAW_IMAGE)
+        image_due = now_ns - self._last_image_ns >= self._image_period_ns and previews.has_sinks()
+        if not (image_due or frames.has_sinks()):
+            return
+        frame = pb.Frame()
+        frame.ParseFromString(payload.to_bytes())
+        if image_due:
+            self._last_image_ns = now_ns
+            previews.log(preview_image(frame, frame.publish_time_ns or now_ns), log_time=now_ns)
+            self.counts["images"] += 1
+        if frames.has_sinks():
+            frame.ClearField("image")
+            frames.log(frame.SerializeToString(), log_time=now_ns)
+            self.counts["frames_served"] += 1
+
+    def take_as_sent(self, kind: ChannelKind, counter: str) -> Callable[[str, zenoh.ZBytes, int], None]:
+        """A key whose payloads go out as they came (commands, status), counted as ``counter``."""
+
+        def take(topic: str, payload: zenoh.ZBytes, now_ns: int) -> None:
+            self.counts[counter] += 1
+            channel = self.channel(topic, kind)
+            if channel.has_sinks():
+                channel.log(payload.to_bytes(), log_time=now_ns)
+
+        return take
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        alive = sample.kind == zenoh.SampleKind.PUT
+        self.channel(keys.alive(self.rig_name).rsplit("/", 1)[0], LIVELINESS).log(
+            json.dumps({"node": keys.node_of(key), "key": key, "alive": alive}).encode(), log_time=time.time_ns())
+
+    # --- service ------------------------------------------------------------------------------
+
+    def _pump(self, subscriber, take: Callable[[str, zenoh.ZBytes, int], None]) -> None:
+        token = self.wake_token
+        while not self.stop_event.is_set():
+            sample = subscriber.recv()
+            payload = sample.payload
+            if len(payload) == len(token) and payload.to_bytes() == token:
+                continue
+            try:
+                take(str(sample.key_expr), payload, time.time_ns())
+            except Exception as exc:  # one bad payload (a foreign publisher) must not end the view
+                self.counts["bad_payloads"] += 1
+                self.errors.append(f"{sample.key_expr}: {exc}")
+
+    def _serve(self) -> foxglove.WebSocketServer:
+        cfg = self.config
+        try:
+            return foxglove.start_server(name=f"powerbeam {self.rig_name}", host=cfg.host, port=cfg.port,
+                                         context=self.context, server_listener=self._subscriptions,
+                                         message_backlog_size=cfg.backlog)
+        except RuntimeError as exc:
+            raise ViewError(f"view: cannot serve on {cfg.host}:{cfg.port}: {exc}") from None
+
+    def run(self) -> dict:
+        server = self._serve()
+        self.url = f"ws://{self.config.host}:{server.port}"
+        pumps: list[threading.Thread] = []
+        try:
+            session = self.open()
+            rig = self.rig_name
+            sources = {keys.frame(rig): ("frame", self.take_frame),
+                       keys.command(rig): ("command", self.take_as_sent(COMMAND, "commands")),
+                       keys.status(rig): ("status", self.take_as_sent(STATUS, "statuses"))}
+            for key, (ring, take) in sources.items():
+                sub = self.declare(session.declare_subscriber(key, zenoh.handlers.RingChannel(RINGS[ring])))
+                wake_key = key if "*" not in key else keys.status(rig, self.name)
+                self.wake_on_stop(wake_key)
+                pumps.append(threading.Thread(target=self._pump, args=(sub, take), name=f"view-{ring}", daemon=True))
+            self.declare(session.liveliness().declare_subscriber(keys.alive(rig), self._on_liveliness, history=True))
+            for topic, kind in ((keys.frame(rig), FRAME), (preview_topic(keys.frame(rig)), RAW_IMAGE),
+                                (keys.command(rig), COMMAND)):
+                self.channel(topic, kind)
+            for pump in pumps:
+                pump.start()
+            self.state = NodeState.RUNNING
+            self.announce()
+            self._cpu_at_ready, self._ready_at = time.process_time(), time.monotonic()
+            if self.on_ready:
+                self.on_ready(self.url)
+            self.stop_event.wait()
+        finally:
+            self.state = NodeState.STOPPED
+            # A pump blocked in recv() must return before its subscriber is undeclared (Zenoh refuses both at
+            # once): the wake token reaches this session's own subscribers only.
+            for key in self._wake_keys:
+                self.wake(key)
+            for pump in pumps:
+                if pump.ident is not None:
+                    pump.join(timeout=5)
+            self.close()
+            self._stop(server)
+        return self._summary()
+
+    def _stop(self, server: foxglove.WebSocketServer) -> None:
+        # foxglove-sdk 0.30's stop() waits for every client's close handshake, which a client that stopped
+        # reading never completes: the process ends without it (the OS closes the sockets).
+        stopper = threading.Thread(target=server.stop, name="view-stop", daemon=True)
+        stopper.start()
+        stopper.join(STOP_WAIT_S)
+        if stopper.is_alive():
+            self.errors.append(f"a client did not close within {STOP_WAIT_S:g} s; its connection is dropped")
+
+    def _summary(self) -> dict:
+        summary = {"url": self.url, **dict(self.counts),
+                   "serving_s": time.monotonic() - self._ready_at if self._ready_at else 0.0,
+                   "cpu_s": time.process_time() - self._cpu_at_ready if self._ready_at else 0.0,
+                   "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                   "pid": os.getpid(), "errors": list(self.errors)}
+        if self.config.summary_path:
+            write_json(self.config.summary_path, summary)
+        return summary
