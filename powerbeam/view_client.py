@@ -42,6 +42,8 @@ class ViewClient:
         self.url = url
         self.channels: dict[str, dict] = {}
         """Advertised channels by topic: ``id``, ``encoding``, ``schemaName``, ``schemaEncoding``, ``schema``."""
+        self.server_info: dict = {}
+        """The server's ``serverInfo`` (name, capabilities, session id)."""
         self.status: list[dict] = []
         """The server's ``status`` operations (its answers to bad requests)."""
         self._topics_by_sub: dict[int, str] = {}
@@ -111,6 +113,8 @@ class ViewClient:
         elif op.get("op") == "unadvertise":
             gone = set(op["channelIds"])
             self.channels = {t: c for t, c in self.channels.items() if c["id"] not in gone}
+        elif op.get("op") == "serverInfo":
+            self.server_info = op
         elif op.get("op") == "status":
             self.status.append(op)
         return None

@@ -29,7 +29,7 @@ OUT = ROOT / "docs" / "api.md"
 
 SURFACE: dict[str, list[str]] = {
     # application
-    "powerbeam.config": ["RunConfig", "RunPlant", "RunController", "RunRecorder", "load_run_config",
+    "powerbeam.config": ["RunConfig", "RunPlant", "RunController", "RunRecorder", "RunView", "load_run_config",
                          "parse_run_config", "write_run_config", "apply_overrides", "route_settings", "ConfigError"],
     "powerbeam.launcher": ["launch", "LaunchError"],
     "powerbeam.processes": ["ProcessGroup", "Child", "free_ports", "powerbeam_argv"],
@@ -46,6 +46,9 @@ SURFACE: dict[str, list[str]] = {
     "powerbeam.fakes.camera": ["pattern", "serve"],
     "powerbeam.fakes.instrument": ["FakeInstrument", "Fault", "Event"],
     "powerbeam.soak": ["soak"],
+    "powerbeam.view": ["ViewBridge", "ViewConfig", "ViewError", "parse_address", "exposure_warning"],
+    "powerbeam.view_client": ["ViewClient", "Logged"],
+    "powerbeam.view_bench": ["bench_view"],
     "powerbeam.watchdog_bench": ["bench_watchdog"],
     # protocol
     "protocol.messages": ["Frame", "Command", "CommandKind", "FrameFlag", "TimingMode", "RigDescription",

@@ -266,6 +266,7 @@ def test_bad_clients_are_answered_and_the_others_served(free_ports) -> None:
             good, bad = ViewClient(url), ViewClient(url)
             for client in (good, bad):
                 client.wait_for([FRAME])
+            assert good.server_info["capabilities"] == [], "the view is read-only: no publish, parameters, services"
             good.subscribe([FRAME])
             before = good.collect(1.0)
             for junk in ("not json", json.dumps({"op": "no-such-op"}), json.dumps({"op": "subscribe"}),
