@@ -59,7 +59,9 @@ class RunPlant(_Frozen):
     safe_action: SafeAction = SafeAction.SAFE
     """What the safe state applies: the rig's safe command, or the last valid one."""
     settings: dict[str, Any] = Field(default_factory=dict)
-    """Scenario settings over the preset (``--set plant.KEY=VALUE``)."""
+    """Scenario settings over the preset (``--set plant.KEY=VALUE``); with a ``driver``, its constructor's."""
+    driver: str | None = None
+    """``module:Class`` of a hardware driver (a plant.rig.Rig subclass, docs/hardware.md) instead of the scenario."""
 
 
 class RunController(_Frozen):
@@ -146,7 +148,7 @@ class RunConfig(_Frozen):
         """The plant service's model."""
         p = self.plant
         return PlantConfig(
-            scenario=p.scenario, preset=p.preset, seed=self.seed, settings=p.settings,
+            scenario=p.scenario, preset=p.preset, seed=self.seed, settings=p.settings, driver=p.driver,
             service=PlantServiceConfig(rig=self.rig, mode=p.mode, frame_rate_hz=p.frame_rate_hz,
                                        watchdog_s=p.watchdog_s, safe_action=p.safe_action,
                                        summary_path=summary_path, transport=transport))
@@ -183,10 +185,13 @@ class RunConfig(_Frozen):
 
     def check(self) -> None:
         """Build the rig and the controller once (cheap: the rig's expensive set-up is in configure()),
-        so a bad setting fails at once with one line, before any process starts."""
+        so a bad setting fails at once with one line, before any process starts. A driver's rig is built (its
+        settings checked) but not described: its description comes from the hardware, in configure()."""
         from controller.registry import build_controller
 
         rig = self.plant_config(TransportConfig()).build_rig()
+        if self.plant.driver:
+            return
         build_controller(self.controller.name.value, rig.describe(), self.controller.overrides(), self.seed)
 
 

@@ -63,7 +63,8 @@ def _trial(tmp: Path, index: int, frame_rate_hz: float, watchdog_ms: float, run_
                                     "--frame-rate", str(frame_rate_hz), "--watchdog-ms", str(watchdog_ms))
             observer = _Observer(rig, plant_ep)
             controller = group.powerbeam("controller", "controller", *common, "--listen", ctrl_ep,
-                                         "--connect", plant_ep, "--controller", "spgd", "--exchanges", "0", "--quiet")
+                                         "--connect", plant_ep, "--controller", "spgd", "--exchanges", "0", "--quiet",
+                                         optional=True)  # killed on purpose: the waits below watch the plant
 
             def looping() -> bool:
                 recent = observer.snapshot()[-20:]
@@ -74,7 +75,6 @@ def _trial(tmp: Path, index: int, frame_rate_hz: float, watchdog_ms: float, run_
             t_kill = time.monotonic()
             controller.process.send_signal(signal.SIGKILL)
             controller.process.wait()
-            group.children.remove(controller)  # gone on purpose: the wait below watches the plant alone
 
             def safe_after_kill() -> bool:
                 return any(s[0] > t_kill and s[1] & FrameFlag.SAFE_STATE for s in observer.snapshot())

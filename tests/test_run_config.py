@@ -179,3 +179,20 @@ def test_an_experiment_run_reruns_over_zenoh_from_its_config(tmp_path: Path) -> 
     ours, theirs = _frames(result.directory / RECORDING), _frames(tmp_path / "again.mcap")
     assert len(ours) == spec.exchanges and len(theirs) == spec.exchanges
     assert ours == theirs
+
+
+@pytest.mark.hil
+def test_a_driver_plant_runs_from_a_config_file(tmp_path: Path) -> None:
+    """``powerbeam run --config`` starts a hardware driver's plant (the example MOPA driver) instead of a
+    scenario, and a bad driver setting is one line."""
+    path = tmp_path / "mopa.toml"
+    path.write_text('[plant]\ndriver = "plant.drivers.example_mopa:ExampleMopaRig"\n[plant.settings]\nrings = 1\n'
+                    '[controller]\nexchanges = 200\n[recorder]\nenabled = false\n')
+    out = subprocess.run(POWERBEAM + ["run", "--config", str(path), "--json"], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary["scenario"] == "example_mopa" and summary["exchanges"] == 200
+    bad = subprocess.run(POWERBEAM + ["run", "--config", str(path), "--set", "plant.rings=9"], capture_output=True,
+                         text=True, timeout=120)
+    assert bad.returncode == 1 and "invalid settings" in bad.stderr and "Traceback" not in bad.stderr

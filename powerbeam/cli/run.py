@@ -17,7 +17,8 @@ from powerbeam.launcher import launch
 from powerbeam.view import exposure_warning, parse_address
 
 RUN_FLAGS = {
-    "scenario": "plant.scenario", "preset": "plant.preset", "mode": "plant.mode", "frame_rate": "plant.frame_rate_hz",
+    "scenario": "plant.scenario", "preset": "plant.preset", "driver": "plant.driver", "mode": "plant.mode",
+    "frame_rate": "plant.frame_rate_hz",
     "name": "controller.name", "exchanges": "controller.exchanges", "budget_us": "controller.budget_us",
     "train_exchanges": "controller.train_exchanges", "duration": "controller.duration_s",
     "load_path": "controller.load", "save_path": "controller.save",
@@ -35,9 +36,13 @@ RUN_FLAGS = {
                    "one); flags and --set given here override it")
 @click.option("--scenario", type=click.Choice(sorted(SCENARIOS)), default="tracking", show_default=True)
 @click.option("--preset", default=None, help="scenario preset (beam: fast | paper)")
+@click.option("--driver", default=None, metavar="MODULE:CLASS",
+              help="a hardware driver's plant (a plant.rig.Rig subclass) instead of the scenario; --set plant.KEY=V "
+                   "go to its constructor (docs/hardware.md)")
 @click.option("--controller", "name", type=click.Choice(sorted(CONTROLLERS)), default="spgd", show_default=True)
-@click.option("--exchanges", "--iterations", "exchanges", type=click.IntRange(min=1), default=3000,
-              show_default=True, help="command/frame exchanges (one SPGD update takes two; --iterations: the old name)")
+@click.option("--exchanges", "--iterations", "exchanges", type=click.IntRange(min=0), default=3000,
+              show_default=True, help="command/frame exchanges (one SPGD update takes two; 0: until --duration; "
+                                      "--iterations: the old name)")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
 @click.option("--mode", type=click.Choice(["lockstep", "freerun"]), default="lockstep", show_default=True)
 @click.option("--frame-rate", type=click.FloatRange(min=0, min_open=True), default=1000.0, show_default=True,
@@ -82,6 +87,8 @@ def run_command(ctx: click.Context, config_path: str | None, settings: tuple[str
         if given.get(key):
             given[key] = str(Path(given[key]).resolve())
     config = apply_overrides(config, given, route_settings(settings))
+    if not config.controller.exchanges and not config.controller.duration_s:
+        raise click.UsageError("--exchanges 0 runs until --duration: give one")
     config.check()
     if config.view.enabled:
         warning = exposure_warning(parse_address(config.view.listen)[0])
