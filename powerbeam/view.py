@@ -126,7 +126,9 @@ class ViewBridge(Node):
         self.on_ready = on_ready
         self.context = foxglove.Context()
         self.url = ""
-        self.counts: collections.Counter[str] = collections.Counter()
+        # Every counter exists from the start: the status thread copies the dict while the pumps update it.
+        self.counts: collections.Counter[str] = collections.Counter(
+            {name: 0 for name in ("frames", "frames_served", "images", "commands", "statuses", "bad_payloads")})
         self._channels: dict[str, foxglove.Channel] = {}
         self._channel_lock = threading.Lock()
         self._image_period_ns = int(1e9 / config.image_rate_hz)
