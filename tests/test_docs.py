@@ -1,4 +1,5 @@
-"""docs/api.md is generated from the docstrings (scripts/api_docs.py) and cannot drift from the code."""
+"""docs/api.md is generated from the docstrings (scripts/api_docs.py) and docs/architecture.md's import graph from
+the imports (scripts/architecture_graph.py): neither can drift from the code."""
 
 from __future__ import annotations
 
@@ -11,14 +12,27 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-SCRIPT = ROOT / "scripts" / "api_docs.py"
 
 
-def _api_docs():
-    spec = importlib.util.spec_from_file_location("api_docs", SCRIPT)
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def _api_docs():
+    return _script("api_docs")
+
+
+def test_docs_architecture_graph_is_what_the_imports_say() -> None:
+    """docs/architecture.md's import graph is generated (scripts/architecture_graph.py, grimp) and current."""
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    graph = _script("architecture_graph")
+    assert graph.update(text) == text, "docs/architecture.md's graph is stale: python3 scripts/architecture_graph.py"
+    for library in ("plant", "controller", "recorder"):
+        assert not [ln for ln in graph.render().splitlines() if ln.strip().startswith(f"{library} -->")
+                    and not ln.strip().endswith("protocol")], f"{library} imports a package other than protocol"
 
 
 def test_docs_api_md_is_what_the_code_says() -> None:
