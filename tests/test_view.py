@@ -343,3 +343,27 @@ def test_cli_errors_are_one_line() -> None:
                              capture_output=True, text=True, timeout=60)
         assert run.returncode != 0
         assert_one_line(run.stderr, "view: cannot listen on")
+
+
+@pytest.mark.hil
+def test_the_foxglove_layout_works_live_unchanged(live_run) -> None:
+    """Every topic and message path of docs/foxglove/powerbeam-layout.json resolves in what the view served,
+    decoded with the schema the view advertised (as Foxglove would decode it)."""
+    from google.protobuf import descriptor_pool, message_factory
+
+    from tests.test_foxglove import LAYOUT, layout_paths, plain, resolve, split
+
+    _path, _summary, got = live_run
+    decoded: dict[str, list[dict]] = {}
+    for topic, schema in got["schemas"].items():
+        pool = descriptor_pool.DescriptorPool()
+        for file in FileDescriptorSet.FromString(schema).file:
+            pool.Add(file)
+        cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(got["channels"][topic]["schemaName"]))
+        decoded[topic] = [plain(cls.FromString(m.data)) for m in got["messages"] if m.topic == topic]
+    for panel, path in layout_paths(json.loads(LAYOUT.read_text())):
+        topic, parts = split(path)
+        assert decoded.get(topic), f"{panel}: nothing served on {topic}"
+        if parts:
+            values = [v for m in decoded[topic] for v in resolve(m, parts)]
+            assert values, f"{panel}: {path} resolves to nothing live"
