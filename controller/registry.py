@@ -124,6 +124,12 @@ class ControllerInfo:
     load: Callable[[str, dict], Controller] | None = None
     """``(path, overrides) -> Controller``: restore what this controller saved (its own config and weights,
     ``overrides`` over them); None for a controller with nothing to save."""
+    hold_setting: str | None = None
+    """The setting that stops its iterations after that many exchanges and holds the control (SPGD's
+    ``hold_after``); None where it has none (learners stop training by ``train_exchanges``)."""
+    keeps_probing: Callable[[dict], bool] | None = None
+    """``settings -> bool``: whether it keeps its two-step probes after training (the combined SPGD + AI keeps
+    SPGD on w, section 2.4's listing); None: its probes stop with training."""
 
 
 class ControllerName(enum.StrEnum):
@@ -140,13 +146,15 @@ class ControllerName(enum.StrEnum):
 
 CONTROLLERS: dict[str, ControllerInfo] = {
     "none": ControllerInfo(_none, summary="no compensation: a constant command (the safe one, 'focus' or K numbers)"),
-    "spgd": ControllerInfo(_spgd, exchanges_per_step=2, summary="two-step SPGD (section 2.1), channels or Zernike"),
+    "spgd": ControllerInfo(_spgd, exchanges_per_step=2, hold_setting="hold_after",
+                           summary="two-step SPGD (section 2.1), channels or Zernike"),
     "centroid": ControllerInfo(_centroid, summary="the geometric focus plus a centroid-tilt integrator (classical)"),
     "ai": ControllerInfo(_ai("ai"), learns=True, exchanges_per_step=2, load=_ai_load,
                          summary="the self-learning CNN+GRU controller, two-step training (eq. ts)"),
     "ai-onestep": ControllerInfo(_ai("ai-onestep"), learns=True, load=_ai_load,
                                  summary="the AI controller, one-step training (os)"),
     "ai-spgd": ControllerInfo(_ai("ai-spgd"), learns=True, exchanges_per_step=2, load=_ai_load,
+                              keeps_probing=lambda settings: settings.get("ai_spgd_inference", "spgd") == "spgd",
                               summary="SPGD plus the AI controller combined (section 2.4)"),
     "ai-gradient": ControllerInfo(_ai("ai-gradient"), learns=True, exchanges_per_step=2, load=_ai_load,
                                   summary="probe regression: SPGD that fits the gradient G(I, x, J) to its "

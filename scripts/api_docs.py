@@ -35,7 +35,7 @@ SURFACE: dict[str, list[str]] = {
     "powerbeam.processes": ["ProcessGroup", "Child", "free_ports", "powerbeam_argv"],
     "powerbeam.loop": ["run_inprocess", "LoopResult"],
     "powerbeam.reevaluate": ["reevaluate"],
-    "powerbeam.experiments": ["runs", "RunSpec", "ExperimentError"],
+    "powerbeam.experiments": ["runs", "RunSpec", "Role", "ExperimentError"],
     "powerbeam.experiments.variant": ["Variant"],
     "powerbeam.experiments.experiment": ["run_experiment"],
     "powerbeam.experiments.runner": ["run_spec", "RunResult"],

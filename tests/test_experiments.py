@@ -9,6 +9,7 @@ metadata), PNG figures, summary.json with its numbers; a second invocation resum
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ from powerbeam.cli.experiment import experiment_command
 from powerbeam.config import parse_run_config
 from powerbeam.experiments import EXPERIMENTS, ExperimentError, RunSpec, runs
 from powerbeam.experiments.experiment import experiment_directory
+from powerbeam.experiments.spec import Role
 from powerbeam.experiments.trace import Trace
 from protocol.codec import decode_command, decode_frame, decode_rig_description
 from recorder.reading import RecordingScan
@@ -180,13 +182,15 @@ def test_cuda_without_a_gpu_is_one_line(tmp_path: Path) -> None:
 
 
 def test_spec_counts_exchanges() -> None:
-    spgd = RunSpec(experiment="x", name="s", label="s", scenario="beam", controller="spgd", seed=0, steps=10,
-                   train_steps=6)
+    spgd = RunSpec(experiment="x", name="s", label="s", scenario="beam", controller="spgd", role=Role.SPGD, seed=0,
+                   steps=10, train_steps=6)
     assert (spgd.exchanges, spgd.train_exchanges) == (16, 12)
-    none = RunSpec(experiment="x", name="n", label="n", scenario="beam", controller="none", seed=0, steps=10)
+    none = RunSpec(experiment="x", name="n", label="n", scenario="beam", controller="none", role=Role.OPEN, seed=0,
+                   steps=10)
     assert none.exchanges == 10
     with pytest.raises(ExperimentError):
-        RunSpec(experiment="x", name="b", label="b", scenario="beam", controller="ai", seed=0, steps=5, train_steps=6)
+        RunSpec(experiment="x", name="b", label="b", scenario="beam", controller="ai", role=Role.LEARNER, seed=0,
+                steps=5, train_steps=6)
 
 
 def test_run_lists_per_conditioning_seeds_and_train_factor() -> None:
@@ -350,3 +354,39 @@ def test_a_group_runs_one_point_of_a_sweep_into_the_same_folder(tmp_path: Path) 
     result = invoke("fig11", "--preset", "tiny", "--group", "w9", "--out", str(tmp_path), "--no-progress")
     assert result.exit_code == 1 and "has no group 'w9'" in result.output and "Traceback" not in result.output
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.long
+@pytest.mark.parametrize("name", list(EXPERIMENTS))
+def test_the_analysis_finds_runs_by_role_not_by_name(out: Path, name: str) -> None:
+    """Every run renamed to a meaningless name: the experiment's numbers are the same, bit for bit (nothing
+    parses a run's name), and equal the summary the experiment wrote."""
+    from powerbeam.experiments.analysis import ANALYSES
+    from powerbeam.experiments.runner import RunResult
+
+    directory = _ensure(out, name)
+    specs = runs(name, "tiny", 1)
+    results = {s.name: RunResult(s, json.loads((directory / "runs" / s.name / "summary.json").read_text()),
+                                 directory / "runs" / s.name) for s in specs}
+    renamed = {f"run{i}": RunResult(replace(r.spec, name=f"run{i}", label="?"), r.summary, r.directory)
+               for i, r in enumerate(results.values())}
+    numbers = json.dumps(ANALYSES[name](results), sort_keys=True)
+    again = json.dumps(ANALYSES[name](renamed), sort_keys=True)
+    for i, original in enumerate(results):  # per-run entries are keyed by the run's name: map them back
+        again = again.replace(f'"run{i}"', json.dumps(original))
+    assert json.loads(again) == json.loads(numbers)
+    written = json.loads((directory / "summary.json").read_text())
+    assert json.dumps(written["numbers"], sort_keys=True) == numbers
+
+
+def test_every_run_has_a_role_that_matches_its_controller() -> None:
+    """Roles are data the definitions state; they agree with what each run is."""
+    for name in EXPERIMENTS:
+        for spec in runs(name, "tiny", 1):
+            assert isinstance(spec.role, Role)
+            expected = {Role.OPEN: {"none"}, Role.FOCUS: {"none"}, Role.SPGD: {"spgd"}, Role.CENTROID: {"centroid"},
+                        Role.CLONE: {"ai"}, Role.LEARNER: {"ai"}, Role.COMBINED: {"ai-spgd"},
+                        Role.GRADIENT: {"ai-gradient"}}[spec.role]
+            assert spec.controller in expected, f"{spec.name}: role {spec.role} with controller {spec.controller}"
+            assert (spec.role is Role.CLONE) == (spec.teacher is not None)
+            assert (spec.role is Role.FOCUS) == (spec.controller == "none" and bool(spec.settings))

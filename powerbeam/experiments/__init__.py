@@ -18,7 +18,9 @@ focus held (``focus-*``), SPGD from the focus (``spgd-*``) and the SPGD clone (`
 run with a ``teacher``: the AI network fitted to that SPGD run's recording, then inference only), the
 centroid law (``centroid-*``) and the probe-regression learner (``gradient-*``, ``ai-gradient``),
 and figure 11 the combined SPGD + AI (``ai-spgd-*``); ``paper-literal`` is the run list of the
-section 2.2 network as the earlier experiments had it. ``--ai KEY=VALUE`` (``runs(..., ai_settings=)``)
+section 2.2 network as the earlier experiments had it. Each run states its ``role`` (spec.Role: open, focus,
+spgd, centroid, clone, learner, combined, gradient); the analysis and the figures find runs by role and group,
+never by name. ``--ai KEY=VALUE`` (``runs(..., ai_settings=)``)
 sets a field of controller.ai.config.AIConfig on every learning run (the pure AI, the combined mode, the
 probe-regression learner, the clone),
 into ``<out>/<preset>-ai-KEY=VALUE/...``. Results and the comparison with the paper: docs/results.md.
@@ -42,9 +44,9 @@ estimated CPU time of the whole experiment instead of running it.
 """
 
 from powerbeam.experiments.definitions import EXPERIMENTS, PRESETS, runs
-from powerbeam.experiments.spec import ExperimentError, RunSpec
+from powerbeam.experiments.spec import ExperimentError, Role, RunSpec
 
-__all__ = ["EXPERIMENTS", "PRESETS", "ExperimentError", "RunSpec", "run_experiment", "runs"]
+__all__ = ["EXPERIMENTS", "PRESETS", "ExperimentError", "Role", "RunSpec", "run_experiment", "runs"]
 
 
 def run_experiment(*args, **kwargs):

@@ -13,6 +13,7 @@ from collections.abc import Callable
 import numpy as np
 
 from powerbeam.experiments.runner import RunResult
+from powerbeam.experiments.spec import Role
 from powerbeam.experiments.trace import Trace
 
 Results = dict[str, RunResult]
@@ -55,8 +56,25 @@ def zernike_coefficients(trace: Trace, n_z: int = 4) -> tuple[np.ndarray, tuple[
     return trace.control.astype(np.float64) @ np.linalg.pinv(basis.matrix), basis.names
 
 
-def _by_prefix(results: Results, prefix: str) -> list[RunResult]:
-    return [r for name, r in results.items() if name.startswith(prefix)]
+def with_role(results: Results, role: Role, group: str | None = None) -> list[RunResult]:
+    """The runs of ``role`` (in ``group`` if given), in the experiment's run order."""
+    return [r for r in results.values() if r.spec.role is role and (group is None or r.spec.group == group)]
+
+
+def first(results: Results, role: Role, group: str | None = None) -> RunResult | None:
+    """The first run of ``role`` (in ``group``), None if the experiment has none."""
+    found = with_role(results, role, group)
+    return found[0] if found else None
+
+
+def in_group(results: Results, group: str) -> list[RunResult]:
+    """The runs of ``group``, whatever their roles, in the experiment's run order."""
+    return [r for r in results.values() if r.spec.group == group]
+
+
+def learner(results: Results, strategy: str) -> RunResult:
+    """The first learner trained with ``strategy`` (the AI's own setting: figure 10's soft and aggressive)."""
+    return next(r for r in with_role(results, Role.LEARNER) if r.spec.settings.get("strategy") == strategy)
 
 
 def _ratio(a: float | None, b: float | None) -> float | None:
@@ -74,11 +92,11 @@ def fig6(results: Results) -> dict:
     """Per run: J in training and in inference; per strategy and network: the range over seeds."""
     runs = {}
     groups: dict[str, dict[str, list]] = {}
-    none = _by_prefix(results, "none")
+    none = with_role(results, Role.OPEN)
     step = none[0].summary["time_step_s"] if none else 0.1
     for name, r in results.items():
         trace = r.trace()
-        if r.spec.controller == "none":
+        if r.spec.role is Role.OPEN:
             runs[name] = {"mean": _mean(trace.metric)}
             continue
         entry = {"train": phase_mean(trace, "train"), "inference": phase_mean(trace, "inference"),
@@ -140,31 +158,31 @@ def inference_detail(run: RunResult, key: str) -> dict:
 
 
 def _gradient(results: Results, key: str = "gradient") -> dict:
-    """The probe-regression learner's run (``gradient-*``): J in its training and inference, its details."""
-    found = _by_prefix(results, "gradient-")
-    if not found:
+    """The probe-regression learner's run: J in its training and inference, its details."""
+    found = first(results, Role.GRADIENT)
+    if found is None:
         return {}
-    trace = found[0].trace()
+    trace = found.trace()
     return {f"{key}_train": phase_mean(trace, "train"), f"{key}_inference": phase_mean(trace, "inference"),
-            **inference_detail(found[0], key), **_diagnostics(found[0], key)}
+            **inference_detail(found, key), **_diagnostics(found, key)}
 
 
-def _windows(results: Results, prefix: str, windows: dict[str, tuple[float, float] | None]) -> dict:
-    """Mean J of the run named ``prefix...`` in each named window (None when the run is absent)."""
-    found = _by_prefix(results, prefix)
-    if not found:
+def _windows(results: Results, role: Role, windows: dict[str, tuple[float, float] | None]) -> dict:
+    """Mean J of the run of ``role`` in each named window, keyed ``<role key>_<window>`` (empty without one)."""
+    found = first(results, role)
+    if found is None:
         return {}
-    trace = found[0].trace()
-    return {f"{prefix.rstrip('-')}_{name}": window_mean(trace, span) for name, span in windows.items()}
+    trace = found.trace()
+    return {f"{role.key}_{name}": window_mean(trace, span) for name, span in windows.items()}
 
 
 def _clone(results: Results, windows: dict[str, tuple[float, float] | None]) -> dict:
     """The SPGD clone (controller.ai.supervised): J in the AI's windows, the fit's hold-out R^2."""
-    found = _by_prefix(results, "clone-")
-    if not found:
+    found = first(results, Role.CLONE)
+    if found is None:
         return {}
-    out = _windows(results, "clone-", windows)
-    fit = found[0].summary.get("supervised") or {}
+    out = _windows(results, Role.CLONE, windows)
+    fit = found.summary.get("supervised") or {}
     if fit.get("r2_control_holdout"):
         out["clone_r2_control_holdout"] = float(np.mean(fit["r2_control_holdout"]))
     if fit.get("r2_holdout_tilt"):
@@ -172,7 +190,7 @@ def _clone(results: Results, windows: dict[str, tuple[float, float] | None]) -> 
         out["clone_r2_train_tilt"] = float(np.mean(fit["r2_train_tilt"]))
     if "teacher_mean_metric" in fit:
         out["clone_teacher_mean_metric"] = fit["teacher_mean_metric"]
-    out.update({k.replace("ai_", "clone_", 1): v for k, v in _diagnostics(found[0], "ai").items()
+    out.update({k.replace("ai_", "clone_", 1): v for k, v in _diagnostics(found, "ai").items()
                 if k.endswith("_inference")})
     return out
 
@@ -180,8 +198,7 @@ def _clone(results: Results, windows: dict[str, tuple[float, float] | None]) -> 
 def _zernike_pair(results: Results) -> dict:
     """Figures 8, 9: AI (Zernike) against no compensation, the focus held, SPGD and the SPGD clone,
     in the AI's training and inference windows."""
-    ai = _by_prefix(results, "ai")[0]
-    none = _by_prefix(results, "none")[0]
+    ai, none = first(results, Role.LEARNER), first(results, Role.OPEN)
     step = ai.summary["time_step_s"]
     ai_trace, none_trace = ai.trace(), none.trace()
     train, inference = phase_span(ai_trace, "train", step), phase_span(ai_trace, "inference", step)
@@ -194,9 +211,9 @@ def _zernike_pair(results: Results) -> dict:
         "none_train": window_mean(none_trace, train),
         "none_inference": window_mean(none_trace, inference),
         "none_all": _mean(none_trace.metric),
-        **_windows(results, "focus-", windows),
-        **_windows(results, "spgd-", windows),
-        **_windows(results, "centroid-", windows),
+        **_windows(results, Role.FOCUS, windows),
+        **_windows(results, Role.SPGD, windows),
+        **_windows(results, Role.CENTROID, windows),
         **_clone(results, windows),
         "ai_final": float(ai_trace.metric[-1]),
         "none_final": float(none_trace.metric[-1]),
@@ -217,8 +234,7 @@ def _zernike_pair(results: Results) -> dict:
 def fig10(results: Results) -> dict:
     """SPGD (iterate, hold), AI soft and aggressive (train, inference), no compensation, the focus held and
     the SPGD clone in the same windows."""
-    spgd = _by_prefix(results, "spgd")[0]
-    none = _by_prefix(results, "none")[0]
+    spgd, none = first(results, Role.SPGD), first(results, Role.OPEN)
     step = spgd.summary["time_step_s"]
     spgd_trace, none_trace = spgd.trace(), none.trace()
     on, off = phase_span(spgd_trace, "iterate", step), phase_span(spgd_trace, "hold", step)
@@ -226,13 +242,13 @@ def fig10(results: Results) -> dict:
     out = {
         "spgd_on": phase_mean(spgd_trace, "iterate"), "spgd_off": phase_mean(spgd_trace, "hold"),
         "none_on": window_mean(none_trace, on), "none_off": window_mean(none_trace, off),
-        **_windows(results, "focus-", windows),
-        **_windows(results, "centroid-", windows),
+        **_windows(results, Role.FOCUS, windows),
+        **_windows(results, Role.CENTROID, windows),
         **_clone(results, windows),
         "switch_s": spgd.summary["switch_s"],
     }
     for strategy in ("soft", "aggressive"):
-        ai = _by_prefix(results, f"ai-{strategy}")[0]
+        ai = learner(results, strategy)
         trace = ai.trace()
         out[f"ai_{strategy}_train"] = phase_mean(trace, "train")
         out[f"ai_{strategy}_inference"] = phase_mean(trace, "inference")
@@ -258,16 +274,12 @@ def fig11(results: Results) -> dict:
     points = []
     windows = {}
 
-    def run(kind: str, group: str) -> RunResult | None:
-        return next((r for r in results.values() if r.spec.group == group and r.spec.controller == kind
-                     and r.spec.teacher is None and not (kind == "none" and r.spec.settings)), None)
-
     def condition(group: str) -> tuple[float, float]:
-        plant = run("none", group).spec.plant
+        plant = first(results, Role.OPEN, group).spec.plant
         return plant["cn2"], plant["wind_speed_m_s"]
 
     for group in sorted({r.spec.group for r in results.values()}, key=condition):
-        none, spgd, ai = run("none", group), run("spgd", group), run("ai", group)
+        none, spgd, ai = (first(results, role, group) for role in (Role.OPEN, Role.SPGD, Role.LEARNER))
         step = ai.summary["time_step_s"]
         ai_trace, none_trace = ai.trace(), none.trace()
         train, inference = phase_span(ai_trace, "train", step), phase_span(ai_trace, "inference", step)
@@ -278,27 +290,26 @@ def fig11(results: Results) -> dict:
             "spgd": phase_mean(spgd_trace, "iterate"),
             "ai_train": phase_mean(ai_trace, "train"), "ai_inference": phase_mean(ai_trace, "inference"),
         }
-        members = {name: r for name, r in results.items() if r.spec.group == group}
-        focus = [r for r in members.values() if r.spec.controller == "none" and r.spec.settings]
-        if focus:
-            p["focus"] = window_mean(focus[0].trace(), train)
-            p["focus_inference_window"] = window_mean(focus[0].trace(), inference)
-        combined = [r for r in members.values() if r.spec.controller == "ai-spgd"]
-        if combined:
-            p["ai_spgd_train"] = phase_mean(combined[0].trace(), "train")
-            p["ai_spgd_inference"] = phase_mean(combined[0].trace(), "inference")
+        focus = first(results, Role.FOCUS, group)
+        if focus is not None:
+            p["focus"] = window_mean(focus.trace(), train)
+            p["focus_inference_window"] = window_mean(focus.trace(), inference)
+        combined = first(results, Role.COMBINED, group)
+        if combined is not None:
+            p["ai_spgd_train"] = phase_mean(combined.trace(), "train")
+            p["ai_spgd_inference"] = phase_mean(combined.trace(), "inference")
             p["ai_spgd_train_vs_spgd"] = _ratio(p["ai_spgd_train"], p["spgd"])
             p["ai_spgd_inference_vs_spgd"] = _ratio(p["ai_spgd_inference"], p["spgd"])
-        clone = [r for r in members.values() if r.spec.teacher is not None]
-        if clone:
-            trace = clone[0].trace()
+        clone = first(results, Role.CLONE, group)
+        if clone is not None:
+            trace = clone.trace()
             p["clone_train"] = window_mean(trace, train)
             p["clone_inference"] = window_mean(trace, inference)
             p["clone_inference_vs_spgd"] = _ratio(p["clone_inference"], p["spgd"])
-        centroid = run("centroid", group)
+        centroid = first(results, Role.CENTROID, group)
         if centroid is not None:
             p["centroid"] = window_mean(centroid.trace(), inference)
-        gradient = run("ai-gradient", group)
+        gradient = first(results, Role.GRADIENT, group)
         if gradient is not None:
             p["gradient_train"] = phase_mean(gradient.trace(), "train")
             p["gradient_inference"] = phase_mean(gradient.trace(), "inference")
@@ -331,26 +342,22 @@ def transfer(results: Results) -> dict:
     from powerbeam.experiments.definitions import TRANSFER_LEARNERS, TRANSFER_TESTS
 
     per_seed: dict[int, dict] = {}
-    for name, r in results.items():
-        if not name.endswith(f"-train-s{r.spec.seed}"):
-            continue
-        seed = r.spec.seed
-        key = name[: -len(f"-train-s{seed}")]
-        numbers = per_seed.setdefault(seed, {"train_seed": seed, "test_seeds": {}})
-        numbers[f"{key}_train"] = phase_mean(r.trace(), "train")
-        numbers[f"{key}_inference_trained_screens"] = phase_mean(r.trace(), "inference")
-    for seed, numbers in per_seed.items():
-        for test in TRANSFER_TESTS:
-            suffix = f"-{test}-s{seed}"
-            for kind in ("none", "spgd", "centroid", *TRANSFER_LEARNERS):
-                run = results.get(kind + suffix)
-                if run is None:
-                    continue
-                numbers[f"{kind}_{test}"] = _mean(run.trace().metric)
-                numbers["test_seeds"][test] = run.spec.seed
-                if kind in TRANSFER_LEARNERS:
-                    numbers.update(inference_detail(run, f"{kind}_{test}"))
-            for key in TRANSFER_LEARNERS:
+    for r in in_group(results, "train"):
+        numbers = per_seed.setdefault(r.spec.seed, {"train_seed": r.spec.seed, "test_seeds": {}})
+        numbers[f"{r.spec.role.key}_train"] = phase_mean(r.trace(), "train")
+        numbers[f"{r.spec.role.key}_inference_trained_screens"] = phase_mean(r.trace(), "inference")
+    for test, (offset, _change) in TRANSFER_TESTS.items():
+        for r in in_group(results, test):
+            numbers = per_seed.get(r.spec.seed - offset)  # a test run's seed is its training seed + the offset
+            if numbers is None:
+                continue
+            kind = r.spec.role.key
+            numbers[f"{kind}_{test}"] = _mean(r.trace().metric)
+            numbers["test_seeds"][test] = r.spec.seed
+            if r.spec.role in TRANSFER_LEARNERS:
+                numbers.update(inference_detail(r, f"{kind}_{test}"))
+        for numbers in per_seed.values():
+            for key in (role.key for role in TRANSFER_LEARNERS):
                 if test != "same" and f"{key}_{test}" in numbers:
                     numbers[f"{key}_{test}_over_same"] = _ratio(numbers[f"{key}_{test}"], numbers.get(f"{key}_same"))
                     centroid = numbers.get(f"centroid_{test}")

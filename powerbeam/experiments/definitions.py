@@ -18,7 +18,7 @@ import json
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
-from powerbeam.experiments.spec import ExperimentError, RunSpec
+from powerbeam.experiments.spec import ExperimentError, Role, RunSpec
 
 PRESETS = ("tiny", "fast", "paper")
 BEAM_PRESET = {"tiny": "fast", "fast": "fast", "paper": "paper"}
@@ -153,13 +153,13 @@ def _fig6(preset: str, seed: int, conditioning: str) -> list[RunSpec]:
     train, total = TRACKING_STEPS[preset]
     tuned_seeds, literal_seeds = FIG6_SEEDS[preset]
     runs = [RunSpec(experiment="fig6", name=f"none-s{seed}", label="no control", scenario="tracking",
-                    controller="none", seed=seed, steps=total, record_every=RECORD_TRACKING[preset])]
+                    controller="none", role=Role.OPEN, seed=seed, steps=total, record_every=RECORD_TRACKING[preset])]
     for network, count, extra in (("tuned", tuned_seeds, {}), ("literal", literal_seeds, LITERAL_TRACKING_NETWORK)):
         for strategy in ("soft", "aggressive"):
             for s in range(seed, seed + count):
                 runs.append(RunSpec(
                     experiment="fig6", name=f"ai-{strategy}-{network}-s{s}", label=f"AI {strategy} ({network} network)",
-                    scenario="tracking", controller="ai", seed=s, steps=total, train_steps=train,
+                    scenario="tracking", controller="ai", role=Role.LEARNER, seed=s, steps=total, train_steps=train,
                     settings={"strategy": strategy, **extra}, group=f"{strategy}-{network}",
                     record_every=RECORD_TRACKING[preset],
                 ))
@@ -171,26 +171,29 @@ def _references(common: dict, seed: int, suffix: str, train: int, total: int, sp
     """No compensation, and with the image conditioning the focus held, SPGD (iterating for ``train`` steps,
     then held), the SPGD clone (the AI network fitted to imitate that SPGD run, then inference only: a reference,
     not a bound on what training can reach) and the classical focus + centroid-tilt law (controller.centroid)."""
-    runs = [RunSpec(name=f"none-{suffix}", label="no compensation", controller="none", steps=total, **common)]
+    runs = [RunSpec(name=f"none-{suffix}", label="no compensation", controller="none", role=Role.OPEN, steps=total,
+                    **common)]
     if not image:
         return runs
     runs += [
-        RunSpec(name=f"focus-{suffix}", label="focus held (no compensation)", controller="none", steps=total,
+        RunSpec(name=f"focus-{suffix}", label="focus held (no compensation)", controller="none", role=Role.FOCUS,
+                steps=total,
                 settings={"control": "focus"}, **common),
-        RunSpec(name=f"spgd-{suffix}", label="SPGD", controller="spgd", steps=total, train_steps=train,
-                settings=spgd, **common),
-        RunSpec(name=f"clone-{suffix}", label="SPGD clone (supervised)", controller="ai", steps=total,
+        RunSpec(name=f"spgd-{suffix}", label="SPGD", controller="spgd", role=Role.SPGD, steps=total,
+                train_steps=train, settings=spgd, **common),
+        RunSpec(name=f"clone-{suffix}", label="SPGD clone (supervised)", controller="ai", role=Role.CLONE,
+                steps=total,
                 train_steps=0, settings=ai, teacher=f"spgd-{suffix}", fit=fit, **common),
     ]
     runs.append(RunSpec(name=f"centroid-{suffix}", label="focus + centroid tilt (classical)",
-                        controller="centroid", steps=total, settings=CENTROID, **common))
+                        controller="centroid", role=Role.CENTROID, steps=total, settings=CENTROID, **common))
     return runs
 
 
 def _gradient(common: dict, suffix: str, train: int, total: int, settings: dict) -> RunSpec:
     """The probe-regression learner (controller.ai.gradient; beyond the paper) beside the paper's AI."""
     return RunSpec(name=f"gradient-{suffix}", label="probe regression (beyond the paper)", controller="ai-gradient",
-                   steps=total, train_steps=train, settings=settings, **common)
+                   role=Role.GRADIENT, steps=total, train_steps=train, settings=settings, **common)
 
 
 def _beam_pair(experiment: str, preset: str, seed: int, conditioning: str, plant: dict,
@@ -202,7 +205,7 @@ def _beam_pair(experiment: str, preset: str, seed: int, conditioning: str, plant
                   plant=plant, record_every=RECORD_BEAM[preset])
     runs = _references(common, seed, f"s{seed}", train, total, SPGD_ZERNIKE, ai, BOUND_FIT[preset], image)
     runs.append(RunSpec(name=f"ai-soft-zernike-s{seed}", label="AI (soft, Zernike Q = 14)", controller="ai",
-                        steps=total, train_steps=train, settings=ai, **common))
+                        role=Role.LEARNER, steps=total, train_steps=train, settings=ai, **common))
     if image:
         runs.append(_gradient(common, f"s{seed}", train, total, GRADIENT_ZERNIKE))
     return runs
@@ -232,12 +235,12 @@ def _fig10(preset: str, seed: int, conditioning: str) -> list[RunSpec]:
     aggressive = dict(IMAGE_CHANNELS, strategy="aggressive") if image else AI_CHANNELS_AGGRESSIVE
     runs = _references(common, seed, f"s{seed}", train, total, SPGD_FROM_FOCUS, soft, BOUND_FIT[preset], image)
     if not image:
-        runs.append(RunSpec(name=f"spgd-s{seed}", label="SPGD", controller="spgd", steps=total, train_steps=train,
-                            **common))
+        runs.append(RunSpec(name=f"spgd-s{seed}", label="SPGD", controller="spgd", role=Role.SPGD, steps=total,
+                            train_steps=train, **common))
     runs += [
-        RunSpec(name=f"ai-soft-s{seed}", label="AI soft", controller="ai", steps=total, train_steps=train,
-                settings=soft, group="a", **common),
-        RunSpec(name=f"ai-aggressive-s{seed}", label="AI aggressive", controller="ai", steps=total,
+        RunSpec(name=f"ai-soft-s{seed}", label="AI soft", controller="ai", role=Role.LEARNER, steps=total,
+                train_steps=train, settings=soft, group="a", **common),
+        RunSpec(name=f"ai-aggressive-s{seed}", label="AI aggressive", controller="ai", role=Role.LEARNER, steps=total,
                 train_steps=train, settings=aggressive, group="b", **common),
     ]
     if image:
@@ -264,15 +267,16 @@ def _fig11(preset: str, seed: int, conditioning: str) -> list[RunSpec]:
             suffix = f"{group}-s{seed}"
             runs += _references(common, seed, suffix, train, total, SPGD_FROM_FOCUS, ai, BOUND_FIT[preset], image)
             if not image:
-                runs.append(RunSpec(name=f"spgd-{suffix}", label="SPGD", controller="spgd", steps=train, **common))
-            runs.append(RunSpec(name=f"ai-{suffix}", label="AI soft", controller="ai", steps=total,
+                runs.append(RunSpec(name=f"spgd-{suffix}", label="SPGD", controller="spgd", role=Role.SPGD,
+                                    steps=train, **common))
+            runs.append(RunSpec(name=f"ai-{suffix}", label="AI soft", controller="ai", role=Role.LEARNER, steps=total,
                                 train_steps=train, settings=ai, **common))
             if image:
                 # Section 2.4's hedge: SPGD on w (its own gains) plus the network's v, trained together;
                 # in inference SPGD keeps running on w (the paper's listing), the weights are frozen.
                 runs.append(RunSpec(name=f"ai-spgd-{suffix}", label="AI + SPGD (combined, section 2.4; not pure "
-                                    "inference)", controller="ai-spgd", steps=total, train_steps=train, settings=ai,
-                                    **common))
+                                    "inference)", controller="ai-spgd", role=Role.COMBINED, steps=total,
+                                    train_steps=train, settings=ai, **common))
                 runs.append(_gradient(common, suffix, train, total, GRADIENT_CHANNELS))
     return runs
 
@@ -287,8 +291,8 @@ TRANSFER_TESTS = {"same": (0, {}), "fresh-a": (1000, {}), "fresh-b": (2000, {}),
 """Test conditions: (seed offset, plant changes). ``same``: the training screens from t = 0 again (a cold start on
 what it trained on: the like-for-like reference of the others); fresh realizations of the same statistics (other
 seeds); a neighbouring Cn2 and wind on a fresh realization."""
-TRANSFER_LEARNERS = {"gradient": ("ai-gradient", GRADIENT_CHANNELS),
-                     "ai": ("ai", dict(IMAGE_CHANNELS, strategy="soft"))}
+TRANSFER_LEARNERS = {Role.GRADIENT: ("ai-gradient", GRADIENT_CHANNELS),
+                     Role.LEARNER: ("ai", dict(IMAGE_CHANNELS, strategy="soft"))}
 """The learners whose networks transfer: the probe-regression learner and the paper's AI (soft)."""
 
 
@@ -297,23 +301,26 @@ def _transfer(preset: str, seed: int, conditioning: str) -> list[RunSpec]:
     beam = BEAM_PRESET[preset]
     base = dict(experiment="transfer", scenario="beam", preset=beam, record_every=RECORD_BEAM[preset])
     runs = []
-    for key, (controller, settings) in TRANSFER_LEARNERS.items():
+    for role, (controller, settings) in TRANSFER_LEARNERS.items():
+        key = role.key
         runs.append(RunSpec(name=f"{key}-train-s{seed}", label=f"{key}: trained here, then inference",
-                            controller=controller, seed=seed, steps=train + infer, train_steps=train,
+                            controller=controller, role=role, seed=seed, steps=train + infer, train_steps=train,
                             settings=settings, plant=TRANSFER_PLANT, group="train", **base))
     for test, (offset, change) in TRANSFER_TESTS.items():
         common = dict(base, seed=seed + offset, plant={**TRANSFER_PLANT, **change}, group=test)
         suffix = f"{test}-s{seed}"
         runs += [
-            RunSpec(name=f"none-{suffix}", label="no compensation", controller="none", steps=infer, **common),
-            RunSpec(name=f"spgd-{suffix}", label="SPGD (iterating)", controller="spgd", steps=infer,
+            RunSpec(name=f"none-{suffix}", label="no compensation", controller="none", role=Role.OPEN, steps=infer,
+                    **common),
+            RunSpec(name=f"spgd-{suffix}", label="SPGD (iterating)", controller="spgd", role=Role.SPGD, steps=infer,
                     settings=SPGD_FROM_FOCUS, **common),
             RunSpec(name=f"centroid-{suffix}", label="focus + centroid tilt (classical)", controller="centroid",
-                    steps=infer, settings=CENTROID, **common),
+                    role=Role.CENTROID, steps=infer, settings=CENTROID, **common),
         ]
-        for key, (controller, settings) in TRANSFER_LEARNERS.items():
+        for role, (controller, settings) in TRANSFER_LEARNERS.items():
+            key = role.key
             runs.append(RunSpec(name=f"{key}-{suffix}", label=f"{key}: network of seed {seed}, pure inference",
-                                controller=controller, steps=infer, train_steps=0, settings=settings,
+                                controller=controller, role=role, steps=infer, train_steps=0, settings=settings,
                                 network_from=f"{key}-train-s{seed}", **common))
     return runs
 
@@ -422,7 +429,8 @@ def runs(name: str, preset: str, seed: int, seeds: int = 1, conditioning: str = 
     specs = [spec for s in range(seed, seed + count) for spec in definition.build(preset, s, conditioning)]
     if probes == "zernike":
         specs = [replace(spec, settings={**spec.settings, **MODAL_PROBES})
-                 if spec.controller == "ai" and spec.settings.get("space") == "channels" else spec for spec in specs]
+                 if spec.role in (Role.LEARNER, Role.CLONE) and spec.settings.get("space") == "channels" else spec
+                 for spec in specs]
     if ai_settings:
         from controller.registry import controller_info
 

@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from powerbeam.experiments.analysis import Results, zernike_coefficients
+from powerbeam.experiments.analysis import Results, first, learner, zernike_coefficients
 from powerbeam.experiments.runner import RunResult
+from powerbeam.experiments.spec import Role
 from powerbeam.experiments.trace import Trace
 
 DPI = 110
@@ -43,20 +44,12 @@ def _save(fig, path: Path) -> str:
     return path.name
 
 
-def _first(results: Results, prefix: str) -> RunResult:
-    return next(r for name, r in results.items() if name.startswith(prefix))
-
-
-def _maybe(results: Results, prefix: str) -> RunResult | None:
-    return next((r for name, r in results.items() if name.startswith(prefix)), None)
-
-
 def _references(ax, results: Results, scale: float) -> None:
     """The focus held, SPGD and the SPGD clone of the first seed, where the experiment has them."""
-    for prefix, label, color in (("focus-", "focus held", COLORS["focus"]), ("spgd-", "SPGD", COLORS["spgd"]),
-                                 ("centroid-", "focus + centroid tilt", COLORS["centroid"]),
-                                 ("clone-", "SPGD clone (inference)", COLORS["clone"])):
-        run = _maybe(results, prefix)
+    for role, label in ((Role.FOCUS, "focus held"), (Role.SPGD, "SPGD"), (Role.CENTROID, "focus + centroid tilt"),
+                        (Role.CLONE, "SPGD clone (inference)")):
+        color = COLORS[role.key]
+        run = first(results, role)
         if run is not None:
             _metric(ax, run.trace(), scale, label, color)
 
@@ -94,11 +87,11 @@ def fig6(results: Results, out: Path) -> list[str]:
     """Figure 6 for the tuned network (and the same layout for the literal network of section 2.2)."""
     plt = _pyplot()
     written = []
-    none = _first(results, "none").trace()
+    none = first(results, Role.OPEN).trace()
     for network in ("tuned", "literal"):
         fig, axes = plt.subplots(2, 2, figsize=(11, 6), sharex=True)
         for row, strategy in enumerate(("soft", "aggressive")):
-            run = _first(results, f"ai-{strategy}-{network}")
+            run = first(results, Role.LEARNER, f"{strategy}-{network}")
             trace = run.trace()
             minutes = 1 / 60
             ax = axes[row, 0]
@@ -132,7 +125,7 @@ def _pva(ax, trace: Trace, title: str) -> None:
 
 def _zernike(results: Results, out: Path, name: str, images: bool) -> list[str]:
     plt = _pyplot()
-    ai, none = _first(results, "ai"), _first(results, "none")
+    ai, none = first(results, Role.LEARNER), first(results, Role.OPEN)
     ai_trace, none_trace = ai.trace(), none.trace()
     coefficients, names = zernike_coefficients(ai_trace)
     msec = 1e3
@@ -158,7 +151,7 @@ def _zernike(results: Results, out: Path, name: str, images: bool) -> list[str]:
     ax.legend(fontsize=7)
     ax = fig.add_subplot(grid[2, :])
     refs = [(ai, "AI controller", COLORS["ai"])]
-    clone = _maybe(results, "clone-")
+    clone = first(results, Role.CLONE)
     if clone is not None:
         refs.append((clone, "SPGD clone", COLORS["clone"]))
     _sensitivity(ax, refs, msec)
@@ -182,11 +175,11 @@ def fig9(results: Results, out: Path) -> list[str]:
 
 def fig10(results: Results, out: Path) -> list[str]:
     plt = _pyplot()
-    none, spgd = _first(results, "none").trace(), _first(results, "spgd")
+    none, spgd = first(results, Role.OPEN).trace(), first(results, Role.SPGD)
     msec = 1e3
     fig, axes = plt.subplots(3, 1, figsize=(11, 9), sharex=True, gridspec_kw={"height_ratios": [1, 1, 0.8]})
     for ax, strategy, panel in zip(axes[:2], ("soft", "aggressive"), "ab", strict=True):
-        ai = _first(results, f"ai-{strategy}")
+        ai = learner(results, strategy)
         _metric(ax, none, msec, "no compensation", COLORS["none"])
         _references(ax, results, msec)
         rate = ai.summary["controller_status"].get("learning_rate")
@@ -195,9 +188,9 @@ def fig10(results: Results, out: Path) -> list[str]:
         ax.set(ylabel="J", ylim=(0, 1.05), title=f"({panel}) {strategy} training strategy; SPGD off / AI inference "
                "after the line")
         ax.legend(fontsize=8, loc="upper right")
-    refs = [(_first(results, "ai-soft"), "AI soft", COLORS["ai"]),
-            (_first(results, "ai-aggressive"), "AI aggressive", COLORS["ai_inference"])]
-    clone = _maybe(results, "clone-")
+    refs = [(learner(results, "soft"), "AI soft", COLORS["ai"]),
+            (learner(results, "aggressive"), "AI aggressive", COLORS["ai_inference"])]
+    clone = first(results, Role.CLONE)
     if clone is not None:
         refs.append((clone, "SPGD clone", COLORS["clone"]))
     _sensitivity(axes[2], refs, msec)

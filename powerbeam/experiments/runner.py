@@ -72,7 +72,11 @@ def finished(directory: Path, spec: RunSpec) -> dict | None:
         summary = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    return summary if summary.get("spec") == spec.to_json() else None
+    stored = summary.get("spec")
+    if isinstance(stored, dict) and "role" not in stored:
+        # A run finished before specs had roles: the role follows from the rest of the spec, which must match.
+        stored = {**stored, "role": spec.role.value}
+    return summary if stored == spec.to_json() else None
 
 
 def resolve_settings(spec: RunSpec, device: str) -> dict:
@@ -89,9 +93,10 @@ def resolve_settings(spec: RunSpec, device: str) -> dict:
     from powerbeam.experiments.definitions import DIAGNOSTICS_EVERY
 
     settings = dict(spec.settings)
-    if spec.controller == "spgd" and spec.train_steps is not None:
-        settings["hold_after"] = spec.train_exchanges
-    if controller_info(spec.controller).learns:
+    info = controller_info(spec.controller)
+    if info.hold_setting and spec.train_steps is not None:
+        settings[info.hold_setting] = spec.train_exchanges
+    if info.learns:
         if spec.train_steps is not None:
             settings["train_exchanges"] = spec.train_exchanges
         settings.setdefault("device", device)

@@ -10,6 +10,7 @@ MEASURE probe at t + 1/2), every other step is one APPLY (sections 2.1, 2.3).
 
 from __future__ import annotations
 
+import enum
 import json
 from dataclasses import asdict, dataclass, field
 
@@ -19,6 +20,37 @@ from protocol.errors import UserError
 
 class ExperimentError(UserError, ValueError):
     """Unknown experiment or preset, or an invalid experiment option (one line, user-facing)."""
+
+
+class Role(enum.StrEnum):
+    """What a run is in its experiment's comparison: the analysis and the figures find runs by their role (and
+    group), never by their names."""
+
+    OPEN = "open"
+    """No compensation (the safe command)."""
+    FOCUS = "focus"
+    """The geometric focus held: no compensation beyond it."""
+    SPGD = "spgd"
+    """SPGD, the paper's baseline (iterating, then held where it has a training window); the clone's teacher."""
+    CENTROID = "centroid"
+    """The classical law: the focus plus a centroid-tilt integrator."""
+    CLONE = "clone"
+    """The AI's network fitted to imitate an SPGD run, then pure inference: a reference, not a bound."""
+    LEARNER = "learner"
+    """The paper's self-learning AI controller."""
+    COMBINED = "combined"
+    """SPGD on w plus the AI's v (section 2.4): not pure inference."""
+    GRADIENT = "gradient"
+    """The probe-regression learner (beyond the paper)."""
+
+    @property
+    def key(self) -> str:
+        """The prefix of this role's numbers in an experiment's summary (``none_train``, ``ai_inference``, ...)."""
+        return ROLE_KEYS[self]
+
+
+ROLE_KEYS = {Role.OPEN: "none", Role.FOCUS: "focus", Role.SPGD: "spgd", Role.CENTROID: "centroid",
+             Role.CLONE: "clone", Role.LEARNER: "ai", Role.COMBINED: "ai_spgd", Role.GRADIENT: "gradient"}
 
 
 @dataclass(frozen=True)
@@ -32,6 +64,8 @@ class RunSpec:
     """Legend text in the figures."""
     scenario: str
     controller: str
+    role: Role
+    """What the run is in the comparison (the analysis finds runs by role and group)."""
     seed: int
     steps: int
     """Time steps in total (APPLY frames)."""
@@ -91,7 +125,8 @@ class RunSpec:
     @property
     def probes_after_training(self) -> bool:
         """The combined SPGD + AI keeps SPGD (and its probes) on w after training (section 2.4's listing)."""
-        return self.controller == "ai-spgd" and self.settings.get("ai_spgd_inference", "spgd") == "spgd"
+        keeps_probing = controller_info(self.controller).keeps_probing
+        return keeps_probing is not None and keeps_probing(self.settings)
 
     @property
     def exchanges(self) -> int:
