@@ -1,10 +1,11 @@
 """``powerbeam view``: a rig's live traffic served to Foxglove over its WebSocket protocol (``foxglove-sdk``).
 
-The bridge is a Zenoh node beside the loop, like the recorder, and it never costs the loop anything but
-one more subscriber: each key it reads lands in a bounded Zenoh ``RingChannel`` (newest wins, so Zenoh's
-receive thread never waits for Python and the queue never grows), one thread per key drains it, and the
-foxglove-sdk server (its Rust core) keeps a bounded backlog per client whose oldest messages it drops, so a
-slow or stalled client is skipped, never felt upstream.
+The bridge is a Zenoh node beside the loop, like the recorder, and nothing upstream ever waits for it: each key
+it reads lands in a bounded Zenoh ``RingChannel`` (newest wins, so Zenoh's receive thread never waits for Python
+and the queue never grows), one thread per key drains it, frames and commands are subscribed to only while a
+client subscribes to their channels, and the foxglove-sdk server (its Rust core) keeps a bounded backlog per
+client whose oldest messages it drops, so a slow or stalled client is skipped, never felt upstream. What a
+watching client does cost is the CPU of receiving every frame (docs/benchmarks.md, "The live view").
 
 Channels and schemas are the recorder's (recorder.channels), so ``docs/foxglove/powerbeam-layout.json``
 works live unchanged:
@@ -105,16 +106,64 @@ def exposure_warning(host: str) -> str | None:
 
 
 class _Subscriptions:
-    """foxglove-sdk's server listener: counts the clients' channel subscriptions (a status gauge)."""
+    """foxglove-sdk's server listener: counts the clients' channel subscriptions (a status gauge) and tells the
+    bridge when the first one to a topic arrives and the last one goes."""
 
-    def __init__(self) -> None:
+    def __init__(self, on_change: Callable[[str, int], None]) -> None:
         self.count = 0
+        self.by_topic: collections.Counter[str] = collections.Counter()
+        self.on_change = on_change
 
     def on_subscribe(self, client, channel) -> None:
         self.count += 1
+        self.by_topic[channel.topic] += 1
+        self.on_change(channel.topic, self.by_topic[channel.topic])
 
     def on_unsubscribe(self, client, channel) -> None:
         self.count -= 1
+        self.by_topic[channel.topic] -= 1
+        self.on_change(channel.topic, self.by_topic[channel.topic])
+
+
+class _Feed:
+    """One key's Zenoh subscription into a bounded ring (newest wins), drained by its own thread into ``take``."""
+
+    def __init__(self, bridge: ViewBridge, key: str, ring: int, take: Callable[[str, zenoh.Sample, int], None],
+                 wake_key: str) -> None:
+        self.bridge, self.key, self.ring, self.take, self.wake_key = bridge, key, ring, take, wake_key
+        self.stopping = threading.Event()
+        self.subscriber = None
+        self.thread: threading.Thread | None = None
+
+    def start(self, session: zenoh.Session) -> None:
+        self.stopping.clear()
+        self.subscriber = session.declare_subscriber(self.key, zenoh.handlers.RingChannel(self.ring))
+        self.thread = threading.Thread(target=self._drain, name=f"view-{self.key.rsplit('/', 2)[-2:]}", daemon=True)
+        self.thread.start()
+
+    def stop(self) -> None:
+        if self.subscriber is None:
+            return
+        # The thread blocked in recv() must return before the subscriber is undeclared (Zenoh refuses both at
+        # once): the wake token reaches this session's own subscribers only.
+        self.stopping.set()
+        self.bridge.wake(self.wake_key)
+        self.thread.join(timeout=5)
+        self.subscriber.undeclare()
+        self.subscriber = None
+
+    def _drain(self) -> None:
+        token, bridge = self.bridge.wake_token, self.bridge
+        while not self.stopping.is_set():
+            sample = self.subscriber.recv()
+            payload = sample.payload
+            if len(payload) == len(token) and payload.to_bytes() == token:
+                continue
+            try:
+                self.take(str(sample.key_expr), sample, time.time_ns())
+            except Exception as exc:  # one bad payload (a foreign publisher) must not end the view
+                bridge.counts["bad_payloads"] += 1
+                bridge.errors.append(f"{sample.key_expr}: {exc}")
 
 
 class ViewBridge(Node):
@@ -133,7 +182,20 @@ class ViewBridge(Node):
         self._channel_lock = threading.Lock()
         self._image_period_ns = int(1e9 / config.image_rate_hz)
         self._last_image_ns = 0
-        self._subscriptions = _Subscriptions()
+        self._subscriptions = _Subscriptions(self._watched)
+        rig = self.rig_name
+        frame, command, status = keys.frame(rig), keys.command(rig), keys.status(rig)
+        self._feeds = {
+            "frame": _Feed(self, frame, RINGS["frame"], self.take_frame, frame),
+            "command": _Feed(self, command, RINGS["command"], self.take_as_sent(COMMAND, "commands"), command),
+            "status": _Feed(self, status, RINGS["status"], self.take_as_sent(STATUS, "statuses"),
+                            keys.status(rig, self.name)),
+        }
+        self._watch = {"frame": (frame, preview_topic(frame)), "command": (command,)}
+        """The feeds declared only while a client subscribes to one of their channels (status: always)."""
+        self._wanted: set[str] = set()
+        self._feeds_changed = threading.Event()
+
         self._cpu_at_ready = 0.0
         self._ready_at = 0.0
 
@@ -155,17 +217,23 @@ class ViewBridge(Node):
 
     # --- what each key becomes --------------------------------------------------------------
 
-    def take_frame(self, topic: str, payload: zenoh.ZBytes, now_ns: int) -> None:
-        """One frame: its header, J and controls on the frame channel; its image when a preview is due (the
-        payload is not even copied out of Zenoh when no client wants either)."""
+    def take_frame(self, topic: str, sample: zenoh.Sample, now_ns: int) -> None:
+        """One frame: its header, J and controls on the frame channel, its image when a preview is due. The
+        frame channel takes the frame's head (the sample's attachment, docs/protocol.md 3.1: every field but the
+        image) as it came; the payload is read only for an image, or for a frame sent without a head."""
         self.counts["frames"] += 1
         frames = self.channel(topic, FRAME)
         previews = self.channel(preview_topic(topic), RAW_IMAGE)
         image_due = now_ns - self._last_image_ns >= self._image_period_ns and previews.has_sinks()
+        head = sample.attachment
+        if frames.has_sinks() and head is not None and not image_due:
+            frames.log(head.to_bytes(), log_time=now_ns)
+            self.counts["frames_served"] += 1
+            return
         if not (image_due or frames.has_sinks()):
             return
         frame = pb.Frame()
-        frame.ParseFromString(payload.to_bytes())
+        frame.ParseFromString(sample.payload.to_bytes())
         if image_due:
             self._last_image_ns = now_ns
             previews.log(preview_image(frame, frame.publish_time_ns or now_ns), log_time=now_ns)
@@ -175,14 +243,14 @@ class ViewBridge(Node):
             frames.log(frame.SerializeToString(), log_time=now_ns)
             self.counts["frames_served"] += 1
 
-    def take_as_sent(self, kind: ChannelKind, counter: str) -> Callable[[str, zenoh.ZBytes, int], None]:
+    def take_as_sent(self, kind: ChannelKind, counter: str) -> Callable[[str, zenoh.Sample, int], None]:
         """A key whose payloads go out as they came (commands, status), counted as ``counter``."""
 
-        def take(topic: str, payload: zenoh.ZBytes, now_ns: int) -> None:
+        def take(topic: str, sample: zenoh.Sample, now_ns: int) -> None:
             self.counts[counter] += 1
             channel = self.channel(topic, kind)
             if channel.has_sinks():
-                channel.log(payload.to_bytes(), log_time=now_ns)
+                channel.log(sample.payload.to_bytes(), log_time=now_ns)
 
         return take
 
@@ -194,18 +262,26 @@ class ViewBridge(Node):
 
     # --- service ------------------------------------------------------------------------------
 
-    def _pump(self, subscriber, take: Callable[[str, zenoh.ZBytes, int], None]) -> None:
-        token = self.wake_token
+    def _watched(self, topic: str, subscriptions: int) -> None:
+        """Frames and commands cross Zenoh to the view only while a client watches them: their subscriptions
+        follow the clients' (the frame feed serves the frame and the preview channels), declared and undeclared
+        by the feed thread, not on the server's."""
+        for name, topics in self._watch.items():
+            if topic in topics:
+                wanted = sum(self._subscriptions.by_topic[t] for t in topics) > 0
+                (self._wanted.add if wanted else self._wanted.discard)(name)
+                self._feeds_changed.set()
+
+    def _follow_watchers(self, session: zenoh.Session) -> None:
         while not self.stop_event.is_set():
-            sample = subscriber.recv()
-            payload = sample.payload
-            if len(payload) == len(token) and payload.to_bytes() == token:
-                continue
-            try:
-                take(str(sample.key_expr), payload, time.time_ns())
-            except Exception as exc:  # one bad payload (a foreign publisher) must not end the view
-                self.counts["bad_payloads"] += 1
-                self.errors.append(f"{sample.key_expr}: {exc}")
+            self._feeds_changed.wait(0.2)
+            self._feeds_changed.clear()
+            for name in self._watch:
+                feed = self._feeds[name]
+                if name in self._wanted and feed.subscriber is None and not self.stop_event.is_set():
+                    feed.start(session)
+                elif name not in self._wanted:
+                    feed.stop()
 
     def _serve(self) -> foxglove.WebSocketServer:
         cfg = self.config
@@ -217,26 +293,20 @@ class ViewBridge(Node):
             raise ViewError(f"view: cannot serve on {cfg.host}:{cfg.port}: {exc}") from None
 
     def run(self) -> dict:
-        server = self._serve()
-        self.url = f"ws://{self.config.host}:{server.port}"
-        pumps: list[threading.Thread] = []
+        session = self.open()
+        server = follower = None
         try:
-            session = self.open()
+            server = self._serve()
+            self.url = f"ws://{self.config.host}:{server.port}"
             rig = self.rig_name
-            sources = {keys.frame(rig): ("frame", self.take_frame),
-                       keys.command(rig): ("command", self.take_as_sent(COMMAND, "commands")),
-                       keys.status(rig): ("status", self.take_as_sent(STATUS, "statuses"))}
-            for key, (ring, take) in sources.items():
-                sub = self.declare(session.declare_subscriber(key, zenoh.handlers.RingChannel(RINGS[ring])))
-                wake_key = key if "*" not in key else keys.status(rig, self.name)
-                self.wake_on_stop(wake_key)
-                pumps.append(threading.Thread(target=self._pump, args=(sub, take), name=f"view-{ring}", daemon=True))
+            self._feeds["status"].start(session)
+            follower = threading.Thread(target=self._follow_watchers, args=(session,), name="view-feeds",
+                                        daemon=True)
+            follower.start()
             self.declare(session.liveliness().declare_subscriber(keys.alive(rig), self._on_liveliness, history=True))
             for topic, kind in ((keys.frame(rig), FRAME), (preview_topic(keys.frame(rig)), RAW_IMAGE),
                                 (keys.command(rig), COMMAND)):
                 self.channel(topic, kind)
-            for pump in pumps:
-                pump.start()
             self.state = NodeState.RUNNING
             self.announce()
             self._cpu_at_ready, self._ready_at = time.process_time(), time.monotonic()
@@ -245,15 +315,14 @@ class ViewBridge(Node):
             self.stop_event.wait()
         finally:
             self.state = NodeState.STOPPED
-            # A pump blocked in recv() must return before its subscriber is undeclared (Zenoh refuses both at
-            # once): the wake token reaches this session's own subscribers only.
-            for key in self._wake_keys:
-                self.wake(key)
-            for pump in pumps:
-                if pump.ident is not None:
-                    pump.join(timeout=5)
+            self.stop_event.set()
+            if follower is not None:
+                follower.join(timeout=5)
+            for feed in self._feeds.values():
+                feed.stop()
             self.close()
-            self._stop(server)
+            if server is not None:
+                self._stop(server)
         return self._summary()
 
     def _stop(self, server: foxglove.WebSocketServer) -> None:

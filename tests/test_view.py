@@ -367,3 +367,41 @@ def test_the_foxglove_layout_works_live_unchanged(live_run) -> None:
         if parts:
             values = [v for m in decoded[topic] for v in resolve(m, parts)]
             assert values, f"{panel}: {path} resolves to nothing live"
+
+
+@pytest.mark.hil
+def test_frames_cross_zenoh_only_while_a_client_watches_them(free_ports) -> None:
+    """No client on the frame or preview channel: the view holds no frame subscription, so the plant sends it
+    nothing (the ``idle`` arm of ``powerbeam bench view``); the first subscription declares it, the last
+    client's leaving undeclares it."""
+    port = free_ports(1)[0]
+    source = TransportConfig(listen=(loopback(port),)).open()
+    stop = threading.Event()
+
+    def publish() -> None:
+        seq = 0
+        while not stop.is_set():
+            seq += 1
+            source.put(FRAME, encode_frame(frame(seq)))
+            time.sleep(0.002)
+
+    publisher = threading.Thread(target=publish, daemon=True)
+    try:
+        with bridge(TransportConfig(connect=(loopback(port),))) as (view, url):
+            publisher.start()
+            with ViewClient(url) as client:
+                client.wait_for([FRAME, COMMAND])
+                client.subscribe([COMMAND])
+                time.sleep(1.0)
+                assert view.counts["frames"] == 0, "frames reached the view with no one watching them"
+                client.subscribe([PREVIEW if PREVIEW in client.channels else FRAME])
+                assert len(client.collect(2.0)) > 0
+                assert view.counts["frames"] > 100
+            time.sleep(1.0)  # the client left: its subscriptions went with it
+            taken = view.counts["frames"]
+            time.sleep(1.0)
+            assert view.counts["frames"] == taken, "the frame subscription outlived the last client"
+    finally:
+        stop.set()
+        publisher.join(5)
+        source.close()

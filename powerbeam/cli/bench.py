@@ -212,16 +212,18 @@ def lab_bench_command(frames, writes, exchanges, channels, freerun_s, as_json):
 @bench_group.command("view")
 @click.option("--rounds", type=click.IntRange(min=1), default=5, show_default=True,
               help="interleaved rounds of the three arms (off, reader, stalled)")
-@click.option("--exchanges", type=click.IntRange(min=100), default=3000, show_default=True,
-              help="lockstep exchanges per run")
+@click.option("--exchanges", type=click.IntRange(min=100), default=5000, show_default=True,
+              help="lockstep exchanges per run (the view starts with the others and serves most of them)")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--record/--no-record", default=True, show_default=True,
+              help="with the recorder, as powerbeam run has it (its disk writes make the rounds noisier)")
 @click.option("--json", "as_json", is_flag=True)
 @click.option("--quiet", is_flag=True, help="no progress messages")
-def view_bench_command(rounds, exchanges, seed, as_json, quiet):
+def view_bench_command(rounds, exchanges, seed, record, as_json, quiet):
     """powerbeam run's exchanges/s with the live view and a reading or stalled client, against without."""
     from powerbeam.view_bench import bench_view, format_view
 
-    r = bench_view(rounds, exchanges, seed, progress=_progress(quiet))
+    r = bench_view(rounds, exchanges, seed, record, progress=_progress(quiet))
     click.echo(json.dumps(r, indent=2) if as_json else format_view(r))
 
 
