@@ -246,9 +246,9 @@ def frame(seq: int) -> Frame:
                  control=np.array([seq, -seq], float), pixel_pitch_m=1e-3, publish_time_ns=time.time_ns())
 
 
-@pytest.mark.hil
-def test_bad_clients_are_answered_and_the_others_served(free_ports) -> None:
-    port = free_ports(1)[0]
+@contextmanager
+def publishing(port: int, period_s: float):
+    """A Zenoh session listening on ``port`` that publishes numbered frames every ``period_s`` in a thread."""
     source = TransportConfig(listen=(loopback(port),)).open()
     stop = threading.Event()
 
@@ -257,13 +257,23 @@ def test_bad_clients_are_answered_and_the_others_served(free_ports) -> None:
         while not stop.is_set():
             seq += 1
             source.put(FRAME, encode_frame(frame(seq)))
-            time.sleep(0.005)
+            time.sleep(period_s)
 
     publisher = threading.Thread(target=publish, daemon=True)
+    publisher.start()
     try:
-        with bridge(TransportConfig(connect=(loopback(port),))) as (_view, url):
-            publisher.start()
-            good, bad = ViewClient(url), ViewClient(url)
+        yield
+    finally:
+        stop.set()
+        publisher.join(5)
+        source.close()
+
+
+@pytest.mark.hil
+def test_bad_clients_are_answered_and_the_others_served(free_ports) -> None:
+    port = free_ports(1)[0]
+    with publishing(port, 0.005), bridge(TransportConfig(connect=(loopback(port),))) as (_view, url):
+        with ViewClient(url) as good, ViewClient(url) as bad:
             for client in (good, bad):
                 client.wait_for([FRAME])
             assert good.server_info["capabilities"] == [], "the view is read-only: no publish, parameters, services"
@@ -275,16 +285,10 @@ def test_bad_clients_are_answered_and_the_others_served(free_ports) -> None:
             bad.ws.send(b"\x7f\x00\x01")
             bad.collect(1.0)
             after = good.collect(1.0)
-            assert len(bad.status) >= 4, bad.status
-            assert len(before) > 50 and len(after) > 50, "the good client stopped being served"
-            seqs = [pb.Frame.FromString(m.data).seq for m in before + after]
-            assert seqs == sorted(seqs)
-            good.close()
-            bad.close()
-    finally:
-        stop.set()
-        publisher.join(5)
-        source.close()
+    assert len(bad.status) >= 4, bad.status
+    assert len(before) > 50 and len(after) > 50, "the good client stopped being served"
+    seqs = [pb.Frame.FromString(m.data).seq for m in before + after]
+    assert seqs == sorted(seqs)
 
 
 @pytest.mark.hil
@@ -375,33 +379,16 @@ def test_frames_cross_zenoh_only_while_a_client_watches_them(free_ports) -> None
     nothing (the ``idle`` arm of ``powerbeam bench view``); the first subscription declares it, the last
     client's leaving undeclares it."""
     port = free_ports(1)[0]
-    source = TransportConfig(listen=(loopback(port),)).open()
-    stop = threading.Event()
-
-    def publish() -> None:
-        seq = 0
-        while not stop.is_set():
-            seq += 1
-            source.put(FRAME, encode_frame(frame(seq)))
-            time.sleep(0.002)
-
-    publisher = threading.Thread(target=publish, daemon=True)
-    try:
-        with bridge(TransportConfig(connect=(loopback(port),))) as (view, url):
-            publisher.start()
-            with ViewClient(url) as client:
-                client.wait_for([FRAME, COMMAND])
-                client.subscribe([COMMAND])
-                time.sleep(1.0)
-                assert view.counts["frames"] == 0, "frames reached the view with no one watching them"
-                client.subscribe([PREVIEW if PREVIEW in client.channels else FRAME])
-                assert len(client.collect(2.0)) > 0
-                assert view.counts["frames"] > 100
-            time.sleep(1.0)  # the client left: its subscriptions went with it
-            taken = view.counts["frames"]
+    with publishing(port, 0.002), bridge(TransportConfig(connect=(loopback(port),))) as (view, url):
+        with ViewClient(url) as client:
+            client.wait_for([FRAME, COMMAND])
+            client.subscribe([COMMAND])
             time.sleep(1.0)
-            assert view.counts["frames"] == taken, "the frame subscription outlived the last client"
-    finally:
-        stop.set()
-        publisher.join(5)
-        source.close()
+            assert view.counts["frames"] == 0, "frames reached the view with no one watching them"
+            client.subscribe([PREVIEW if PREVIEW in client.channels else FRAME])
+            assert len(client.collect(2.0)) > 0
+            assert view.counts["frames"] > 100
+        time.sleep(1.0)  # the client left: its subscriptions went with it
+        taken = view.counts["frames"]
+        time.sleep(1.0)
+        assert view.counts["frames"] == taken, "the frame subscription outlived the last client"
