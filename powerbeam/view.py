@@ -138,7 +138,7 @@ class _Feed:
     def start(self, session: zenoh.Session) -> None:
         self.stopping.clear()
         self.subscriber = session.declare_subscriber(self.key, zenoh.handlers.RingChannel(self.ring))
-        self.thread = threading.Thread(target=self._drain, name=f"view-{self.key.rsplit('/', 2)[-2:]}", daemon=True)
+        self.thread = threading.Thread(target=self._drain, name=f"view-{self.key.rsplit('/', 1)[-1]}", daemon=True)
         self.thread.start()
 
     def stop(self) -> None:
