@@ -86,6 +86,8 @@ class PlantService(Node):
         self.core: PlantCore | None = None
         self.description: RigDescription | None = None
         self.frames_published = 0
+        self._latest: tuple[bytes, bytes] | None = None
+        """The latest frame published (payload, head): what a latest-frame query is answered with."""
         self.frame_rate = RateMeter()
         self.command_age = LatencyHistogram()
         self.compute = LatencyHistogram()
@@ -163,6 +165,7 @@ class PlantService(Node):
                 query.reply(keys.info(self.rig_name), payload, encoding=INFO_ENCODING)
 
             self.declare(session.declare_queryable(keys.info(self.rig_name), answer_info))
+            self.declare(session.declare_queryable(keys.latest_frame(self.rig_name), self._answer_latest))
             self.state = NodeState.WAITING
             self._last_command_time = time.monotonic() - self.watchdog_s
             self.announce()
@@ -197,6 +200,18 @@ class PlantService(Node):
             )
         return out
 
+    def _answer_latest(self, query: zenoh.Query) -> None:
+        """The latest frame as published (payload, head as attachment), for a viewer polling at its own rate
+        (powerbeam view); no reply before the first frame."""
+        latest = self._latest
+        if latest is None:
+            return
+        try:
+            query.reply(keys.latest_frame(self.rig_name), latest[0], encoding=FRAME_QOS["encoding"],
+                        attachment=latest[1])
+        except Exception as exc:  # a reply to a vanished querier is not our failure
+            self.errors.append(f"latest frame query: {exc}")
+
     def _decode(self, payload: bytes):
         try:
             return decode_command(payload, channels=self.core.num_channels)
@@ -212,6 +227,7 @@ class PlantService(Node):
         # The head rides along as the attachment: a controller that reads no pixels (SPGD) takes it instead
         # of copying the payload out of Zenoh (docs/protocol.md, section 3.1).
         self._frames.put(payload, attachment=head)
+        self._latest = (payload, head)
         self.frames_published += 1
         if self.config.mode is TimingMode.FREERUN:
             self._publish_times[frame.seq] = frame.publish_time_ns

@@ -113,7 +113,9 @@ class RunView(_Frozen):
     listen: str = "127.0.0.1:8765"
     """WebSocket address HOST:PORT (loopback: the WebSocket has no authentication, docs/security.md)."""
     image_rate_hz: float = Field(30.0, gt=0)
-    """At most this many PVA images per second."""
+    """At most this many PVA images per second (and frames, unless ``every_frame``)."""
+    every_frame: bool = False
+    """Every frame's J and controls at the loop's rate (the view then receives every frame: it costs the loop CPU)."""
 
     @field_validator("listen")
     @classmethod
@@ -181,7 +183,7 @@ class RunConfig(_Frozen):
         """The view bridge's model."""
         host, port = parse_address(self.view.listen)
         return ViewConfig(rig=self.rig, host=host, port=port, image_rate_hz=self.view.image_rate_hz,
-                          summary_path=summary_path, transport=transport)
+                          every_frame=self.view.every_frame, summary_path=summary_path, transport=transport)
 
     def check(self) -> None:
         """Build the rig and the controller once (cheap: the rig's expensive set-up is in configure()),

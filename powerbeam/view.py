@@ -10,11 +10,13 @@ watching client does cost is the CPU of receiving every frame (docs/benchmarks.m
 Channels and schemas are the recorder's (recorder.channels), so ``docs/foxglove/powerbeam-layout.json``
 works live unchanged:
 
-- ``powerbeam/<rig>/frame`` (``powerbeam.v1.Frame``): every frame the bridge takes, its pixels removed
-  (header, metric J, applied controls: what the plots need, at the loop's rate);
+- ``powerbeam/<rig>/frame`` (``powerbeam.v1.Frame``): the frames the bridge takes, their pixels removed (header,
+  metric J, applied controls: what the plots need): by default the plant's latest frame once per image period
+  (a query), with ``every_frame`` every frame at the loop's rate;
 - ``powerbeam/<rig>/preview/pva`` (``foxglove.RawImage``, 32FC1 normalised to the frame's peak): the newest
   frame's image at most ``image_rate_hz`` times per second (by receive time), built only when due;
-- ``powerbeam/<rig>/command``, ``status/<node>`` (protobuf bytes as sent) and ``alive`` (JSON liveliness).
+- ``powerbeam/<rig>/command`` (as sent: the newest per image period, every one with ``every_frame``),
+  ``status/<node>`` (as sent) and ``alive`` (JSON liveliness).
 
 Nothing is parsed or encoded for a channel no client subscribes to. Log times are the bridge's receive
 times, as the recorder's are.
@@ -47,6 +49,10 @@ RINGS = {"frame": 4, "command": 64, "status": 64}
 """Samples each key's Zenoh ring keeps before the oldest is overwritten (frames: about 1 MiB of tracking frames)."""
 
 
+POLL_TIMEOUT_S = 0.5
+"""How long one latest-frame query waits for the plant's answer."""
+FALLBACK_S = 2.0
+"""Without an answer to the latest-frame query for this long, the view subscribes to every frame instead."""
 STOP_WAIT_S = 2.0
 """How long the server's stop waits for the clients' close handshakes."""
 
@@ -69,7 +75,12 @@ class ViewConfig(BaseModel):
     port: int = Field(8765, ge=0, le=65535)
     """WebSocket port (0: any free one, named in the ready line)."""
     image_rate_hz: float = Field(30.0, gt=0)
-    """At most this many PVA images per second (newest frame wins)."""
+    """At most this many PVA images per second (newest frame wins); without ``every_frame`` also the rate at
+    which frames (J, controls) are shown."""
+    every_frame: bool = False
+    """Subscribe to every frame (J and the controls at the loop's rate), which makes the view receive every
+    frame in full and costs the loop CPU (docs/benchmarks.md, "The live view"); by default the view asks the
+    plant for its latest frame once per image period instead (and subscribes only when nothing answers)."""
     backlog: int = Field(1024, ge=1)
     """Messages buffered per client before its oldest are dropped (foxglove-sdk's ``message_backlog_size``):
     what bounds the memory a stalled client holds. Frames without pixels are ~100 bytes, so at the loop's
@@ -129,8 +140,10 @@ class _Feed:
     """One key's Zenoh subscription into a bounded ring (newest wins), drained by its own thread into ``take``."""
 
     def __init__(self, bridge: ViewBridge, key: str, ring: int, take: Callable[[str, zenoh.Sample, int], None],
-                 wake_key: str) -> None:
+                 wake_key: str, min_period_s: float = 0.0) -> None:
         self.bridge, self.key, self.ring, self.take, self.wake_key = bridge, key, ring, take, wake_key
+        self.min_period_s = min_period_s
+        """At most one sample per this long (the ring keeps the newest meanwhile); 0: every sample."""
         self.stopping = threading.Event()
         self.subscriber = None
         self.thread: threading.Thread | None = None
@@ -164,6 +177,56 @@ class _Feed:
             except Exception as exc:  # one bad payload (a foreign publisher) must not end the view
                 bridge.counts["bad_payloads"] += 1
                 bridge.errors.append(f"{sample.key_expr}: {exc}")
+            if self.min_period_s:
+                self.stopping.wait(self.min_period_s)
+
+
+class _Poller:
+    """The plant's latest frame asked for once per image period (a query: protocol/keys.latest_frame) instead
+    of every frame received: the loop pays for a few frames a second, not for all of them. While nothing
+    answers for FALLBACK_S (a replay, a plant without the queryable), every frame is subscribed to instead, until
+    an answer comes again."""
+
+    def __init__(self, bridge: ViewBridge, period_s: float, fallback: _Feed) -> None:
+        self.bridge, self.period_s, self.fallback = bridge, period_s, fallback
+        self.stopping = threading.Event()
+        self.thread: threading.Thread | None = None
+        self.subscriber = None
+        """Not None while polling (the name _Feed uses, so the bridge starts and stops both alike)."""
+
+    def start(self, session: zenoh.Session) -> None:
+        self.stopping.clear()
+        self.subscriber = session
+        self.thread = threading.Thread(target=self._poll, args=(session,), name="view-latest", daemon=True)
+        self.thread.start()
+
+    def stop(self) -> None:
+        if self.subscriber is None:
+            return
+        self.stopping.set()
+        self.thread.join(timeout=5)
+        self.fallback.stop()
+        self.subscriber = None
+
+    def _poll(self, session: zenoh.Session) -> None:
+        bridge = self.bridge
+        key, topic = keys.latest_frame(bridge.rig_name), keys.frame(bridge.rig_name)
+        answered = time.monotonic()
+        while not self.stopping.wait(self.period_s):
+            got = False
+            try:
+                for reply in session.get(key, timeout=POLL_TIMEOUT_S):
+                    if reply.ok is not None:
+                        got = True
+                        bridge.take_frame(topic, reply.ok, time.time_ns())
+            except Exception as exc:  # a session closing under us, a bad reply: the next poll tries again
+                bridge.errors.append(f"latest frame: {exc}")
+            now = time.monotonic()
+            if got:
+                answered = now
+                self.fallback.stop()
+            elif now - answered > FALLBACK_S and self.fallback.subscriber is None:
+                self.fallback.start(session)
 
 
 class ViewBridge(Node):
@@ -182,12 +245,17 @@ class ViewBridge(Node):
         self._channel_lock = threading.Lock()
         self._image_period_ns = int(1e9 / config.image_rate_hz)
         self._last_image_ns = 0
+        self._last_head = b""
         self._subscriptions = _Subscriptions(self._watched)
         rig = self.rig_name
         frame, command, status = keys.frame(rig), keys.command(rig), keys.status(rig)
+        every = _Feed(self, frame, RINGS["frame"], self.take_frame, frame)
         self._feeds = {
-            "frame": _Feed(self, frame, RINGS["frame"], self.take_frame, frame),
-            "command": _Feed(self, command, RINGS["command"], self.take_as_sent(COMMAND, "commands"), command),
+            "frame": every if config.every_frame else _Poller(self, 1.0 / config.image_rate_hz, every),
+            # Commands come at the loop's rate; unless every frame is asked for, the newest one per image period.
+            "command": _Feed(self, command, RINGS["command"] if config.every_frame else 1,
+                             self.take_as_sent(COMMAND, "commands"), command,
+                             0.0 if config.every_frame else 1.0 / config.image_rate_hz),
             "status": _Feed(self, status, RINGS["status"], self.take_as_sent(STATUS, "statuses"),
                             keys.status(rig, self.name)),
         }
@@ -221,13 +289,18 @@ class ViewBridge(Node):
         """One frame: its header, J and controls on the frame channel, its image when a preview is due. The
         frame channel takes the frame's head (the sample's attachment, docs/protocol.md 3.1: every field but the
         image) as it came; the payload is read only for an image, or for a frame sent without a head."""
+        head = sample.attachment
+        if head is not None:
+            head_bytes = head.to_bytes()
+            if head_bytes == self._last_head:  # the same frame again: the plant's loop is waiting
+                return
+            self._last_head = head_bytes
         self.counts["frames"] += 1
         frames = self.channel(topic, FRAME)
         previews = self.channel(preview_topic(topic), RAW_IMAGE)
         image_due = now_ns - self._last_image_ns >= self._image_period_ns and previews.has_sinks()
-        head = sample.attachment
         if frames.has_sinks() and head is not None and not image_due:
-            frames.log(head.to_bytes(), log_time=now_ns)
+            frames.log(head_bytes, log_time=now_ns)
             self.counts["frames_served"] += 1
             return
         if not (image_due or frames.has_sinks()):

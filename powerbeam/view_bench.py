@@ -5,8 +5,8 @@ seed) once per arm, interleaved so drift in the machine's load hits every arm al
 
 - ``off``: no view (the floor);
 - ``idle``: ``--view`` and no client (the view then subscribes to no frame and no command: its status only);
-- ``reader``: ``--view`` and one client subscribed to the layout's channels (frames, previews, commands, the
-  controller's status) that reads everything;
+- ``reader``: ``--view`` and one client subscribed to the layout's channels (frames, previews, the controller's
+  status) that reads everything;
 - ``stalled``: ``--view`` and one client that subscribes to frames and previews and never reads.
 
 Reported per arm: the loop's exchanges/s pooled over the rounds (exchanges over loop seconds), its ratio to
@@ -31,7 +31,8 @@ from powerbeam.processes import free_port
 from powerbeam.view_client import ViewClient
 
 ARMS = ("off", "idle", "reader", "stalled")
-LAYOUT_TOPICS = ("frame", "preview/pva", "command", "status/controller")
+LAYOUT_TOPICS = ("frame", "preview/pva", "status/controller")
+"""What docs/foxglove/powerbeam-layout.json's panels subscribe to (Foxglove subscribes to what its panels show)."""
 
 
 def _client(url: str, stalled: bool, got: dict) -> threading.Thread:
@@ -39,7 +40,7 @@ def _client(url: str, stalled: bool, got: dict) -> threading.Thread:
         try:
             with ViewClient(url, connect_timeout_s=60, max_queue=1 if stalled else 16) as client:
                 topics = [f"powerbeam/sim/{t}" for t in (LAYOUT_TOPICS[:2] if stalled else LAYOUT_TOPICS)]
-                client.wait_for(topics[:3], 60)
+                client.wait_for(topics[:2], 60)
                 client.subscribe([t for t in topics if t in client.channels])
                 if stalled:
                     client.ws.close_timeout = 0.1

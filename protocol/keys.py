@@ -25,6 +25,12 @@ def frame(rig: str) -> str:
     return f"{prefix(rig)}/frame"
 
 
+def latest_frame(rig: str) -> str:
+    """Queryable on the plant answering its latest frame (payload and head, as published): a viewer's way to
+    see frames at its own rate without receiving every one."""
+    return f"{prefix(rig)}/frame/latest"
+
+
 def command(rig: str) -> str:
     """controller -> plant: one actuator command."""
     return f"{prefix(rig)}/command"

@@ -121,7 +121,10 @@ def test_frames_and_images_equal_what_the_plant_published(live_run) -> None:
     by_seq = {f.seq: f for f in frames}
     by_time = {f.publish_time_ns: f for f in frames}
     live = [m for m in got["messages"] if m.topic == FRAME]
-    assert len(live) > 500, "the view served too few frames to check"
+    assert len(live) > 20, "the view served too few frames to check"
+    # By default the view asks the plant for its latest frame once per image period instead of taking all.
+    assert np.diff([m.log_time_ns for m in live]).min() >= 1e9 / IMAGE_RATE
+    assert summary["view"]["frames"] < summary["exchanges"] / 10
     for m in live:
         frame = pb.Frame.FromString(m.data)
         mine = by_seq[frame.seq]
@@ -140,7 +143,7 @@ def test_frames_and_images_equal_what_the_plant_published(live_run) -> None:
     statuses = [pb.Status.FromString(m.data) for m in got["messages"] if m.topic == STATUS]
     assert statuses and all(s.node == "controller" for s in statuses) and statuses[-1].phase == "run"
     view = summary["view"]
-    assert view["frames"] <= summary["exchanges"] and view["images"] >= len(images)
+    assert view["images"] >= len(images)
 
 
 @pytest.mark.hil
@@ -184,7 +187,7 @@ def test_stalled_client_is_skipped_and_memory_stays_bounded(tmp_path, free_ports
     with ProcessGroup(tmp_path) as group:
         group.powerbeam("plant", "plant", "--listen", loopback(zenoh_port))
         view = group.powerbeam("view", "view", "--connect", loopback(zenoh_port), "--listen", f"127.0.0.1:{ws_port}",
-                               "--image-rate", "10000", "--backlog", str(backlog), "--json",
+                               "--image-rate", "10000", "--every-frame", "--backlog", str(backlog), "--json",
                                "--summary", str(tmp_path / "view.json"))
         url = group.wait_ready(view)
         # websockets stops reading the socket once max_queue messages wait unread: this client never reads.
@@ -272,7 +275,7 @@ def publishing(port: int, period_s: float):
 @pytest.mark.hil
 def test_bad_clients_are_answered_and_the_others_served(free_ports) -> None:
     port = free_ports(1)[0]
-    with publishing(port, 0.005), bridge(TransportConfig(connect=(loopback(port),))) as (_view, url):
+    with publishing(port, 0.005), bridge(TransportConfig(connect=(loopback(port),)), every_frame=True) as (_v, url):
         with ViewClient(url) as good, ViewClient(url) as bad:
             for client in (good, bad):
                 client.wait_for([FRAME])
@@ -297,12 +300,13 @@ def test_replay_is_served_like_a_live_loop(live_run, free_ports) -> None:
     _, frames = recorded(path, FRAME)
     by_time = {f.publish_time_ns: f for f in frames}
     port = free_ports(1)[0]
-    with bridge(TransportConfig(connect=(loopback(port),)), image_rate_hz=50) as (_view, url):
+    with bridge(TransportConfig(connect=(loopback(port),)), image_rate_hz=50) as (view, url):
         got: dict = {}
         ready = threading.Event()
         thread = watch(url, [FRAME, PREVIEW], got, ready)
         assert ready.wait(60)
-        republish(path, TransportConfig(listen=(loopback(port),)), speed=2.0, topics=[FRAME], wait_for=("view",))
+        # A replay answers no latest-frame query: after FALLBACK_S the view subscribes to every frame instead.
+        republish(path, TransportConfig(listen=(loopback(port),)), speed=0.5, topics=[FRAME], wait_for=("view",))
         time.sleep(0.5)
     thread.join(30)
     images = [RawImage.FromString(m.data) for m in got["messages"] if m.topic == PREVIEW]
@@ -311,6 +315,7 @@ def test_replay_is_served_like_a_live_loop(live_run, free_ports) -> None:
         assert np.array_equal(np.frombuffer(img.data, dtype="<f4"), normalised(by_time[img.timestamp.ToNanoseconds()]))
     live = [pb.Frame.FromString(m.data) for m in got["messages"] if m.topic == FRAME]
     assert len(live) > 500 and all(f.metric == by_time[f.publish_time_ns].metric for f in live)
+    assert view.counts["frames"] > 500, "the view did not fall back to taking every frame"
 
 
 def test_addresses_and_exposure() -> None:
@@ -379,7 +384,7 @@ def test_frames_cross_zenoh_only_while_a_client_watches_them(free_ports) -> None
     nothing (the ``idle`` arm of ``powerbeam bench view``); the first subscription declares it, the last
     client's leaving undeclares it."""
     port = free_ports(1)[0]
-    with publishing(port, 0.002), bridge(TransportConfig(connect=(loopback(port),))) as (view, url):
+    with publishing(port, 0.002), bridge(TransportConfig(connect=(loopback(port),)), every_frame=True) as (view, url):
         with ViewClient(url) as client:
             client.wait_for([FRAME, COMMAND])
             client.subscribe([COMMAND])

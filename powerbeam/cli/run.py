@@ -26,6 +26,7 @@ RUN_FLAGS = {
     "zenoh_threads": "zenoh_threads", "timeout": "timeout_s",
     "out": "recorder.out", "compression": "recorder.compression",
     "view": "view.enabled", "view_listen": "view.listen", "view_image_rate": "view.image_rate_hz",
+    "view_every_frame": "view.every_frame",
 }
 """``powerbeam run`` flag -> the RunConfig field it sets (given on the command line, it overrides --config)."""
 
@@ -68,6 +69,8 @@ RUN_FLAGS = {
               help="the live view's WebSocket address (ws://HOST:PORT in Foxglove)")
 @click.option("--view-image-rate", type=click.FloatRange(min=0, min_open=True), default=30.0, show_default=True,
               help="the live view's PVA images per second, at most")
+@click.option("--view-every-frame", is_flag=True,
+              help="the live view takes every frame (J at the loop's rate; costs the loop CPU)")
 @train_exchanges_option
 @click.option("--load", "load_path", type=click.Path(dir_okay=False, exists=True), default=None,
               help="AI controllers: start from a saved network")

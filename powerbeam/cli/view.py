@@ -17,6 +17,9 @@ from powerbeam.view import ViewBridge, ViewConfig, exposure_warning, parse_addre
                    "authentication; port 0: any free port)")
 @click.option("--image-rate", type=click.FloatRange(min=0, min_open=True), default=30.0, show_default=True,
               help="at most this many PVA images per second (newest frame wins)")
+@click.option("--every-frame", is_flag=True,
+              help="subscribe to every frame (J at the loop's rate; the view then receives every frame in full, "
+                   "which costs the loop CPU) instead of asking the plant for its latest frame per image period")
 @click.option("--backlog", type=click.IntRange(min=1), default=1024, show_default=True,
               help="messages buffered per client before its oldest are dropped (bounds a stalled client's memory)")
 @click.option("--node", default="view", show_default=True, help="node name (liveliness and status keys)")
@@ -34,7 +37,8 @@ def view_command(ctx: click.Context, link: Link, config_path: str | None, as_jso
     else:
         host, port = parse_address(flags["address"])
         config = ViewConfig(rig=link.rig, node=flags["node"], host=host, port=port, image_rate_hz=flags["image_rate"],
-                            backlog=flags["backlog"], summary_path=flags["summary_path"], transport=link.transport)
+                            every_frame=flags["every_frame"], backlog=flags["backlog"],
+                            summary_path=flags["summary_path"], transport=link.transport)
     warning = exposure_warning(config.host)
     if warning:
         click.echo(warning, err=True)
