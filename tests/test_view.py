@@ -397,3 +397,32 @@ def test_frames_cross_zenoh_only_while_a_client_watches_them(free_ports) -> None
         taken = view.counts["frames"]
         time.sleep(1.0)
         assert view.counts["frames"] == taken, "the frame subscription outlived the last client"
+
+
+@pytest.mark.hil
+def test_the_plant_answers_its_latest_frame(tmp_path, free_ports) -> None:
+    """protocol: powerbeam/<rig>/frame/latest answers the plant's latest frame, payload and head as published
+    (the head decodes to the payload's fields without the pixels), newer on each query while frames flow."""
+    from protocol.codec import decode_frame, decode_frame_head
+    from tests.helpers import wait_answering
+
+    port = free_ports(1)[0]
+    with ProcessGroup(tmp_path) as group:
+        group.powerbeam("plant", "plant", "--listen", loopback(port), "--mode", "freerun", "--frame-rate", "200")
+        session = TransportConfig(connect=(loopback(port),)).open()
+        try:
+            wait_answering(session, RIG)
+            seqs = []
+            for _ in range(3):
+                time.sleep(0.1)
+                replies = [r.ok for r in session.get(f"powerbeam/{RIG}/frame/latest", timeout=5) if r.ok is not None]
+                assert len(replies) == 1
+                whole = decode_frame(replies[0].payload.to_bytes())
+                head = decode_frame_head(replies[0].attachment.to_bytes())
+                assert whole.image is not None and whole.image.shape == (256, 256) and head.image is None
+                assert (head.seq, head.metric, head.publish_time_ns) == (whole.seq, whole.metric, whole.publish_time_ns)
+                assert np.array_equal(head.control, whole.control)
+                seqs.append(whole.seq)
+            assert seqs == sorted(seqs) and seqs[-1] > seqs[0]
+        finally:
+            session.close()
