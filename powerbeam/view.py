@@ -148,6 +148,10 @@ class _Feed:
         self.subscriber = None
         self.thread: threading.Thread | None = None
 
+    @property
+    def running(self) -> bool:
+        return self.subscriber is not None
+
     def start(self, session: zenoh.Session) -> None:
         self.stopping.clear()
         self.subscriber = session.declare_subscriber(self.key, zenoh.handlers.RingChannel(self.ring))
@@ -191,22 +195,23 @@ class _Poller:
         self.bridge, self.period_s, self.fallback = bridge, period_s, fallback
         self.stopping = threading.Event()
         self.thread: threading.Thread | None = None
-        self.subscriber = None
-        """Not None while polling (the name _Feed uses, so the bridge starts and stops both alike)."""
+
+    @property
+    def running(self) -> bool:
+        return self.thread is not None
 
     def start(self, session: zenoh.Session) -> None:
         self.stopping.clear()
-        self.subscriber = session
         self.thread = threading.Thread(target=self._poll, args=(session,), name="view-latest", daemon=True)
         self.thread.start()
 
     def stop(self) -> None:
-        if self.subscriber is None:
+        if self.thread is None:
             return
         self.stopping.set()
         self.thread.join(timeout=5)
         self.fallback.stop()
-        self.subscriber = None
+        self.thread = None
 
     def _poll(self, session: zenoh.Session) -> None:
         bridge = self.bridge
@@ -225,7 +230,7 @@ class _Poller:
             if got:
                 answered = now
                 self.fallback.stop()
-            elif now - answered > FALLBACK_S and self.fallback.subscriber is None:
+            elif now - answered > FALLBACK_S and not self.fallback.running:
                 self.fallback.start(session)
 
 
@@ -351,7 +356,7 @@ class ViewBridge(Node):
             self._feeds_changed.clear()
             for name in self._watch:
                 feed = self._feeds[name]
-                if name in self._wanted and feed.subscriber is None and not self.stop_event.is_set():
+                if name in self._wanted and not feed.running and not self.stop_event.is_set():
                     feed.start(session)
                 elif name not in self._wanted:
                     feed.stop()
