@@ -7,15 +7,16 @@ docs/security.md explains the threat model and the deployment.
 
 Access control (:func:`access_control`) is Zenoh's ``access_control`` block, generated
 from the keys of docs/protocol.md, section 2, with ``default_permission: deny``. Each role
-(``plant``, ``controller``, ``recorder``, ``observer``, ``router``) is a subject whose
+(``plant``, ``controller``, ``recorder``, ``view``, ``observer``, ``router``) is a subject whose
 members are certificate common names (mutual TLS) or usernames (user/password
 authentication). Zenoh applies the rules on each node, per link, to the node at the
 other end: *ingress* rules say what that node may send us, *egress* rules what we may
 send it. The same block is meant for every node (and router) of the rig:
 
 - only a controller may put on ``powerbeam/<rig>/command`` and ``powerbeam/<rig>/control/**``;
-- only the plant may put frames on ``powerbeam/<rig>/frame``, serve and reply on ``info``,
-  and declare the token ``alive/plant``;
+- only the plant may put frames on ``powerbeam/<rig>/frame``, serve and reply on ``info`` and
+  ``frame/latest``, and declare the token ``alive/plant``;
+- the live view (``powerbeam view``) may subscribe to frames and commands and query ``frame/latest``;
 - each role puts, serves and replies on its own ``status/<node>`` and declares its own
   ``alive/<node>`` token;
 - every authorized node may subscribe to status, query ``info`` and ``status/*``, and watch
@@ -35,7 +36,7 @@ from protocol import keys
 from protocol.errors import UserError
 from protocol.session import TransportConfig
 
-ROLES = ("plant", "controller", "recorder", "observer", "router")
+ROLES = ("plant", "controller", "recorder", "view", "observer", "router")
 IDENTITY_FIELDS = {"certificate": "cert_common_names", "username": "usernames"}
 """How a role's members are named: certificate common names (mutual TLS) or usrpwd usernames."""
 
@@ -57,14 +58,18 @@ class _Role:
     subscribe: tuple[str, ...] = ()
     serve: tuple[str, ...] = ()
     token: tuple[str, ...] = ()
+    query: tuple[str, ...] = ()
+    """Beyond what every role may query (``info``, ``status/**``)."""
 
 
 _ROLES = {
     "plant": _Role(put=("frame", "status/{node}"), subscribe=("command", "control/**"),
-                   serve=("info", "status/{node}"), token=("alive/{node}",)),
+                   serve=("info", "frame/latest", "status/{node}"), token=("alive/{node}",)),
     "controller": _Role(put=("command", "control/**", "status/{node}"), subscribe=("frame",),
                         serve=("status/{node}",), token=("alive/{node}",)),
     "recorder": _Role(put=("status/{node}",), subscribe=("**",), serve=("status/{node}",), token=("alive/{node}",)),
+    "view": _Role(put=("status/{node}",), subscribe=("frame", "command"), serve=("status/{node}",),
+                  token=("alive/{node}",), query=("frame/latest",)),
     "observer": _Role(subscribe=("**",)),
 }
 _COMMON_SUBSCRIBE = ("status/**",)
@@ -120,10 +125,10 @@ def access_control(rig: str, identities: Mapping[str, Sequence[str]], *, identit
                 ("subscribes", ["declare_subscriber"], "ingress", reads),
                 ("serves", ["declare_queryable", "reply"], "ingress", ke(r.serve, node)),
                 ("presence", ["liveliness_token"], "ingress", ke(r.token, node)),
-                ("asks", ["query"], "ingress", ke(_COMMON_QUERY)),
+                ("asks", ["query"], "ingress", ke(_COMMON_QUERY + r.query)),
                 ("watches", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", ke(_COMMON_LIVELINESS)),
                 ("receives", ["put"], "egress", reads),
-                ("answered", ["reply"], "egress", ke(_COMMON_QUERY)),
+                ("answered", ["reply"], "egress", ke(_COMMON_QUERY + r.query)),
             ]
             rule_ids = ["any-interest"]
             for what, messages, flow, key_exprs in wanted:

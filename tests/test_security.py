@@ -25,7 +25,7 @@ from powerbeam.cli.security import security_group
 from powerbeam.launcher import Child
 from protocol import keys
 from protocol import security as sec
-from protocol.codec import decode_frame, encode_command
+from protocol.codec import decode_frame, decode_status, encode_command
 from protocol.conformance import format_results, run_conformance
 from protocol.messages import Command
 from protocol.session import COMMAND_QOS, TransportConfig
@@ -143,6 +143,17 @@ def test_generated_acl_gives_command_to_the_controller_only() -> None:
     assert who_may("liveliness_token", keys.alive(RIG, "plant")) == {"plant"}
     assert who_may("query", f"{keys.prefix(RIG)}/status/**") == {"plant", "controller", "observer"}
     assert who_may("put", keys.frame(RIG), "egress") == {"controller"}  # the observer reads through '**'
+    view = sec.access_control(RIG, {"plant": ["p"], "view": ["v"]})["access_control"]
+    view_rules = {r["id"]: r for r in view["rules"]}
+
+    def view_may(message: str, key: str, flow: str = "ingress") -> set[str]:
+        return {p["id"] for p in view["policies"] for rid in p["rules"] if flow in view_rules[rid]["flows"]
+                and message in view_rules[rid]["messages"] and key in view_rules[rid]["key_exprs"]}
+
+    latest = keys.latest_frame(RIG)
+    assert view_may("query", latest) == view_may("reply", latest, "egress") == {"view"}
+    assert view_may("declare_queryable", latest) == view_may("reply", latest) == {"plant"}
+    assert view_may("put", keys.frame(RIG), "egress") == {"view"} and view_may("put", keys.command(RIG)) == set()
     subjects = {s["id"]: s for s in acl["subjects"]}
     assert subjects["controller"]["cert_common_names"] == ["c1", "c2"]
     by_user = sec.access_control(RIG, {"controller": ["alice"]}, identity="username")["access_control"]
@@ -327,3 +338,40 @@ def test_a_router_with_the_same_block_enforces_the_roles(tmp_path, free_ports) -
         router.stop()
     assert plant.poll() == 0 and router.poll() == 0
     assert not descendants()
+
+
+@pytest.mark.hil
+def test_the_view_role_gets_the_latest_frame_and_nothing_else(tmp_path, free_port) -> None:
+    """Under the generated ACL (user/password), a session of the ``view`` role is answered the plant's latest
+    frame; a session of no role is not, and the view's commands never reach the plant."""
+    users = sec.write_password_file(tmp_path / "users.txt", {"viewer": "v-secret", "intruder": "i-secret"})
+    acl = sec.access_control(RIG, {"plant": ["plant"], "view": ["viewer"]}, identity="username")
+    config = sec.write_config(tmp_path / "plant.json5", acl, sec.user_password(dictionary_file=users))
+    endpoint = f"tcp/127.0.0.1:{free_port}"
+    plant = service("plant", tmp_path, "plant", "--rig", RIG, "--zenoh-config", str(config), "--listen", endpoint,
+                    "--mode", "freerun", "--frame-rate", "100")
+    sessions = []
+    try:
+        view = sec.secure(TransportConfig(connect=(endpoint,)), sec.user_password("viewer", "v-secret")).open()
+        intruder = sec.secure(TransportConfig(connect=(endpoint,)), sec.user_password("intruder", "i-secret")).open()
+        sessions += [view, intruder]
+        _wait_plant(view)
+
+        def latest(session) -> list:
+            return [r.ok for r in session.get(keys.latest_frame(RIG), timeout=2) if r.ok is not None]
+
+        deadline = time.monotonic() + 10
+        while not (got := latest(view)):
+            assert time.monotonic() < deadline, "the view role got no latest frame"
+            time.sleep(0.1)
+        assert decode_frame(got[0].payload.to_bytes()).seq >= 1
+        assert latest(intruder) == []
+        view.put(keys.command(RIG), encode_command(Command(seq=1, frame_seq=0, control=np.array([1.0, 1.0]))))
+        time.sleep(0.5)
+        status = [r.ok for r in view.get(keys.status(RIG, "plant"), timeout=2) if r.ok is not None]
+        assert status and decode_status(status[0].payload.to_bytes()).counters.get("commands_accepted", 0) == 0
+    finally:
+        for s in sessions:
+            s.close()
+        plant.stop()
+    assert plant.poll() == 0, (tmp_path / "plant.log").read_text()
