@@ -14,12 +14,11 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
 import tempfile
 from pathlib import Path
 
 from powerbeam.config import RunConfig
-from powerbeam.processes import Child, LaunchError, ProcessGroup, free_port, free_ports, powerbeam_argv
+from powerbeam.processes import Child, LaunchError, ProcessGroup, bind_error, free_port, free_ports, powerbeam_argv
 from powerbeam.view import ViewConfig
 from protocol.session import TransportConfig
 
@@ -99,10 +98,7 @@ def _launch(config: RunConfig, tmp: Path, on_start) -> dict:
 def _check_bindable(view: ViewConfig) -> None:
     """A view address in use fails the run at once, before any process starts (the view may still fail later,
     and then the loop goes on without it)."""
-    family = socket.AF_INET6 if ":" in view.host else socket.AF_INET
-    with socket.socket(family, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((view.host, view.port))
-        except OSError as exc:
-            raise LaunchError(f"view: cannot listen on {view.host}:{view.port}: {exc.strerror or exc}") from None
+    # SO_REUSEADDR as the view's server sets it: a port a previous view left in TIME_WAIT is free for it.
+    exc = bind_error(view.port, view.host, reuse=True)
+    if exc is not None:
+        raise LaunchError(f"view: cannot listen on {view.host}:{view.port}: {exc.strerror or exc}")

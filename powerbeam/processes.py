@@ -39,13 +39,17 @@ def _ephemeral_range() -> range:
     return range(low, high + 1)
 
 
-def _bindable(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+def bind_error(port: int, host: str = "127.0.0.1", reuse: bool = False) -> OSError | None:
+    """Why a TCP listener cannot bind ``host:port`` now (None: it can). ``reuse``: with SO_REUSEADDR, as servers
+    that rebind a port still in TIME_WAIT set it."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as s:
+        if reuse:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
+            s.bind((host, port))
+        except OSError as exc:
+            return exc
+    return None
 
 
 def free_ports(count: int, taken: set[int] | None = None) -> list[int]:
@@ -64,7 +68,7 @@ def free_ports(count: int, taken: set[int] | None = None) -> list[int]:
     for port in candidates[start:] + candidates[:start]:
         if len(out) == count:
             break
-        if _bindable(port):
+        if bind_error(port) is None:
             taken.add(port)
             out.append(port)
     if len(out) < count:

@@ -121,17 +121,18 @@ class _Subscriptions:
     bridge when the first one to a topic arrives and the last one goes."""
 
     def __init__(self, on_change: Callable[[str, int], None]) -> None:
-        self.count = 0
         self.by_topic: collections.Counter[str] = collections.Counter()
         self.on_change = on_change
 
+    @property
+    def count(self) -> int:
+        return sum(self.by_topic.values())
+
     def on_subscribe(self, client, channel) -> None:
-        self.count += 1
         self.by_topic[channel.topic] += 1
         self.on_change(channel.topic, self.by_topic[channel.topic])
 
     def on_unsubscribe(self, client, channel) -> None:
-        self.count -= 1
         self.by_topic[channel.topic] -= 1
         self.on_change(channel.topic, self.by_topic[channel.topic])
 

@@ -37,7 +37,7 @@ def test_listen_ports_are_free_distinct_and_never_ephemeral(tmp_path, monkeypatc
             launcher.free_ports(1)
     monkeypatch.setattr(launcher, "LISTEN_PORTS", range(39998, 40012))
     outside = [39998, 39999, 40011]  # the only ones not in the (pretended) ephemeral range
-    if all(launcher._bindable(p) for p in outside):  # none of them taken on this machine just now
+    if all(launcher.bind_error(p) is None for p in outside):  # none of them taken on this machine just now
         for _ in range(20):  # wherever the search starts
             assert sorted(launcher.free_ports(3, set())) == outside
 

@@ -324,6 +324,7 @@ def test_addresses_and_exposure() -> None:
     for bad in ("8765", "host:", ":8765", "host:port", "h:70000"):
         with pytest.raises(ViewError):
             parse_address(bad)
+    # Strings only: exposure_warning opens no socket (every test binds 127.0.0.1).
     for local in ("127.0.0.1", "::1", "localhost", "127.0.0.2"):
         assert exposure_warning(local) is None
     for exposed in ("0.0.0.0", "192.168.1.5", "::", "rig-pc.lab"):

@@ -12,7 +12,9 @@ from plant.scenarios import parse_overrides
 from powerbeam.cli.options import (
     Link,
     config_option,
+    node_option,
     service_model,
+    summary_options,
     train_exchanges_option,
     transport_options,
     wait_options,
@@ -38,12 +40,9 @@ FIELDS = {"name": "controller", "seed": "seed", "budget_us": "budget_us", "wait_
 @click.option("--wait-for", multiple=True, metavar="NODE", help="also wait for this node to be alive (repeatable)")
 @click.option("--wait-timeout", type=click.FloatRange(min=0), default=30.0, show_default=True,
               help="seconds to wait for the plant and --wait-for nodes")
-@click.option("--node", default="controller", show_default=True, help="node name (liveliness and status keys)")
+@node_option("controller")
 @click.option("--set", "settings", multiple=True, metavar="KEY=VALUE", help="controller setting (repeatable)")
-@click.option("--summary", "summary_path", type=click.Path(dir_okay=False), default=None,
-              help="write the run summary as JSON to this file")
-@click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
-@click.option("--quiet", is_flag=True, help="print nothing (use with --summary)")
+@summary_options("the run summary")
 @click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None,
               help="stop after this many seconds of loop")
 @click.option("--warmup", type=click.IntRange(min=0), default=0, show_default=True,

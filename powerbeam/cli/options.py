@@ -100,6 +100,24 @@ def train_exchanges_option(fn):
                         "only")(fn)
 
 
+def node_option(default: str):
+    """``--node NAME``: a service's node name, which names its liveliness token and status key."""
+    return click.option("--node", default=default, show_default=True, help="node name (liveliness and status keys)")
+
+
+def summary_options(what: str, quiet: str = "print nothing (use with --summary)"):
+    """``--summary FILE`` (``what`` as JSON, written on exit), ``--json`` (print it as JSON) and ``--quiet``: how a
+    service reports when it ends."""
+
+    def decorate(fn):
+        fn = click.option("--quiet", is_flag=True, help=quiet)(fn)
+        fn = click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")(fn)
+        return click.option("--summary", "summary_path", type=click.Path(dir_okay=False), default=None,
+                            help=f"write {what} as JSON to this file on exit")(fn)
+
+    return decorate
+
+
 def config_option(what: str):
     """``--config FILE``: the service's whole configuration as JSON (what ``powerbeam run`` writes)."""
     return click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False), default=None,

@@ -9,6 +9,7 @@ from plant.service import PlantConfig, PlantService, PlantServiceConfig, SafeAct
 from powerbeam.cli.options import (
     Link,
     config_option,
+    node_option,
     service_model,
     transport_options,
     wait_options,
@@ -26,7 +27,7 @@ from protocol.session import WaitConfig
               help="lockstep: one frame per command; freerun: fixed frame rate")
 @click.option("--frame-rate", type=click.FloatRange(min=0, min_open=True), default=1000.0, show_default=True,
               help="free-run frame rate, Hz")
-@click.option("--node", default="plant", show_default=True, help="node name (liveliness and status keys)")
+@node_option("plant")
 @click.option("--set", "settings", multiple=True, metavar="KEY=VALUE", help="scenario setting (repeatable)")
 @click.option("--budget-us", type=click.FloatRange(min=0, min_open=True), default=500.0, show_default=True,
               help="free-run: a frame is answered in time if its command arrives within this many microseconds")

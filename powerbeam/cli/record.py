@@ -6,7 +6,7 @@ import json
 
 import click
 
-from powerbeam.cli.options import Link, config_option, service_model, transport_options
+from powerbeam.cli.options import Link, config_option, node_option, service_model, summary_options, transport_options
 from recorder.service import RecorderService, RecorderServiceConfig
 from recorder.writer import COMPRESSIONS, Compression, WriterConfig
 
@@ -26,13 +26,10 @@ from recorder.writer import COMPRESSIONS, Compression, WriterConfig
               help="start a new file after this many seconds")
 @click.option("--rotate-mb", type=click.FloatRange(min=0, min_open=True), default=None,
               help="start a new file after this many MB")
-@click.option("--node", default="recorder", show_default=True, help="node name")
+@node_option("recorder")
 @click.option("--expect", multiple=True, metavar="NODE",
               help="announce only once this node has registered the recording subscription (repeatable)")
-@click.option("--summary", "summary_path", type=click.Path(dir_okay=False), default=None,
-              help="write the recording summary as JSON to this file")
-@click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
-@click.option("--quiet", is_flag=True, help="print nothing (use with --summary)")
+@summary_options("the recording summary")
 @config_option("recorder (recorder.service.RecorderServiceConfig)")
 @click.pass_context
 def record_command(ctx: click.Context, link: Link, config_path: str | None, as_json: bool, quiet: bool,

@@ -6,7 +6,7 @@ import json
 
 import click
 
-from powerbeam.cli.options import Link, config_option, service_model, transport_options
+from powerbeam.cli.options import Link, config_option, node_option, service_model, summary_options, transport_options
 from powerbeam.view import ViewBridge, ViewConfig, exposure_warning, parse_address
 
 
@@ -22,11 +22,8 @@ from powerbeam.view import ViewBridge, ViewConfig, exposure_warning, parse_addre
                    "which costs the loop CPU) instead of asking the plant for its latest frame per image period")
 @click.option("--backlog", type=click.IntRange(min=1), default=1024, show_default=True,
               help="messages buffered per client before its oldest are dropped (bounds a stalled client's memory)")
-@click.option("--node", default="view", show_default=True, help="node name (liveliness and status keys)")
-@click.option("--summary", "summary_path", type=click.Path(dir_okay=False), default=None,
-              help="write the bridge's summary as JSON to this file on exit")
-@click.option("--json", "as_json", is_flag=True, help="print the summary as JSON")
-@click.option("--quiet", is_flag=True, help="print only the ready line")
+@node_option("view")
+@summary_options("the bridge's summary", quiet="print only the ready line")
 @config_option("view (powerbeam.view.ViewConfig)")
 @click.pass_context
 def view_command(ctx: click.Context, link: Link, config_path: str | None, as_json: bool, quiet: bool,
