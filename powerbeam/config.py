@@ -116,6 +116,8 @@ class RunView(_Frozen):
     """At most this many PVA images per second (and frames, unless ``every_frame``)."""
     every_frame: bool = False
     """Every frame's J and controls at the loop's rate (the view then receives every frame: it costs the loop CPU)."""
+    nice: int = Field(19, ge=0, le=19)
+    """The view's CPU niceness (19: it runs in what the loop leaves; powerbeam.view.ViewConfig.nice)."""
 
     @field_validator("listen")
     @classmethod
@@ -183,7 +185,8 @@ class RunConfig(_Frozen):
         """The view bridge's model."""
         host, port = parse_address(self.view.listen)
         return ViewConfig(rig=self.rig, host=host, port=port, image_rate_hz=self.view.image_rate_hz,
-                          every_frame=self.view.every_frame, summary_path=summary_path, transport=transport)
+                          every_frame=self.view.every_frame, nice=self.view.nice, summary_path=summary_path,
+                          transport=transport)
 
     def check(self) -> None:
         """Build the rig and the controller once (cheap: the rig's expensive set-up is in configure()),

@@ -43,7 +43,7 @@ from protocol.errors import UserError
 from protocol.files import write_json
 from protocol.node import Node, NodeState
 from protocol.session import TransportConfig
-from recorder.channels import COMMAND, FRAME, LIVELINESS, RAW_IMAGE, STATUS, ChannelKind, preview_image, preview_topic
+from recorder.channels import COMMAND, FRAME, LIVELINESS, RAW_IMAGE, STATUS, ChannelKind, PreviewEncoder, preview_topic
 
 RINGS = {"frame": 4, "command": 64, "status": 64}
 """Samples each key's Zenoh ring keeps before the oldest is overwritten (frames: about 1 MiB of tracking frames)."""
@@ -86,6 +86,11 @@ class ViewConfig(BaseModel):
     what bounds the memory a stalled client holds. Frames without pixels are ~100 bytes, so at the loop's
     rate the backlog is mostly frames: 1024 messages at 1000 frames/s and 30 images/s hold ~30 tracking
     images (~8 MiB); at ``image_rate_hz`` near the frame rate, lower it (64 images = 16 MiB)."""
+    nice: int = Field(19, ge=0, le=19)
+    """The bridge's CPU niceness (every thread of it): at 19, the lowest priority, the loop's processes have the
+    cores whenever they want them and the bridge runs in what they leave; 0: the loop's own priority. The live
+    view is an observer, and on a loaded machine its wake-ups would otherwise delay the loop's exchanges
+    (docs/benchmarks.md, "The live view")."""
     summary_path: str | None = None
     """Write the bridge's summary here as JSON on exit."""
     status_period_s: float = Field(1.0, gt=0)
@@ -235,6 +240,32 @@ class _Poller:
                 self.fallback.start(session)
 
 
+def _lower_priority(nice: int) -> None:
+    """Every thread of this process at niceness ``nice`` at least (Linux keeps a niceness per thread; threads
+    started later inherit their starter's). Raising one's niceness needs no privilege; where the OS refuses
+    (another platform, a thread gone meanwhile) the bridge runs as it is."""
+    if nice <= 0:
+        return
+    try:
+        threads = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        threads = [0]
+    for tid in threads:
+        try:
+            if os.getpriority(os.PRIO_PROCESS, tid) < nice:
+                os.setpriority(os.PRIO_PROCESS, tid, nice)
+        except OSError:
+            pass
+
+
+def _head_of(payload: bytes) -> bytes:
+    """A frame sent without its head (docs/protocol.md 3.1) as its head: the frame without its pixels."""
+    message = pb.Frame()
+    message.ParseFromString(payload)
+    message.ClearField("image")
+    return message.SerializeToString()
+
+
 class ViewBridge(Node):
     """Serves a rig's frames, previews, commands, status and liveliness to Foxglove clients until stopped."""
 
@@ -252,6 +283,7 @@ class ViewBridge(Node):
         self._image_period_ns = int(1e9 / config.image_rate_hz)
         self._last_image_ns = 0
         self._last_head = b""
+        self._previews = PreviewEncoder()
         self._subscriptions = _Subscriptions(self._watched)
         rig = self.rig_name
         frame, command, status = keys.frame(rig), keys.command(rig), keys.status(rig)
@@ -305,21 +337,13 @@ class ViewBridge(Node):
         frames = self.channel(topic, FRAME)
         previews = self.channel(preview_topic(topic), RAW_IMAGE)
         image_due = now_ns - self._last_image_ns >= self._image_period_ns and previews.has_sinks()
-        if frames.has_sinks() and head is not None and not image_due:
-            frames.log(head_bytes, log_time=now_ns)
-            self.counts["frames_served"] += 1
-            return
-        if not (image_due or frames.has_sinks()):
-            return
-        frame = pb.Frame()
-        frame.ParseFromString(sample.payload.to_bytes())
         if image_due:
+            frame = self._previews.decode(sample.payload.to_bytes())
             self._last_image_ns = now_ns
-            previews.log(preview_image(frame, frame.publish_time_ns or now_ns), log_time=now_ns)
+            previews.log(self._previews.image(frame.image, frame.publish_time_ns or now_ns), log_time=now_ns)
             self.counts["images"] += 1
         if frames.has_sinks():
-            frame.ClearField("image")
-            frames.log(frame.SerializeToString(), log_time=now_ns)
+            frames.log(head_bytes if head is not None else _head_of(sample.payload.to_bytes()), log_time=now_ns)
             self.counts["frames_served"] += 1
 
     def take_as_sent(self, kind: ChannelKind, counter: str) -> Callable[[str, zenoh.Sample, int], None]:
@@ -372,6 +396,7 @@ class ViewBridge(Node):
             raise ViewError(f"view: cannot serve on {cfg.host}:{cfg.port}: {exc}") from None
 
     def run(self) -> dict:
+        _lower_priority(self.config.nice)  # before the session and the server start their threads: they inherit it
         session = self.open()
         server = follower = None
         try:
@@ -386,6 +411,7 @@ class ViewBridge(Node):
             for topic, kind in ((keys.frame(rig), FRAME), (preview_topic(keys.frame(rig)), RAW_IMAGE),
                                 (keys.command(rig), COMMAND)):
                 self.channel(topic, kind)
+            _lower_priority(self.config.nice)  # any thread a library started from a thread of its own
             self.state = NodeState.RUNNING
             self.announce()
             self._cpu_at_ready, self._ready_at = time.process_time(), time.monotonic()

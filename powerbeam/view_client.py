@@ -47,6 +47,7 @@ class ViewClient:
         self.status: list[dict] = []
         """The server's ``status`` operations (its answers to bad requests)."""
         self._topics_by_sub: dict[int, str] = {}
+        self._next_sub = 0
         self._stack = contextlib.ExitStack()
         self.ws = self._stack.enter_context(self._connect(connect_timeout_s, max_queue))
 
@@ -78,10 +79,17 @@ class ViewClient:
     def subscribe(self, topics: list[str]) -> None:
         subs = []
         for topic in topics:
-            sub_id = len(self._topics_by_sub) + 1
-            self._topics_by_sub[sub_id] = topic
-            subs.append({"id": sub_id, "channelId": self.channels[topic]["id"]})
+            self._next_sub += 1
+            self._topics_by_sub[self._next_sub] = topic
+            subs.append({"id": self._next_sub, "channelId": self.channels[topic]["id"]})
         self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+
+    def unsubscribe(self, topics: list[str]) -> None:
+        """End this client's subscriptions to ``topics`` (messages already in flight may still come)."""
+        ids = [sub for sub, topic in self._topics_by_sub.items() if topic in topics]
+        for sub in ids:
+            del self._topics_by_sub[sub]
+        self.ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": ids}))
 
     def collect(self, duration_s: float, until=None) -> list[Logged]:
         """Messages on subscribed channels for ``duration_s`` (or until ``until(messages)`` holds, or the server

@@ -25,6 +25,8 @@ from google.protobuf.message import DecodeError
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from protocol import powerbeam_pb2 as pb
+from protocol.codec import FrameDecoder
+from protocol.wire import encode_varint
 
 PROTOBUF = "protobuf"
 
@@ -88,18 +90,40 @@ def preview_topic(frame_topic: str) -> str:
     return frame_topic.rsplit("/", 1)[0] + "/" + PREVIEW
 
 
-def preview_image(frame: pb.Frame, timestamp_ns: int) -> bytes:
-    """A frame's PVA image as a serialized ``foxglove.RawImage``: ``32FC1`` normalised to the frame's peak,
-    because Foxglove shows 32FC1 as 0..1 (an all-zero frame stays zero), stamped ``timestamp_ns``."""
-    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+class PreviewEncoder:
+    """PVA images as serialized ``foxglove.RawImage``: ``32FC1`` normalised to the frame's peak, because
+    Foxglove shows 32FC1 as 0..1 (an all-zero frame stays zero).
 
-    pixels = np.frombuffer(frame.image.data, dtype="<f4")
-    peak = float(pixels.max()) if pixels.size else 0.0
-    shown = (pixels / peak).astype("<f4") if peak > 0 else pixels
-    img = RawImage(width=frame.image.width, height=frame.image.height, encoding="32FC1",
-                   step=frame.image.width * 4, frame_id="pva", data=shown.tobytes())
-    img.timestamp.FromNanoseconds(timestamp_ns)
-    return img.SerializeToString()
+    The pixels are normalised into a buffer made once per shape, and the message is written as its small
+    header (protobuf) followed by the ``data`` field, so a preview copies the pixels twice (into the buffer,
+    into the message) instead of protobuf's five or six times: the live view makes one per image period
+    beside a running loop (docs/benchmarks.md, "The live view"). One per writer; not shared between threads.
+    """
+
+    def __init__(self) -> None:
+        from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+        self._raw_image = RawImage
+        self._data_tag = bytes([(RawImage.DESCRIPTOR.fields_by_name["data"].number << 3) | 2])  # length-delimited
+        self.decode = FrameDecoder()
+        """The frames' decoder (their pixels viewed in the payload, not copied)."""
+        self._shown = np.empty(0, dtype="<f4")
+
+    def image(self, pixels: np.ndarray, timestamp_ns: int) -> bytes:
+        """The preview of a 2-D float32 image stamped ``timestamp_ns``."""
+        height, width = pixels.shape
+        if self._shown.shape != pixels.shape:
+            self._shown = np.empty(pixels.shape, dtype="<f4")
+        peak = float(pixels.max()) if pixels.size else 0.0
+        if peak > 0:
+            np.divide(pixels, peak, out=self._shown)
+        else:
+            self._shown[...] = pixels
+        head = self._raw_image(width=width, height=height, encoding="32FC1", step=width * 4, frame_id="pva")
+        head.timestamp.FromNanoseconds(timestamp_ns)
+        # A field may come in any order on the wire: the data field after the others parses as the same message.
+        return b"".join((head.SerializeToString(), self._data_tag, encode_varint(self._shown.nbytes),
+                         memoryview(self._shown).cast("B")))
 
 
 def kind_of(key: str) -> ChannelKind:

@@ -27,15 +27,15 @@ from pathlib import Path
 from mcap.writer import CompressionType, Writer
 from pydantic import BaseModel, ConfigDict, Field
 
-from protocol import powerbeam_pb2 as pb
+from protocol.errors import ProtocolError
 from recorder.channels import (
     FRAME,
     LIVELINESS,
     RAW_IMAGE,
     ChannelKind,
+    PreviewEncoder,
     header_of,
     kind_of,
-    preview_image,
     preview_topic,
 )
 
@@ -125,6 +125,8 @@ class RecordingWriter:
         self._schema_ids: dict[str, int] = {}
         self._file_started = 0.0
         self._last_preview_ns = 0
+        self._previews = PreviewEncoder()
+        self._unpreviewed = 0
         self._open_file()
         self._thread = threading.Thread(target=self._work, name="mcap-writer", daemon=True)
         self._thread.start()
@@ -231,11 +233,16 @@ class RecordingWriter:
                 self._write_preview(item, publish)
 
     def _write_preview(self, item: _Item, publish: int) -> None:
-        frame = pb.Frame()
-        frame.ParseFromString(item.data)
+        try:
+            frame = self._previews.decode(item.data)
+        except ProtocolError as exc:  # on the frame key but not a frame: recorded as sent, without a preview
+            if not self._unpreviewed:  # said once: a foreign publisher may send many
+                self.errors.append(f"{item.topic}: payloads that are not frames get no preview (first: {exc})")
+            self._unpreviewed += 1
+            return
         topic = preview_topic(item.topic)
-        self._writer.add_message(self._channel(topic, RAW_IMAGE), item.log_time, preview_image(frame, publish),
-                                 publish, frame.seq & 0xFFFFFFFF)
+        self._writer.add_message(self._channel(topic, RAW_IMAGE), item.log_time,
+                                 self._previews.image(frame.image, publish), publish, frame.seq & 0xFFFFFFFF)
         self.counts[topic].messages += 1
 
     def _work(self) -> None:

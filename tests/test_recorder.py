@@ -270,6 +270,20 @@ def test_writer_counts_drops_and_rotates(tmp_path) -> None:
     assert total == 100
 
 
+def test_a_payload_on_the_frame_key_that_is_no_frame_gets_no_preview_and_stops_nothing(tmp_path) -> None:
+    """A foreign publisher's bytes on the frame key are recorded as sent, say once why they have no preview, and
+    the writer goes on recording and previewing the real frames after them."""
+    frame = encode_frame(Frame(seq=1, command_seq=1, sim_time_s=0, metric=0.5, image=np.ones((8, 8), np.float32),
+                               control=np.zeros(2), pixel_pitch_m=1.0))
+    w = RecordingWriter(tmp_path / "foreign.mcap", WriterConfig(preview_hz=1e9))
+    for i, data in enumerate([b"not a frame", b"\x0a\xff", frame, frame]):
+        w.submit("powerbeam/sim/frame", data, (i + 1) * 10**9)
+    s = w.close()
+    assert s["channels"]["powerbeam/sim/frame"]["messages"] == 4
+    assert s["channels"]["powerbeam/sim/preview/pva"]["messages"] == 2
+    assert len(s["errors"]) == 1 and "no preview" in s["errors"][0], s["errors"]
+
+
 def test_restarted_recorder_never_overwrites(tmp_path) -> None:
     p = tmp_path / "run.mcap"
     assert fresh_path(p) == p

@@ -8,6 +8,7 @@ what it decodes is compared with the recorder's MCAP file of the same run (anoth
 from __future__ import annotations
 
 import json
+import os
 import queue
 import signal
 import threading
@@ -205,6 +206,7 @@ def test_stalled_client_is_skipped_and_memory_stays_bounded(tmp_path, free_ports
         group.wait_for(controller, 120)
         served += reader.collect(1.0)
         end_mb = rss_mb(view)
+        view_niceness = {os.getpriority(os.PRIO_PROCESS, t.id) for t in psutil.Process(view.process.pid).threads()}
     summary = json.loads((tmp_path / "controller.json").read_text())
     view_summary = json.loads((tmp_path / "view.json").read_text())
     assert summary["exchanges"] == exchanges
@@ -213,6 +215,7 @@ def test_stalled_client_is_skipped_and_memory_stays_bounded(tmp_path, free_ports
     # backlog (32 images = 8 MiB), the socket buffers, the reading client's backlog, the allocator's slack.
     assert end_mb - start_mb < 64, f"view grew {end_mb - start_mb:.0f} MiB"
     assert sum(m.topic == PREVIEW for m in served) > 100, "the reading client was not served beside the stalled one"
+    assert view_niceness == {19}, f"the view's threads run at niceness {view_niceness}, not 19"
     print(f"view RSS {start_mb:.0f} -> {end_mb:.0f} MiB over {view_summary['images']} images")
 
 
@@ -427,3 +430,51 @@ def test_the_plant_answers_its_latest_frame(tmp_path, free_ports) -> None:
             assert seqs == sorted(seqs) and seqs[-1] > seqs[0]
         finally:
             session.close()
+
+
+def test_preview_encoder_writes_the_raw_image_protobuf_would() -> None:
+    """The hand-written RawImage (header by protobuf, pixels appended) parses as the message protobuf builds from
+    the same fields, its pixels the frame's over its peak; an earlier preview is not changed by a later one (the
+    normalised pixels live in a reused buffer); an all-zero frame stays zero."""
+    from recorder.channels import PreviewEncoder
+
+    rng = np.random.default_rng(3)
+    images = [rng.random((24, 32), dtype=np.float32) * 7, rng.random((24, 32), dtype=np.float32),
+              np.zeros((24, 32), np.float32)]
+    encoder = PreviewEncoder()
+    previews = []
+    for seq, image in enumerate(images, start=1):
+        payload = encode_frame(Frame(seq=seq, command_seq=seq, sim_time_s=0.0, metric=0.5, image=image,
+                                     control=np.zeros(2), pixel_pitch_m=1e-3, publish_time_ns=seq * 10**9 + 5))
+        decoded = encoder.decode(payload)
+        previews.append(encoder.image(decoded.image, decoded.publish_time_ns))
+    for seq, (image, data) in enumerate(zip(images, previews, strict=True), start=1):
+        peak = image.max()
+        shown = image / peak if peak > 0 else image
+        want = RawImage(width=32, height=24, encoding="32FC1", step=32 * 4, frame_id="pva",
+                        data=shown.astype("<f4").tobytes())
+        want.timestamp.FromNanoseconds(seq * 10**9 + 5)
+        assert RawImage.FromString(data) == want, f"preview {seq}"
+
+
+def test_alternating_windows_take_only_intervals_inside_one_window() -> None:
+    """The alternating bench's windows from the plant's 1 Hz status: a loop at 1000 exchanges/s unwatched and
+    900 watched, toggled every 6 s at times that fall between status messages, measures exactly 0.9; an interval
+    that straddles a toggle, or one that starts within the settling time, would mix the two rates."""
+    from powerbeam.view_bench import _windows
+
+    t0 = 10**18
+    toggles = [(t0 + int((6 * k + 0.3) * 1e9), k % 2 == 0) for k in range(10)]
+
+    def rate(t: float) -> float:
+        k = int((t - 0.3) // 6)
+        return 900.0 if k >= 0 and k % 2 == 0 else 1000.0
+
+    status, frames = [], 0.0
+    for i in range(64):  # the counter at each status: the rate integrated in 1 ms steps
+        status.append((t0 + i * 10**9, int(round(frames))))
+        frames += sum(rate(i + j / 1000) for j in range(1000)) / 1000
+    windows = _windows(status, toggles, settle_s=0.5)
+    assert len(windows) == 9 and all(w["seconds"] == 5.0 for w in windows), windows
+    for w in windows:
+        assert w["frames"] / w["seconds"] == (900.0 if w["watching"] else 1000.0), w

@@ -217,12 +217,22 @@ def lab_bench_command(frames, writes, exchanges, channels, freerun_s, as_json):
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
 @click.option("--record/--no-record", default=True, show_default=True,
               help="with the recorder, as powerbeam run has it (its disk writes make the rounds noisier)")
+@click.option("--alternate", is_flag=True,
+              help="instead: one run whose client watches in every other window (watched against not, same run)")
+@click.option("--duration", type=click.FloatRange(min=10), default=96.0, show_default=True,
+              help="--alternate: the run's seconds of loop")
+@click.option("--window", type=click.FloatRange(min=2), default=6.0, show_default=True,
+              help="--alternate: seconds per window")
 @click.option("--json", "as_json", is_flag=True)
 @click.option("--quiet", is_flag=True, help="no progress messages")
-def view_bench_command(rounds, exchanges, seed, record, as_json, quiet):
+def view_bench_command(rounds, exchanges, seed, record, alternate, duration, window, as_json, quiet):
     """powerbeam run's exchanges/s with the live view and a reading or stalled client, against without."""
-    from powerbeam.view_bench import bench_view, format_view
+    from powerbeam.view_bench import bench_view, bench_view_alternating, format_alternating, format_view
 
+    if alternate:
+        r = bench_view_alternating(duration, window, seed, record)
+        click.echo(json.dumps(r, indent=2) if as_json else format_alternating(r))
+        return
     r = bench_view(rounds, exchanges, seed, record, progress=_progress(quiet))
     click.echo(json.dumps(r, indent=2) if as_json else format_view(r))
 

@@ -22,6 +22,8 @@ from powerbeam.view import ViewBridge, ViewConfig, exposure_warning, parse_addre
                    "which costs the loop CPU) instead of asking the plant for its latest frame per image period")
 @click.option("--backlog", type=click.IntRange(min=1), default=1024, show_default=True,
               help="messages buffered per client before its oldest are dropped (bounds a stalled client's memory)")
+@click.option("--nice", type=click.IntRange(0, 19), default=19, show_default=True,
+              help="the bridge's CPU niceness: at 19 it runs in what the loop's processes leave")
 @node_option("view")
 @summary_options("the bridge's summary", quiet="print only the ready line")
 @config_option("view (powerbeam.view.ViewConfig)")
@@ -34,7 +36,7 @@ def view_command(ctx: click.Context, link: Link, config_path: str | None, as_jso
     else:
         host, port = parse_address(flags["address"])
         config = ViewConfig(rig=link.rig, node=flags["node"], host=host, port=port, image_rate_hz=flags["image_rate"],
-                            every_frame=flags["every_frame"], backlog=flags["backlog"],
+                            every_frame=flags["every_frame"], backlog=flags["backlog"], nice=flags["nice"],
                             summary_path=flags["summary_path"], transport=link.transport)
     warning = exposure_warning(config.host)
     if warning:
