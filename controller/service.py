@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field, field_validator
 
 from controller.core import ControllerCore, FrameAccounting
 from controller.registry import ControllerName, build_controller, controller_info, load_saved
@@ -62,26 +62,55 @@ def frame_bytes(sample, uses_image: bool) -> tuple[bytes | None, bytes]:
     return head.to_bytes(), b""
 
 
-class ControllerServiceConfig(BaseModel):
-    """Which controller the service runs and how (frozen; ``powerbeam controller --config`` reads it as JSON)."""
+class ControllerSettings(BaseModel):
+    """What a user chooses for a controller's run: the ``[controller]`` section of a ``powerbeam run`` config,
+    and the base of :class:`ControllerServiceConfig` (the same fields under the same names). The names of the
+    service's first JSON configs (``controller``, ``overrides``, ``load_path``, ``save_path``) are still read."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
+
+    name: ControllerName = Field(ControllerName.SPGD, validation_alias=AliasChoices("name", "controller"))
+    """The controller (controller.registry.CONTROLLERS)."""
+    settings: dict[str, Any] = Field(default_factory=dict, validation_alias=AliasChoices("settings", "overrides"))
+    """Controller settings over its defaults for the rig (``--set KEY=VALUE``)."""
+    exchanges: int | None = Field(3000, ge=1)
+    """Command/frame exchanges (an SPGD update takes two); None: until ``duration_s`` or stopped (0 is read as
+    None: TOML has no null)."""
+    train_exchanges: int | None = Field(None, ge=0)
+    """Learning controllers: train for this many exchanges, then infer (the AI's ``train_exchanges``)."""
+    budget_us: float | None = Field(None, gt=0)
+    """Compute budget per exchange (frame received -> next command encoded); None: 500 us, or 2500 us
+    for learning controllers (whose network inference alone takes about a millisecond)."""
+    duration_s: float | None = Field(None, gt=0)
+    """Stop after this many seconds of loop (whichever comes first with ``exchanges``)."""
+    load: str | None = Field(None, validation_alias=AliasChoices("load", "load_path"))
+    """Start from a saved learning controller (its config and weights) instead of a fresh one."""
+    save: str | None = Field(None, validation_alias=AliasChoices("save", "save_path"))
+    """Save the learning controller's state here when the run ends."""
+
+    @field_validator("exchanges", mode="before")
+    @classmethod
+    def _unbounded(cls, value: Any) -> Any:
+        return None if value == 0 else value
+
+    def overrides(self) -> dict[str, Any]:
+        """The settings the controller is built with (``train_exchanges`` is the AI's ``train_exchanges``)."""
+        out = dict(self.settings)
+        if self.train_exchanges is not None:
+            out["train_exchanges"] = self.train_exchanges
+        return out
+
+
+class ControllerServiceConfig(ControllerSettings):
+    """Which controller the service runs and how (frozen; ``powerbeam controller --config`` reads it as JSON):
+    the :class:`ControllerSettings` and what the service itself needs (rig, transport, waits, outputs)."""
 
     rig: str = keys.DEFAULT_RIG
     """The rig's name: its keys are ``powerbeam/<rig>/...``."""
     node: str = "controller"
     """Node name (liveliness, status and control keys)."""
-    controller: ControllerName = ControllerName.SPGD
-    """The controller (controller.registry.CONTROLLERS)."""
-    overrides: dict[str, Any] = Field(default_factory=dict)
-    """Controller settings over its defaults for the rig (the ``--set KEY=VALUE`` of ``powerbeam controller``)."""
     seed: int = Field(0, ge=0)
     """Seed of the controller (perturbations, network weights)."""
-    exchanges: int | None = Field(1000, ge=1)
-    """Command/frame exchanges to run; None = until stopped."""
-    budget_us: float | None = Field(None, gt=0)
-    """Compute budget per exchange (frame received -> next command encoded); None: 500 us, or 2500 us
-    for learning controllers (whose network inference alone takes about a millisecond)."""
     wait_for: tuple[str, ...] = ()
     """Nodes besides the plant that must be alive before the loop starts (e.g. the recorder)."""
     wait_timeout_s: float = Field(30.0, ge=0)
@@ -90,8 +119,6 @@ class ControllerServiceConfig(BaseModel):
     """Resend the last command when no frame answered it within this time (the loop is then broken)."""
     give_up_s: float = Field(0.0, ge=0)
     """Fail when no frame at all arrived for this long; 0 = wait for the plant forever (and say so in status)."""
-    duration_s: float | None = Field(None, gt=0)
-    """Stop after this many seconds of loop (whichever comes first with ``exchanges``)."""
     warmup_exchanges: int = Field(0, ge=0)
     """Iterations at the start left out of the latency statistics."""
     samples_path: str | None = None
@@ -100,10 +127,6 @@ class ControllerServiceConfig(BaseModel):
     """Seconds between status messages."""
     summary_path: str | None = None
     """Write the run summary here as JSON (atomically) when the run ends."""
-    load_path: str | None = None
-    """Start from a saved learning controller (its config and weights) instead of a fresh one."""
-    save_path: str | None = None
-    """Save the learning controller's state here when the run ends."""
     transport: TransportConfig = Field(default_factory=TransportConfig)
     """Zenoh endpoints and mode."""
     wait: WaitConfig = Field(default_factory=WaitConfig)
@@ -252,7 +275,7 @@ class ControllerService(Node):
     def _load_controller(self, path: str):
         """A saved controller (controller.registry.load_saved), with this run's settings (e.g.
         train_exchanges) applied over its own."""
-        return load_saved(path, getattr(self, "_overrides", self.config.overrides))
+        return load_saved(path, getattr(self, "_overrides", self.config.overrides()))
 
     def _break_loop(self, why: str) -> None:
         if not self.loop_broken:
@@ -292,28 +315,28 @@ class ControllerService(Node):
             self.declare(session.declare_queryable(keys.control(self.rig_name, self.name), self._on_control_query))
             desc = self.query_info()
             self.description = desc
-            overrides = dict(cfg.overrides)
-            if controller_info(cfg.controller).learns or cfg.load_path:
+            overrides = cfg.overrides()
+            if controller_info(cfg.name).learns or cfg.load:
                 # One torch thread: the plant (and the recorder) need the other cores, and idle OpenMP
                 # workers spin-wait on them between steps.
                 overrides.setdefault("threads", 1)
             self._overrides = overrides
-            if cfg.load_path:
-                controller = self._load_controller(cfg.load_path)
+            if cfg.load:
+                controller = self._load_controller(cfg.load)
             else:
-                controller = build_controller(cfg.controller, desc, overrides, cfg.seed)
+                controller = build_controller(cfg.name, desc, overrides, cfg.seed)
             self.core = core = ControllerCore(controller, desc)
             self.budget_us = cfg.budget_us if cfg.budget_us is not None else (2500.0 if controller.learns else 500.0)
             self.state = NodeState.RUNNING
             summary = self._loop(frames, commands, core, desc)
             self._serve_requests()
-            if cfg.save_path:
-                core.controller.save(cfg.save_path)
+            if cfg.save:
+                core.controller.save(cfg.save)
         finally:
             self.state = NodeState.STOPPED
             self.close()
         summary.update(
-            controller=cfg.controller,
+            controller=cfg.name,
             scenario=desc.scenario,
             mode=desc.timing_mode.value,
             seed=cfg.seed,

@@ -19,10 +19,9 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from controller.registry import ControllerName
-from controller.service import ControllerServiceConfig
+from controller.service import ControllerServiceConfig, ControllerSettings
 from plant.scenarios import Scenario
 from plant.service import PlantConfig, PlantServiceConfig, SafeAction
 from powerbeam.view import ViewConfig, parse_address
@@ -31,8 +30,7 @@ from protocol.files import write_json, write_text
 from protocol.messages import TimingMode
 from protocol.session import TransportConfig, ZenohThreads
 from protocol.settings import validate_settings
-from recorder.service import RecorderServiceConfig
-from recorder.writer import Compression, WriterConfig
+from recorder.service import RecorderServiceConfig, RecorderSettings
 
 
 class ConfigError(UserError, ValueError):
@@ -64,45 +62,30 @@ class RunPlant(_Frozen):
     """``module:Class`` of a hardware driver (a plant.rig.Rig subclass, docs/hardware.md) instead of the scenario."""
 
 
-class RunController(_Frozen):
-    """The controller of a run."""
-
-    name: ControllerName = ControllerName.SPGD
-    """The controller (controller.registry.CONTROLLERS)."""
-    exchanges: int = Field(3000, ge=0)
-    """Command/frame exchanges (an SPGD update takes two); 0: until ``duration_s`` or stopped."""
-    train_exchanges: int | None = Field(None, ge=0)
-    """Learning controllers: train for this many exchanges, then infer (the AI's ``train_exchanges``)."""
-    budget_us: float | None = Field(None, gt=0)
-    """Compute budget per exchange (default: 500 us, 2500 us for learning controllers)."""
-    duration_s: float | None = Field(None, gt=0)
-    """Stop after this many seconds of loop (whichever comes first with ``exchanges``)."""
-    load: str | None = None
-    """Start from a saved AI controller (a relative path in a config file is relative to that file)."""
-    save: str | None = None
-    """Save the AI controller when the run ends (relative: to the config file, as ``load``)."""
-    settings: dict[str, Any] = Field(default_factory=dict)
-    """Controller settings over its defaults for the rig (``--set controller.KEY=VALUE``)."""
-
-    def overrides(self) -> dict[str, Any]:
-        """The settings the controller is built with (``train_exchanges`` is the AI's ``train_exchanges``)."""
-        out = dict(self.settings)
-        if self.train_exchanges is not None:
-            out["train_exchanges"] = self.train_exchanges
-        return out
-
-
-class RunRecorder(_Frozen):
-    """The recorder of a run."""
+class RunRecorder(RecorderSettings):
+    """The recorder of a run: the recorder library's own :class:`~recorder.service.RecorderSettings` (``path``,
+    ``writer``), and whether to start it. A file of the first layout (``out``, ``compression`` and ``rotate_mb``
+    beside ``enabled``) is read as it was meant."""
 
     enabled: bool = True
     """Start the recorder (``--no-record``: not)."""
-    out: str = "run.mcap"
-    """MCAP file (an existing one is never overwritten: run.1.mcap, ...)."""
-    compression: Compression = Compression.NONE
-    """``none`` keeps up with the fastest loop (docs/benchmarks.md)."""
-    rotate_mb: float | None = Field(None, gt=0)
-    """Start a new file after this many MB."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _first_layout(cls, values: Any) -> Any:
+        if not isinstance(values, dict) or not {"compression", "rotate_mb"} & set(values):
+            return values
+        values = dict(values)
+        writer = dict(values.get("writer") or {})
+        if "compression" in values:
+            writer["compression"] = values.pop("compression")
+        rotate_mb = values.pop("rotate_mb", None)
+        if rotate_mb is not None:
+            if not isinstance(rotate_mb, (int, float)) or rotate_mb <= 0:
+                raise ValueError(f"rotate_mb must be a number of MB above 0, got {rotate_mb!r}")
+            writer["rotate_bytes"] = int(rotate_mb * 1e6)
+        values["writer"] = writer
+        return values
 
 
 class RunView(_Frozen):
@@ -141,7 +124,7 @@ class RunConfig(_Frozen):
     """Give up (and stop every process) after this many seconds."""
     plant: RunPlant = Field(default_factory=RunPlant)
     """The plant (``[plant]`` in a TOML file)."""
-    controller: RunController = Field(default_factory=RunController)
+    controller: ControllerSettings = Field(default_factory=ControllerSettings)
     """The controller (``[controller]``)."""
     recorder: RunRecorder = Field(default_factory=RunRecorder)
     """The recorder (``[recorder]``)."""
@@ -164,10 +147,8 @@ class RunConfig(_Frozen):
         launcher watches every child itself."""
         c = self.controller
         return ControllerServiceConfig(
-            rig=self.rig, controller=c.name.value, overrides=c.overrides(), seed=self.seed,
-            exchanges=c.exchanges or None, budget_us=c.budget_us, duration_s=c.duration_s, wait_for=wait_for,
-            wait_timeout_s=self.timeout_s,
-            summary_path=summary_path, load_path=_absolute(c.load), save_path=_absolute(c.save),
+            **c.model_dump(exclude={"load", "save"}), load=_absolute(c.load), save=_absolute(c.save), rig=self.rig,
+            seed=self.seed, wait_for=wait_for, wait_timeout_s=self.timeout_s, summary_path=summary_path,
             transport=transport)
 
     def recorder_config(self, transport: TransportConfig, summary_path: str | None = None,
@@ -175,11 +156,8 @@ class RunConfig(_Frozen):
         """The recorder service's model; its ``run_config`` metadata is this whole RunConfig."""
         r = self.recorder
         return RecorderServiceConfig(
-            rig=self.rig, path=r.out, expect=expect, expect_timeout_s=self.timeout_s, summary_path=summary_path,
-            transport=transport,
-            writer=WriterConfig(compression=r.compression,
-                                rotate_bytes=int(r.rotate_mb * 1e6) if r.rotate_mb else None),
-            run_config=self.model_dump(mode="json"))
+            path=r.path, writer=r.writer, rig=self.rig, expect=expect, expect_timeout_s=self.timeout_s,
+            summary_path=summary_path, transport=transport, run_config=self.model_dump(mode="json"))
 
     def view_config(self, transport: TransportConfig, summary_path: str | None = None) -> ViewConfig:
         """The view bridge's model."""
@@ -262,6 +240,8 @@ def write_run_config(config: RunConfig, path: str | Path) -> Path:
     path = Path(path)
     values = config.model_dump(mode="json")
     if path.suffix.lower() == ".toml":
+        if values["controller"]["exchanges"] is None:  # until the duration or stopped: 0 in TOML, which has no null
+            values["controller"]["exchanges"] = 0
         if not toml_representable(config):
             raise ConfigError(f"{path}: a setting is None, which TOML cannot hold; write JSON instead")
         return write_text(path, tomli_w.dumps(_drop_none(values)))

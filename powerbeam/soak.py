@@ -70,7 +70,7 @@ def soak(duration_s: float = 600.0, *, out: str = "soak.mcap", scenario: str = "
         "timeout_s": duration_s + 120,
         "plant": {"scenario": scenario, "settings": {"grid": grid} if scenario == "tracking" else {}},
         "controller": {"name": controller, "exchanges": 0, "duration_s": duration_s},
-        "recorder": {"out": out, "compression": compression, "rotate_mb": 1000},
+        "recorder": {"path": out, "writer": {"compression": compression, "rotate_bytes": 1_000_000_000}},
     })
     try:
         summary = launch(config, on_start=on_start)

@@ -62,7 +62,7 @@ def _client(url: str, stalled: bool, got: dict) -> threading.Thread:
 def _round(arm: str, exchanges: int, seed: int, workdir: Path, record: bool) -> dict:
     port = free_port()
     values = {"seed": seed, "controller": {"exchanges": exchanges},
-              "recorder": {"out": str(workdir / f"{arm}.mcap"), "enabled": record}}
+              "recorder": {"path": str(workdir / f"{arm}.mcap"), "enabled": record}}
     if arm != "off":
         values["view"] = {"enabled": True, "listen": f"127.0.0.1:{port}"}
     config: RunConfig = parse_run_config(values, "bench view")
@@ -202,7 +202,8 @@ def bench_view_alternating(duration_s: float = 96.0, window_s: float = 6.0, seed
     port = free_port()
     with tempfile.TemporaryDirectory(prefix="powerbeam-bench-view-") as tmp:
         values = {"seed": seed, "controller": {"exchanges": 0, "duration_s": duration_s},
-                  "recorder": {"out": str(Path(tmp) / "alt.mcap"), "enabled": record, "rotate_mb": 256},
+                  "recorder": {"path": str(Path(tmp) / "alt.mcap"), "enabled": record,
+                               "writer": {"rotate_bytes": 256_000_000}},
                   "view": {"enabled": True, "listen": f"127.0.0.1:{port}"}}
         log: dict = {"stop": threading.Event(), "status": [], "toggles": []}
         threads: list[threading.Thread] = []

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field
 
 from protocol import keys
 from protocol.codec import decode_rig_description
@@ -30,19 +30,27 @@ from recorder.channels import RIG_DESCRIPTION
 from recorder.writer import RecordingWriter, WriterConfig, metadata_strings, software_versions
 
 
-class RecorderServiceConfig(BaseModel):
-    """What the recorder service records and how (frozen; ``powerbeam record --config`` reads it as JSON)."""
+class RecorderSettings(BaseModel):
+    """What a user chooses for a recording: the ``[recorder]`` section of a ``powerbeam run`` config, and the base
+    of :class:`RecorderServiceConfig` (the same fields under the same names; ``out``, the first name of
+    ``path`` in a run config, is still read)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
+
+    path: str = Field("run.mcap", validation_alias=AliasChoices("path", "out"))
+    """The MCAP file (an existing one is never overwritten: run.1.mcap, ...)."""
+    writer: WriterConfig = Field(default_factory=WriterConfig)
+    """How the file is written (compression, chunks, rotation, queue)."""
+
+
+class RecorderServiceConfig(RecorderSettings):
+    """What the recorder service records and how (frozen; ``powerbeam record --config`` reads it as JSON): the
+    :class:`RecorderSettings` and what the service itself needs (rig, expected nodes, transport, outputs)."""
 
     rig: str = keys.DEFAULT_RIG
     """The rig whose keys (``powerbeam/<rig>/**``) are recorded."""
     node: str = "recorder"
     """Node name (liveliness and status keys)."""
-    path: str = "run.mcap"
-    """The MCAP file (an existing one is never overwritten: run.1.mcap, ...)."""
-    writer: WriterConfig = Field(default_factory=WriterConfig)
-    """How the file is written (compression, chunks, rotation, queue)."""
     run_config: dict[str, Any] = Field(default_factory=dict)
     """Stored as the ``run_config`` metadata record (``powerbeam run``: its whole RunConfig)."""
     drain_quiet_s: float = Field(0.3, ge=0)

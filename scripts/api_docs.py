@@ -29,7 +29,7 @@ OUT = ROOT / "docs" / "api.md"
 
 SURFACE: dict[str, list[str]] = {
     # application
-    "powerbeam.config": ["RunConfig", "RunPlant", "RunController", "RunRecorder", "RunView", "load_run_config",
+    "powerbeam.config": ["RunConfig", "RunPlant", "RunRecorder", "RunView", "load_run_config",
                          "parse_run_config", "write_run_config", "apply_overrides", "route_settings", "ConfigError"],
     "powerbeam.launcher": ["launch", "LaunchError"],
     "powerbeam.processes": ["ProcessGroup", "Child", "free_ports", "powerbeam_argv"],
@@ -102,10 +102,10 @@ SURFACE: dict[str, list[str]] = {
     "controller.ai.supervised": ["supervised_fit"],
     "controller.core": ["ControllerCore", "FrameAccounting"],
     "controller.stats": ["RunStats"],
-    "controller.service": ["ControllerService", "ControllerServiceConfig"],
+    "controller.service": ["ControllerService", "ControllerServiceConfig", "ControllerSettings"],
     # recorder
     "recorder.writer": ["RecordingWriter", "WriterConfig", "Compression", "Overload"],
-    "recorder.service": ["RecorderService", "RecorderServiceConfig"],
+    "recorder.service": ["RecorderService", "RecorderServiceConfig", "RecorderSettings"],
     "recorder.reading": ["RecordingScan", "RecordingError"],
     "recorder.replay": ["republish"],
     "recorder.report": ["report"],

@@ -36,8 +36,44 @@ def example() -> RunConfig:
         "plant": {"scenario": "beam", "preset": "fast", "settings": {"cn2": 1.5e-15, "wind_speed_m_s": 3.5}},
         "controller": {"name": "ai", "exchanges": 120, "train_exchanges": 80, "duration_s": 9.5,
                        "settings": {"space": "channels", "channel_scale": [1.0, 0.1 + 0.2, 2 / 3]}},
-        "recorder": {"compression": "zstd", "rotate_mb": 50},
+        "recorder": {"writer": {"compression": "zstd", "rotate_bytes": 50_000_000}},
     })
+
+
+def test_a_run_config_composes_the_services_own_settings() -> None:
+    """One model per service: a RunConfig's controller and recorder sections are the libraries' settings, which
+    the service configs extend under the same field names, so a section passes to its service unrenamed."""
+    from controller.service import ControllerServiceConfig, ControllerSettings
+    from protocol.session import TransportConfig
+    from recorder.service import RecorderServiceConfig, RecorderSettings
+
+    config = example()
+    assert type(config.controller) is ControllerSettings and issubclass(ControllerServiceConfig, ControllerSettings)
+    assert isinstance(config.recorder, RecorderSettings) and issubclass(RecorderServiceConfig, RecorderSettings)
+    service = config.controller_config(TransportConfig())
+    assert {k: getattr(service, k) for k in ControllerSettings.model_fields} == dict(config.controller)
+    assert config.recorder_config(TransportConfig()).writer == config.recorder.writer
+
+
+def test_the_first_layouts_are_read_as_they_were_meant(tmp_path: Path) -> None:
+    """A run config of the first layout (recorder ``out``, ``compression``, ``rotate_mb``; ``exchanges = 0`` for
+    unbounded) and a controller service config of the first names (``controller``, ``overrides``,
+    ``load_path``) read as the current ones; an unbounded run survives TOML, which has no null."""
+    from controller.service import ControllerServiceConfig
+
+    old = tmp_path / "old.toml"
+    old.write_text('[controller]\nname = "spgd"\nexchanges = 0\nduration_s = 2.0\n'
+                   '[recorder]\nout = "x.mcap"\ncompression = "zstd"\nrotate_mb = 50\n')
+    config = load_run_config(old)
+    assert config == parse_run_config({
+        "controller": {"name": "spgd", "exchanges": None, "duration_s": 2.0},
+        "recorder": {"path": "x.mcap", "writer": {"compression": "zstd", "rotate_bytes": 50_000_000}}})
+    assert load_run_config(write_run_config(config, tmp_path / "again.toml")) == config
+    service = ControllerServiceConfig.model_validate(
+        {"controller": "ai", "overrides": {"space": "channels"}, "load_path": "/n.pt", "exchanges": 5})
+    assert (service.name, service.settings, service.load) == ("ai", {"space": "channels"}, "/n.pt")
+    with pytest.raises(ConfigError, match="rotate_mb"):
+        parse_run_config({"recorder": {"rotate_mb": -1}})
 
 
 def test_enums_name_every_registered_scenario_and_controller() -> None:
@@ -106,7 +142,7 @@ def test_each_service_gets_its_part() -> None:
     plant = config.plant_config(t)
     assert (plant.scenario, plant.seed, plant.service.rig, plant.settings["cn2"]) == ("beam", 5, "lab", 1.5e-15)
     ctrl = config.controller_config(t, "s.json")
-    assert ctrl.overrides["train_exchanges"] == 80 and ctrl.exchanges == 120 and ctrl.duration_s == 9.5
+    assert ctrl.overrides()["train_exchanges"] == 80 and ctrl.exchanges == 120 and ctrl.duration_s == 9.5
     rec = config.recorder_config(t)
     assert rec.writer.compression == "zstd" and rec.writer.rotate_bytes == 50_000_000
     assert parse_run_config(rec.run_config) == config  # the recording's metadata is the whole RunConfig

@@ -22,9 +22,10 @@ from powerbeam.cli.options import (
 from powerbeam.cli.summary import format_summary
 from protocol.session import WaitConfig
 
-FIELDS = {"name": "controller", "seed": "seed", "budget_us": "budget_us", "wait_timeout": "wait_timeout_s",
+FIELDS = {"name": "name", "seed": "seed", "budget_us": "budget_us", "wait_timeout": "wait_timeout_s",
           "node": "node", "summary_path": "summary_path", "duration": "duration_s", "warmup": "warmup_exchanges",
-          "samples_path": "samples_path", "load_path": "load_path", "save_path": "save_path"}
+          "samples_path": "samples_path", "load_path": "load", "save_path": "save",
+          "train_exchanges": "train_exchanges"}
 """Flags that set a ControllerServiceConfig field one to one (flag -> field)."""
 
 
@@ -62,11 +63,9 @@ def controller_command(ctx: click.Context, link: Link, wait: WaitConfig, config_
     if config_path:
         config = service_model(ctx, ControllerServiceConfig, config_path)
     else:
-        overrides = parse_overrides(flags["settings"])
-        if flags["train_exchanges"] is not None:
-            overrides["train_exchanges"] = flags["train_exchanges"]
         config = ControllerServiceConfig(
-            rig=link.rig, overrides=overrides, exchanges=flags["exchanges"] or None, wait_for=tuple(flags["wait_for"]),
+            rig=link.rig, settings=parse_overrides(flags["settings"]), exchanges=flags["exchanges"] or None,
+            wait_for=tuple(flags["wait_for"]),
             transport=link.transport, wait=wait, **{field: flags[flag] for flag, field in FIELDS.items()})
     summary = ControllerService(config).serve(link.parent_pid)
     if not quiet:

@@ -24,7 +24,7 @@ RUN_FLAGS = {
     "load_path": "controller.load", "save_path": "controller.save",
     "seed": "seed", "rig": "rig", "zenoh_config": "zenoh_config",
     "zenoh_threads": "zenoh_threads", "timeout": "timeout_s",
-    "out": "recorder.out", "compression": "recorder.compression",
+    "out": "recorder.path", "compression": "recorder.writer.compression",
     "view": "view.enabled", "view_listen": "view.listen", "view_image_rate": "view.image_rate_hz",
     "view_every_frame": "view.every_frame",
 }
