@@ -38,6 +38,7 @@ from powerbeam.experiments.spec import RunSpec
 from powerbeam.experiments.trace import Trace, TraceBuilder
 from protocol.files import write_json
 from protocol.messages import Command, FrameFlag, RigDescription
+from protocol.session import TransportConfig
 
 SUMMARY = "summary.json"
 TRACE = "trace.npz"
@@ -329,7 +330,6 @@ def _prepare(spec: RunSpec, runs_dir: Path, directory: Path, device: str,
     """The run's folder emptied, its rig, controller (fitted to its teacher, or given another run's network) and
     config (written there)."""
     from controller.registry import build_controller
-    from plant.scenarios import make_rig
 
     directory.mkdir(parents=True, exist_ok=True)
     for stale in (SUMMARY, TRACE, RECORDING, DIAGNOSTICS, NETWORK, *CONFIGS):
@@ -340,13 +340,13 @@ def _prepare(spec: RunSpec, runs_dir: Path, directory: Path, device: str,
     # FFTW threads and the recorder's writer made a fast-beam AI exchange 4x slower on 2 cores.
     torch.set_num_threads(threads or 1)
 
-    plant = plant_settings(spec, device, threads)
-    rig = make_rig(spec.scenario, preset=spec.preset, overrides=plant, rig_name=spec.scenario, seed=spec.seed)
-    description = rig.describe()
-    settings = resolve_settings(spec, device)
-    config = as_run_config(spec, plant, settings)
+    # The run is built from the RunConfig it writes: the config.toml beside the results is what ran.
+    config = as_run_config(spec, plant_settings(spec, device, threads), resolve_settings(spec, device))
     config_path = write_config(config, directory)
-    inner = build_controller(spec.controller, description, settings, seed=spec.seed)
+    rig = config.plant_config(TransportConfig()).build_rig()
+    description = rig.describe()
+    settings = config.controller.overrides()
+    inner = build_controller(config.controller.name.value, description, settings, seed=config.seed)
     fitted = fit_to_teacher(spec, inner, description, runs_dir, directory) if spec.teacher else None
     if spec.network_from is not None:
         # The trained network of another run (the transfer experiment), copied beside this run's config.
