@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from controller.ai.gradient import ProbeRegression
+from controller.ai.probing import observe
 from controller.base import Action
 from protocol.messages import CommandKind, Frame
 
@@ -62,14 +63,8 @@ class TwoStep:
             p = ctl.perturbations
             ctl.learner.record(p.du, ctl.update_weight(gamma, d_metric, p.sigma, self.metric), self.metric)
             return self._advance()
-        self.metric = frame.metric
-        if ctl.config.feedback == "applied":
-            # The control the rig applied (clamped): probes and the next output start from it.
-            self.x = ctl.space.from_rig(frame.control)
-        ctl.learner.load_image(frame.image)
-        ctl.learner.set_extra(self.metric, self.x)
-        if ctl.begin_step():
-            du = ctl.perturbations.draw_at(self.metric)
+        du = observe(self, frame)
+        if du is not None:
             self._awaiting_probe = True
             return Action(ctl.space.to_rig(self.x + du), CommandKind.MEASURE)
         return self._advance()

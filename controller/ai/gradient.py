@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from controller.ai.probing import observe
 from controller.base import Action
 from protocol.messages import CommandKind, Frame
 
@@ -76,15 +77,9 @@ class ProbeRegression:
                 return self._apply(self.x + step + share * kappa * scale * gradient)
             ctl.infer(scale)  # the GRU state follows the run; the control is SPGD's
             return self._apply(self.x + step)
-        self.metric = frame.metric
-        if ctl.config.feedback == "applied":
-            # The control the rig applied (clamped): probes and steps start from it.
-            self.x = ctl.space.from_rig(frame.control)
-        learner = ctl.learner
-        learner.load_image(frame.image)
-        learner.set_extra(self.metric, self.x)
-        if ctl.begin_step():
-            du = ctl.perturbations.draw_at(self.metric)
+        du = observe(self, frame)
+        if du is not None:
+            learner = ctl.learner
             ctl.replay.stage(learner.image, learner.extra, learner.inference.state, ctl.perturbation_tensor(du))
             self._awaiting_probe = True
             return Action(ctl.space.to_rig(self.x + du), CommandKind.MEASURE)
