@@ -4,12 +4,14 @@ Not a controller of the paper: it answers "what does an image -> tilt law alone 
 part of the compensation the AI controller's network can learn from the PVA image (the rest, defocus and
 higher orders, the image shows only through the spot's shape). Each step
 
-    c_t = centroid of I_t (metres on the PVA),  a_{t+1} = a_t - g c_t 2L / (k R),
+    c_t = centroid of I_t (metres on the PVA),  a_{t+1} = a_t - g c_t k R / (2 L),
     u_{t+1} = u_focus + a_{t+1} R_tilt,
 
 with a the Zernike tilts (rad RMS; Noll's Z_2 = 2 rho cos(theta) on the aperture of radius R moves the
 spot by 2 a L / (k R)), R_tilt the tilt rows of section 2.6's matrix and g the fraction of the
-displacement corrected per step (1: in one step). One APPLY per step; nothing is learned.
+displacement corrected per step (1: in one step for a linear phase; the fiber array's tilt rows make a
+piecewise one, and in vacuum on the fast beam the spot moves 0.70-0.88 of 2 a L / (k R) for a = 0.5-1.5 rad,
+so g = 1 undershoots). One APPLY per step; nothing is learned.
 """
 
 from __future__ import annotations
