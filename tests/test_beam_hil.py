@@ -19,7 +19,7 @@ def test_spgd_on_the_beam_plant_over_zenoh(tmp_path) -> None:
                                     "controller": {"name": "spgd", "exchanges": 2000},
                                     "recorder": {"enabled": False}}), workdir=str(tmp_path / "spgd"))
     assert spgd["scenario"] == "beam" and spgd["exchanges"] == 2000
-    # The baseline in process (the same frames as over Zenoh, tests/test_hil.py): collimated beamlets (u = 0)
+    # The baseline in process (the same frames as over Zenoh, tests/test_service_hil.py): collimated beamlets (u = 0)
     # barely hit the smooth-Strehl window.
     rig = make_rig("beam", preset="fast", seed=3)
     none = run_inprocess(rig, build_controller("none", rig.describe()), 200).summary

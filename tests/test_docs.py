@@ -102,3 +102,18 @@ def test_the_application_layer_keeps_its_size_limits(tmp_path) -> None:
                                      + "    x = 1\n" * 80)
     bad = subprocess.run([sys.executable, str(script), str(tmp_path)], capture_output=True, text=True)
     assert bad.returncode == 1 and "wide: 11 parameters" in bad.stdout and "long: 81 lines" in bad.stdout
+
+
+def test_test_files_are_named_after_what_they_test() -> None:
+    """tests/ mirrors the code as mcap's suite does: ``test_<module>[_<feature>].py``, <module> a module or
+    package of the four libraries or the application (``test_docs.py``: the documentation)."""
+    names = {"docs"}
+    for package in ("plant", "controller", "recorder", "protocol", "powerbeam"):
+        for path in (ROOT / package).rglob("*.py"):
+            names.add(path.stem if path.stem != "__init__" else path.parent.name)
+    stray = []
+    for path in sorted((ROOT / "tests").glob("test_*.py")):
+        parts = path.stem.removeprefix("test_").split("_")
+        if not any("_".join(parts[:i]) in names for i in range(1, len(parts) + 1)):
+            stray.append(path.name)
+    assert not stray, f"test files not named test_<module>[_<feature>].py: {stray}"

@@ -364,7 +364,7 @@ def test_the_foxglove_layout_works_live_unchanged(live_run) -> None:
     decoded with the schema the view advertised (as Foxglove would decode it)."""
     from google.protobuf import descriptor_pool, message_factory
 
-    from tests.test_foxglove import LAYOUT, layout_paths, plain, resolve, split
+    from tests.test_channels_foxglove import LAYOUT, layout_paths, plain, resolve, split
 
     _path, _summary, got = live_run
     decoded: dict[str, list[dict]] = {}

@@ -1,4 +1,4 @@
-"""Reliability: live bad input, clamping, watchdog, kill -9 and restart, soak (fuzzing: tests/test_fuzz.py)."""
+"""Reliability: live bad input, clamping, watchdog, kill -9 and restart, soak (fuzzing: tests/test_codec_fuzz.py)."""
 
 from __future__ import annotations
 
