@@ -87,10 +87,10 @@ class ViewConfig(BaseModel):
     rate the backlog is mostly frames: 1024 messages at 1000 frames/s and 30 images/s hold ~30 tracking
     images (~8 MiB); at ``image_rate_hz`` near the frame rate, lower it (64 images = 16 MiB)."""
     nice: int = Field(19, ge=0, le=19)
-    """The bridge's CPU niceness (every thread of it): at 19, the lowest priority, the loop's processes have the
-    cores whenever they want them and the bridge runs in what they leave; 0: the loop's own priority. The live
-    view is an observer, and on a loaded machine its wake-ups would otherwise delay the loop's exchanges
-    (docs/benchmarks.md, "The live view")."""
+    """The CPU niceness of ``powerbeam view``'s process, every thread of it (:func:`lower_priority`): at 19, the
+    lowest priority, the loop's processes have the cores whenever they want them and the bridge runs in what
+    they leave; 0: the loop's own priority. The live view is an observer: it should never win a core from the
+    loop (docs/benchmarks.md, "The live view")."""
     summary_path: str | None = None
     """Write the bridge's summary here as JSON on exit."""
     status_period_s: float = Field(1.0, gt=0)
@@ -240,10 +240,12 @@ class _Poller:
                 self.fallback.start(session)
 
 
-def _lower_priority(nice: int) -> None:
+def lower_priority(nice: int) -> None:
     """Every thread of this process at niceness ``nice`` at least (Linux keeps a niceness per thread; threads
-    started later inherit their starter's). Raising one's niceness needs no privilege; where the OS refuses
-    (another platform, a thread gone meanwhile) the bridge runs as it is."""
+    started later inherit their starter's): what ``powerbeam view`` does with :attr:`ViewConfig.nice` before
+    the bridge starts and once it is ready. A bridge run inside another program leaves that program's priority
+    alone. Raising one's niceness needs no privilege; where the OS refuses (another platform, a thread gone
+    meanwhile) the process runs as it is."""
     if nice <= 0:
         return
     try:
@@ -396,7 +398,6 @@ class ViewBridge(Node):
             raise ViewError(f"view: cannot serve on {cfg.host}:{cfg.port}: {exc}") from None
 
     def run(self) -> dict:
-        _lower_priority(self.config.nice)  # before the session and the server start their threads: they inherit it
         session = self.open()
         server = follower = None
         try:
@@ -411,7 +412,6 @@ class ViewBridge(Node):
             for topic, kind in ((keys.frame(rig), FRAME), (preview_topic(keys.frame(rig)), RAW_IMAGE),
                                 (keys.command(rig), COMMAND)):
                 self.channel(topic, kind)
-            _lower_priority(self.config.nice)  # any thread a library started from a thread of its own
             self.state = NodeState.RUNNING
             self.announce()
             self._cpu_at_ready, self._ready_at = time.process_time(), time.monotonic()

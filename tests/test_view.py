@@ -227,6 +227,7 @@ def rss_mb(child) -> float:
 def bridge(transport: TransportConfig, **settings):
     """An in-process view on a free port; yields (bridge, url)."""
     ready: queue.Queue = queue.Queue()
+    niceness = os.getpriority(os.PRIO_PROCESS, 0)
     view = ViewBridge(ViewConfig(port=0, transport=transport, **settings), on_ready=ready.put)
     errors: list = []
     thread = threading.Thread(target=lambda: _run(view, errors), daemon=True)
@@ -237,6 +238,7 @@ def bridge(transport: TransportConfig, **settings):
         view.request_stop()
         thread.join(30)
     assert not errors, errors
+    assert os.getpriority(os.PRIO_PROCESS, 0) == niceness, "an in-process bridge changed its host's priority"
 
 
 def _run(view: ViewBridge, errors: list) -> None:

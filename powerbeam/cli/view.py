@@ -7,7 +7,7 @@ import json
 import click
 
 from powerbeam.cli.options import Link, config_option, node_option, service_model, summary_options, transport_options
-from powerbeam.view import ViewBridge, ViewConfig, exposure_warning, parse_address
+from powerbeam.view import ViewBridge, ViewConfig, exposure_warning, lower_priority, parse_address
 
 
 @click.command("view")
@@ -41,7 +41,13 @@ def view_command(ctx: click.Context, link: Link, config_path: str | None, as_jso
     warning = exposure_warning(config.host)
     if warning:
         click.echo(warning, err=True)
-    summary = ViewBridge(config, on_ready=lambda url: click.echo(f"ready {url}")).serve(link.parent_pid)
+    lower_priority(config.nice)  # before the session and the server start their threads: they inherit it
+
+    def ready(url: str) -> None:
+        lower_priority(config.nice)  # any thread a library started from a thread of its own
+        click.echo(f"ready {url}")
+
+    summary = ViewBridge(config, on_ready=ready).serve(link.parent_pid)
     if not quiet:
         click.echo(json.dumps(summary, indent=2) if as_json else
                    f"view served {summary.get('frames', 0)} frames, {summary.get('images', 0)} images on "
