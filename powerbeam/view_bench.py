@@ -140,10 +140,24 @@ def format_view(r: dict) -> str:
 # --- within one run: the client watching and not, window by window -------------------------------------------
 
 
-def _watcher(url: str, window_s: float, record_dir: Path, log: dict) -> threading.Thread:
+def _janitor(record_dir: Path, stop: threading.Event) -> threading.Thread:
+    """Removes the recorder's finished parts once a second until ``stop``: a 96 s run at 260 MB/s writes tens of
+    GB, and the disk must not fill whatever the client does."""
+
+    def run() -> None:
+        while not stop.wait(1.0):
+            for part in sorted(record_dir.glob("alt_*.mcap"))[:-1]:  # finished; the newest is being written
+                part.unlink(missing_ok=True)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread
+
+
+def _watcher(url: str, window_s: float, log: dict) -> threading.Thread:
     """The client of the alternating bench: always subscribed to the plant's status (one small message a second:
     the exchange counter the windows are measured by), and to the layout's channels in every other window, read
-    as they come. It removes the recorder's finished parts as it goes (a long run at 260 MB/s)."""
+    as they come."""
     plant_status = "powerbeam/sim/status/plant"
     topics = [f"powerbeam/sim/{t}" for t in LAYOUT_TOPICS]
 
@@ -164,9 +178,6 @@ def _watcher(url: str, window_s: float, record_dir: Path, log: dict) -> threadin
                             [t for t in topics if t in client.channels])
                         log["toggles"].append((time.time_ns(), watching))
                         next_toggle += window_s
-                        parts = sorted(record_dir.glob("alt_*.mcap"))
-                        for part in parts[:-1]:  # finished files; the newest is being written
-                            part.unlink(missing_ok=True)
         except ConnectionClosed:  # the run ended and the view with it
             pass
         except Exception as exc:  # reported beside the loop's summary
@@ -208,8 +219,9 @@ def bench_view_alternating(duration_s: float = 96.0, window_s: float = 6.0, seed
         log: dict = {"stop": threading.Event(), "status": [], "toggles": []}
         threads: list[threading.Thread] = []
         url = f"ws://127.0.0.1:{port}"
+        threads.append(_janitor(Path(tmp), log["stop"]))
         summary = launch(parse_run_config(values, "bench view"),
-                         on_start=lambda _c: threads.append(_watcher(url, window_s, Path(tmp), log)))
+                         on_start=lambda _c: threads.append(_watcher(url, window_s, log)))
         log["stop"].set()
         for thread in threads:
             thread.join(30)
