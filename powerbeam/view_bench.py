@@ -229,9 +229,13 @@ def bench_view_alternating(duration_s: float = 96.0, window_s: float = 6.0, seed
     rates = [w["frames"] / w["seconds"] for w in windows]
     on = [w for w in windows if w["watching"]]
     off = [w for w in windows if not w["watching"]]
-    # Each watched window against the mean of its unwatched neighbours.
-    paired = [rates[i] / np.mean([rates[j] for j in (i - 1, i + 1) if 0 <= j < len(windows)])
-              for i, w in enumerate(windows) if w["watching"]]
+    # Each watched window against the mean of its unwatched neighbours (a window without a clean interval is
+    # left out of ``windows``, so a neighbour in the list may be watched too: it is not a floor).
+    paired = []
+    for i, w in enumerate(windows):
+        floor = [rates[j] for j in (i - 1, i + 1) if 0 <= j < len(windows) and not windows[j]["watching"]]
+        if w["watching"] and floor:
+            paired.append(rates[i] / np.mean(floor))
 
     def pooled(ws: list[dict]) -> float:
         return sum(w["frames"] for w in ws) / max(sum(w["seconds"] for w in ws), 1e-9)
